@@ -1,0 +1,1 @@
+"""Avatar-side programs that subscribe to a ChoreoGraph Live pose stream."""

@@ -1,0 +1,1 @@
+"""Pure computation for ChoreoGraph: data, features, models, selection, warping, graph, blending, metrics."""

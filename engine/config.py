@@ -1,0 +1,91 @@
+"""The one place that defines sample rate, hop, window and feature frame rates."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Audio and motion rates shared by the library, the models, the engine and the server.
+
+    The mel hop is ``sample_rate / mel_fps`` samples and must be an integer so that 60 frames/s
+    is exact; a motion frame spans exactly ``mel_fps / motion_fps`` mel frames.
+    """
+
+    sample_rate: int = 24_000
+    mel_fps: int = 60
+    motion_fps: int = 20
+    n_mels: int = 96
+    n_fft: int = 2048
+    fmin: float = 30.0
+    fmax: float = 11_000.0
+    hop_seconds: int = 1
+    window_seconds: int = 4
+    clip_seconds: int = 8
+    clip_stride_seconds: int = 1
+
+    def __post_init__(self) -> None:
+        if self.sample_rate % self.mel_fps:
+            raise ConfigError(f"sample_rate {self.sample_rate} is not a multiple of mel_fps {self.mel_fps}")
+        if self.mel_fps % self.motion_fps:
+            raise ConfigError(f"mel_fps {self.mel_fps} is not a multiple of motion_fps {self.motion_fps}")
+        if self.clip_seconds != 2 * self.window_seconds:
+            raise ConfigError("clip_seconds must be twice window_seconds (the middle window of a clip)")
+
+    @property
+    def mel_hop(self) -> int:
+        """Samples between mel frames (400 at 24 kHz, 60 fps)."""
+        return self.sample_rate // self.mel_fps
+
+    @property
+    def hop_samples(self) -> int:
+        """Samples in one engine hop (one Dynamic Graph node)."""
+        return self.sample_rate * self.hop_seconds
+
+    @property
+    def mel_per_motion(self) -> int:
+        """Mel frames per motion frame (3)."""
+        return self.mel_fps // self.motion_fps
+
+    @property
+    def window_mel(self) -> int:
+        """Mel frames in one style/tempo window (240)."""
+        return self.window_seconds * self.mel_fps
+
+    @property
+    def window_frames(self) -> int:
+        """Motion frames in one window (80)."""
+        return self.window_seconds * self.motion_fps
+
+    @property
+    def clip_frames(self) -> int:
+        """Motion frames in one library clip (160)."""
+        return self.clip_seconds * self.motion_fps
+
+    @property
+    def clip_mel(self) -> int:
+        """Mel frames in one library clip (480)."""
+        return self.clip_seconds * self.mel_fps
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, float | int]) -> Rates:
+        try:
+            return cls(**d)  # type: ignore[arg-type]
+        except TypeError as exc:
+            raise ConfigError(f"unknown rate settings: {exc}") from exc
+
+    def check_same(self, other: Rates, what: str) -> None:
+        """Raise ConfigError naming every setting where ``other`` (from ``what``) differs."""
+        diffs = [f"{k}={v!r} (expected {getattr(self, k)!r})" for k, v in other.to_dict().items()
+                 if getattr(self, k) != v]
+        if diffs:
+            raise ConfigError(f"{what} was made with other rates: " + ", ".join(diffs))
+
+
+RATES = Rates()

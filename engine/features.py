@@ -1,0 +1,111 @@
+"""Music features (log-mel, onset strength, beats) and motion beats, all from in-memory arrays."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import librosa
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.signal import find_peaks
+
+from .config import RATES, Rates
+
+# Log-mel values are decibels of mel power of float audio in [-1, 1], clamped to this range.
+DB_MIN = -100.0
+DB_MAX = 40.0
+
+
+class LogMel:
+    """Log-mel spectrogram at exactly ``rates.mel_fps`` frames/s.
+
+    Frame k is the STFT window centred on sample ``k * mel_hop`` with zeros before the first
+    and after the last sample, so a stream cut into any blocks gives the same frames as the
+    whole signal (see :meth:`frames_for`).
+    """
+
+    def __init__(self, rates: Rates = RATES) -> None:
+        self.rates = rates
+        self.fb = librosa.filters.mel(sr=rates.sample_rate, n_fft=rates.n_fft, n_mels=rates.n_mels,
+                                      fmin=rates.fmin, fmax=rates.fmax).astype(np.float32)
+        self.window = np.hanning(rates.n_fft + 1)[:-1].astype(np.float32)
+
+    def n_frames(self, n_samples: int) -> int:
+        """Frames whose centre lies inside a signal of n_samples: ceil(n / hop)."""
+        return -(-n_samples // self.rates.mel_hop)
+
+    def frames_for(self, padded: np.ndarray) -> np.ndarray:
+        """Mel dB frames of an already padded signal; frame i is centred on ``padded[n_fft//2 + i*hop]``.
+
+        padded: (N,) float32. Returns (F, n_mels) float32 with F = (N - n_fft) // hop + 1.
+        """
+        r = self.rates
+        if padded.shape[0] < r.n_fft:
+            return np.zeros((0, r.n_mels), np.float32)
+        frames = np.lib.stride_tricks.sliding_window_view(padded, r.n_fft)[:: r.mel_hop]
+        spec = np.fft.rfft(frames * self.window, axis=1)
+        power = (spec.real**2 + spec.imag**2).astype(np.float32)
+        mel = power @ self.fb.T
+        db = 10.0 * np.log10(np.maximum(mel, 1e-10))
+        return np.clip(db, DB_MIN, DB_MAX).astype(np.float32)
+
+    def offline(self, y: np.ndarray) -> np.ndarray:
+        """(N,) mono float audio at rates.sample_rate -> (ceil(N/hop), n_mels) float32 dB."""
+        y = np.nan_to_num(np.asarray(y, dtype=np.float32))
+        half = self.rates.n_fft // 2
+        n = self.n_frames(y.shape[0])
+        need = (n - 1) * self.rates.mel_hop + self.rates.n_fft
+        padded = np.zeros(max(need, self.rates.n_fft), np.float32)
+        padded[half: half + y.shape[0]] = y
+        return self.frames_for(padded)[:n]
+
+
+def onset_strength(mel_db: np.ndarray) -> np.ndarray:
+    """(F, n_mels) dB -> (F,) onset strength (spectral flux, librosa's definition) at mel rate."""
+    if mel_db.shape[0] == 0:
+        return np.zeros(0, np.float32)
+    return librosa.onset.onset_strength(S=mel_db.T, lag=1, max_size=1, center=False).astype(np.float32)[: mel_db.shape[0]]
+
+
+def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0) -> tuple[float, np.ndarray]:
+    """librosa beat tracking on an onset envelope at mel rate.
+
+    Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty).
+    """
+    if onset.shape[0] < 2 or not np.any(onset > 0):
+        return 0.0, np.zeros(0)
+    tempo, frames = librosa.beat.beat_track(onset_envelope=onset, sr=rates.sample_rate,
+                                            hop_length=rates.mel_hop, start_bpm=start_bpm, units="frames")
+    return float(np.atleast_1d(tempo)[0]), np.asarray(frames, dtype=np.float64) / rates.mel_fps
+
+
+@dataclass(frozen=True)
+class MotionBeatConfig:
+    """Motion beats are local minima of mean joint speed (the paper's definition, via find_peaks)."""
+
+    smooth_sigma_frames: float = 1.0  # Gaussian smoothing of the speed curve before peak picking
+    min_distance_s: float = 0.2  # two beats at least this far apart
+    prominence: float = 0.02  # m/s: a minimum must dip at least this much below its surroundings
+
+
+def joint_speed(world: np.ndarray, fps: float) -> np.ndarray:
+    """Mean joint speed per frame. world: (T, J, 3) metres. Returns (T,) m/s (frame 0 copies frame 1)."""
+    if world.shape[0] < 2:
+        return np.zeros(world.shape[0])
+    v = np.linalg.norm(np.diff(world, axis=0), axis=2).mean(axis=1) * fps
+    return np.concatenate([v[:1], v])
+
+
+def motion_beats(world: np.ndarray, fps: float, cfg: MotionBeatConfig = MotionBeatConfig()) -> np.ndarray:
+    """Frame indices of motion beats: local minima of the (smoothed) mean joint speed.
+
+    world: (T, J, 3) metres, y up, root included. Returns (B,) int64 sorted frame indices.
+    """
+    speed = joint_speed(world, fps)
+    if speed.shape[0] < 3:
+        return np.zeros(0, np.int64)
+    if cfg.smooth_sigma_frames > 0:
+        speed = gaussian_filter1d(speed, cfg.smooth_sigma_frames, mode="nearest")
+    peaks, _ = find_peaks(-speed, distance=max(1, int(round(cfg.min_distance_s * fps))),
+                          prominence=cfg.prominence)
+    return peaks.astype(np.int64)

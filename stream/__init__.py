@@ -1,0 +1,1 @@
+"""The ChoreoGraph Live service and all I/O: files, audio sources, sockets, clocks and the CLI."""

@@ -1,0 +1,105 @@
+"""The `choreograph` command line: library, train, eval, dance and (later) serve subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from engine.errors import ChoreoError
+
+log = logging.getLogger("choreograph")
+
+
+def _cmd_library_build(args: argparse.Namespace) -> int:
+    from engine.library import build_library
+
+    from .importers import import_source
+    from .libfile import library_summary, save_library
+    from .progress import Progress
+
+    perfs = []
+    for src in args.sources:
+        for perf in import_source(src):
+            log.info("imported %s (%d frames, %s)", perf.name, perf.n_frames, perf.genre or "no genre")
+            perfs.append(perf)
+    bar = Progress(len(perfs), "building library")
+    lib = build_library(perfs, progress=lambda i, n, name: bar.update(i, name))
+    bar.close()
+    out = save_library(lib, args.output)
+    s = library_summary(lib)
+    print(f"wrote {out}: {s['performances']} performances, {s['clips']} clips, {s['minutes']} min, "
+          f"genres {s['genres']}")
+    return 0
+
+
+def _cmd_library_info(args: argparse.Namespace) -> int:
+    from .libfile import DEFAULT_LIBRARY, library_summary, load_library
+
+    path = args.library or DEFAULT_LIBRARY
+    lib = load_library(path)
+    s = library_summary(lib)
+    s["path"] = str(path)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    print(f"library     {path}")
+    print(f"performances {s['performances']}   clips {s['clips']} ({s['clips_with_music']} with music)   "
+          f"minutes {s['minutes']}")
+    print("genres      " + ", ".join(f"{g}: {n} clips" for g, n in sorted(s["genres"].items())))
+    sk = s["skeleton"]
+    print(f"skeleton    {sk['name']} ({sk['joints']} joints: {', '.join(sk['joint_names'])})")
+    r = s["rates"]
+    print(f"rates       audio {r['sample_rate']} Hz, mel {r['n_mels']} bands at {r['mel_fps']} fps "
+          f"(hop {r['sample_rate'] // r['mel_fps']}), motion {r['motion_fps']} fps, "
+          f"clips {r['clip_seconds']} s every {r['clip_stride_seconds']} s, windows {r['window_seconds']} s")
+    print(f"fingerprint {s['fingerprint']}")
+    for c in s["credits"]:
+        print(f"credit      {c}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="choreograph",
+        description="ChoreoGraph Live: dance to music from a library of real recorded dance "
+                    "(style-based clip selection, tempo-density warping, Dynamic Graph).")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    lib = sub.add_parser("library", help="build or inspect a clip library")
+    lsub = lib.add_subparsers(dest="library_command", required=True, metavar="ACTION")
+    b = lsub.add_parser("build", help="import recorded dances into a library file",
+                        description="Import Dance with Melody folders, BVH files (music optional: a "
+                                    "same-named .wav/.ogg/.mp3/.flac beside the file) or an AIST++ root "
+                                    "(keypoints3d/ or motions/ with music/); the format is detected.")
+    b.add_argument("sources", nargs="+", metavar="SRC", help="dataset folder or file")
+    b.add_argument("-o", "--output", required=True, metavar="LIB", help="library file to write (.npz)")
+    b.set_defaults(func=_cmd_library_build)
+    i = lsub.add_parser("info", help="print counts, skeleton and settings of a library")
+    i.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=_cmd_library_info)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except ChoreoError as exc:
+        print(f"choreograph: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("choreograph: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
