@@ -60,11 +60,18 @@ class LogMel:
         return self.frames_for(padded)[:n]
 
 
-def onset_strength(mel_db: np.ndarray) -> np.ndarray:
-    """(F, n_mels) dB -> (F,) onset strength (spectral flux, librosa's definition) at mel rate."""
+def onset_strength(mel_db: np.ndarray, rates: Rates = RATES) -> np.ndarray:
+    """(F, n_mels) dB -> (F,) onset strength (spectral flux, librosa's definition) at mel rate.
+
+    The frames are centred (see LogMel), so an onset first shows up ``n_fft // (2 * mel_hop)``
+    frames early, when it enters the window's leading edge; librosa's ``center=True`` delays the
+    envelope by exactly that much, which puts beats on the onsets rather than 2 frames before them.
+    """
     if mel_db.shape[0] == 0:
         return np.zeros(0, np.float32)
-    return librosa.onset.onset_strength(S=mel_db.T, lag=1, max_size=1, center=False).astype(np.float32)[: mel_db.shape[0]]
+    env = librosa.onset.onset_strength(S=mel_db.T, lag=1, max_size=1, center=True,
+                                       n_fft=rates.n_fft, hop_length=rates.mel_hop)
+    return env.astype(np.float32)[: mel_db.shape[0]]
 
 
 def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0) -> tuple[float, np.ndarray]:
@@ -89,11 +96,14 @@ class MotionBeatConfig:
 
 
 def joint_speed(world: np.ndarray, fps: float) -> np.ndarray:
-    """Mean joint speed per frame. world: (T, J, 3) metres. Returns (T,) m/s (frame 0 copies frame 1)."""
+    """Mean joint speed per frame. world: (T, J, 3) metres. Returns (T,) m/s.
+
+    Central differences (one-sided at the ends), so the speed of frame t is measured around t,
+    not over [t-1, t]: a backward difference would put every speed minimum half a frame late.
+    """
     if world.shape[0] < 2:
         return np.zeros(world.shape[0])
-    v = np.linalg.norm(np.diff(world, axis=0), axis=2).mean(axis=1) * fps
-    return np.concatenate([v[:1], v])
+    return np.linalg.norm(np.gradient(np.asarray(world, dtype=np.float64), axis=0), axis=2).mean(axis=1) * fps
 
 
 def motion_beats(world: np.ndarray, fps: float, cfg: MotionBeatConfig = MotionBeatConfig()) -> np.ndarray:

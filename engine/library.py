@@ -17,6 +17,7 @@ from .skeleton import Skeleton
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
+DEFAULT_BEAT_CONFIG = MotionBeatConfig()
 
 
 @dataclass
@@ -167,7 +168,7 @@ def check_performance(perf: Performance, rates: Rates = RATES) -> None:
 
 
 def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
-                  beat_config: MotionBeatConfig = MotionBeatConfig(),
+                  beat_config: MotionBeatConfig = DEFAULT_BEAT_CONFIG,
                   progress: Callable[[int, int, str], None] | None = None) -> Library:
     """Cut performances into clips and precompute their features.
 
@@ -177,9 +178,9 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
     if not perfs:
         raise InputError("no performances to build a library from")
     skel = perfs[0].skeleton
-    for p in perfs:
-        if p.skeleton != skel:
-            raise InputError(f"{p.name}: skeleton {p.skeleton.name} differs from {skel.name}; "
+    for other in perfs:
+        if other.skeleton != skel:
+            raise InputError(f"{other.name}: skeleton {other.skeleton.name} differs from {skel.name}; "
                              "build one library per skeleton")
     logmel = LogMel(rates)
     lib = Library(skeleton=skel, rates=rates, names=[], genres=[], sources=[], credits=[], joints=[], root=[],
@@ -206,9 +207,11 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
         mel = onset = None
         tempo, mbeats = 0.0, np.zeros(0)
         if perf.audio is not None:
-            audio = perf.audio[: n_sec * rates.sample_rate]
+            # half a window of the audio that follows, where there is some, so the last frames see
+            # the real continuation (as a live stream would) rather than zero padding
+            audio = perf.audio[: n_sec * rates.sample_rate + rates.n_fft // 2]
             mel = logmel.offline(audio)[: n_sec * rates.mel_fps]
-            onset = onset_strength(mel)
+            onset = onset_strength(mel, rates)
             tempo, mbeats = music_beats(onset, rates)
         dbeats = motion_beats(joints + root[:, None, :], rates.motion_fps, beat_config)
         p = len(lib.names)

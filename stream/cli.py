@@ -7,7 +7,6 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from engine.errors import ChoreoError
 
@@ -83,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.set_defaults(func=_cmd_library_info)
+    from . import train_cli
+
+    train_cli.add_parser(sub)
     return p
 
 

@@ -8,6 +8,7 @@ import logging
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -55,7 +56,7 @@ def library_to_bytes(lib: Library) -> bytes:
             {"name": n, "genre": g, "source": s, "credit": c, "frames": int(j.shape[0]),
              "tempo_bpm": t, "has_music": h}
             for n, g, s, c, j, t, h in zip(lib.names, lib.genres, lib.sources, lib.credits, lib.joints,
-                                           lib.tempo, has_music)
+                                           lib.tempo, has_music, strict=True)
         ],
         "credits": sorted(set(lib.credits)),
         "fingerprint": lib.fingerprint(),
@@ -123,12 +124,12 @@ def load_library(path: str | Path | None = None) -> Library:
             if header.get("format") != MAGIC:
                 raise LibraryFormatError(f"{p}: not a ChoreoGraph library")
             if header.get("version") != FORMAT_VERSION:
-                raise LibraryFormatError(f"{p}: library format version {header.get('version')}, "
-                                         f"this build reads {FORMAT_VERSION}; rebuild it with `choreograph library build`")
+                raise LibraryFormatError(f"{p}: library format version {header.get('version')}, this build "
+                                         f"reads {FORMAT_VERSION}; rebuild it with `choreograph library build`")
             a = {k: z[k] for k in z.files if k != "header"}
     except ChoreoError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, EOFError) as exc:
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, zlib.error, json.JSONDecodeError, EOFError) as exc:
         raise LibraryFormatError(f"{p}: corrupt library file ({exc.__class__.__name__}: {exc})") from exc
     return library_from_arrays(header, a, str(p))
 

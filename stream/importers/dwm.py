@@ -70,9 +70,9 @@ def read_performance(d: Path) -> Performance:
     perf = Performance(name=d.name, skeleton=DWM_SKELETON, joints=joints, root=root, audio=audio,
                        genre=_genre(d.name), source="dance-with-melody", credit=DWM_CREDIT)
     try:
-        check_performance(perf)
+        check_performance(perf)  # the motion was checked above: what is left to fail is the audio
     except InputError as exc:
-        raise InputError(f"{d}: {exc}") from exc
+        raise InputError(f"{audio_path}: {exc}") from exc
     return perf
 
 

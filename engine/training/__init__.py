@@ -1,0 +1,1 @@
+"""Training code for the learned modules (kept apart from the model definitions)."""

@@ -1,0 +1,207 @@
+"""Training loops for the three stages (S_m/S_d/B_m; T_d/T'_d; T_m with T_d frozen), seeded per epoch."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..library import Library
+from ..models.config import StyleConfig, TempoConfig
+from ..models.style import BeatHead, MotionStyle, MusicStyle
+from ..models.tempo import MotionTempo, MotionTempoDecoder, MusicTempo
+from ..models.warper import random_time_warp
+from .data import Norm, Split, WindowSampler, compute_norm
+
+log = logging.getLogger(__name__)
+
+STAGES = ("style", "motion_tempo", "music_tempo")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Schedule and loss weights. ``quick()`` is the tiny configuration the tests use."""
+
+    epochs: dict[str, int] = field(default_factory=lambda: {"style": 15, "motion_tempo": 15, "music_tempo": 15})
+    steps_per_epoch: int = 40
+    val_batches: int = 4
+    batch: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    lambda_cs: float = 1.0  # eq. (1) pull-together weight
+    lambda_b: float = 0.1  # eq. (1) beat-count weight
+    lambda_nce: float = 1.0  # in-batch contrastive term (keeps the style space informative)
+    lambda_var: float = 1.0  # variance hinge per dimension (against collapse)
+    nce_temperature: float = 8.0  # on squared Euclidean distances
+    lambda_cm: float = 0.1  # eq. (2) content-consistency weight
+    seed: int = 0
+    threads: int = 2
+    style: StyleConfig = StyleConfig()
+    tempo: TempoConfig = TempoConfig()
+
+    @staticmethod
+    def quick(seed: int = 0) -> TrainConfig:
+        return TrainConfig(epochs={"style": 3, "motion_tempo": 3, "music_tempo": 3}, steps_per_epoch=4,
+                           val_batches=1, batch=8, lr=2e-3, seed=seed,
+                           style=StyleConfig(music_channels=(4, 8, 8, 8), motion_channels=(8, 8, 8, 8),
+                                             gru_hidden=16, beat_hidden=16),
+                           tempo=TempoConfig(d_model=32, n_heads=2, conv_channels=32, hidden=64, content_dim=32))
+
+    def to_json(self) -> dict[str, Any]:
+        from ..models.config import config_to_dict
+
+        d = {k: v for k, v in self.__dict__.items() if k not in ("style", "tempo")}
+        d["style"] = config_to_dict(self.style)
+        d["tempo"] = config_to_dict(self.tempo)
+        return d
+
+
+def build_models(lib: Library, cfg: TrainConfig) -> dict[str, nn.Module]:
+    adj = torch.from_numpy(lib.skeleton.adjacency())
+    j = lib.skeleton.n_joints
+    r = lib.rates
+    return {
+        "music_style": MusicStyle(cfg.style, r.n_mels),
+        "motion_style": MotionStyle(cfg.style, adj),
+        "beat_head": BeatHead(cfg.style),
+        "motion_tempo": MotionTempo(cfg.tempo, j, r.clip_frames),
+        "motion_decoder": MotionTempoDecoder(cfg.tempo, j, r.clip_frames),
+        "music_tempo": MusicTempo(cfg.tempo, r.n_mels, r.window_frames, r.mel_per_motion),
+    }
+
+
+STAGE_MODULES = {"style": ("music_style", "motion_style", "beat_head"),
+                 "motion_tempo": ("motion_tempo", "motion_decoder"),
+                 "music_tempo": ("music_tempo",)}
+
+
+def style_losses(models: dict[str, nn.Module], mel: torch.Tensor, motion: torch.Tensor, n_beats: torch.Tensor,
+                 cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    s_m = models["music_style"](mel[:, None])
+    s_d = models["motion_style"](motion)
+    pred = models["beat_head"](s_m)
+    pull = (s_m - s_d).norm(dim=1).mean()
+    beat = (pred - n_beats).abs().mean()
+    d2 = torch.cdist(s_m, s_d).pow(2)
+    logits = -d2 / cfg.nce_temperature
+    target = torch.arange(s_m.shape[0])
+    nce = 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+    var = F.relu(1.0 - s_m.std(0)).mean() + F.relu(1.0 - s_d.std(0)).mean()
+    total = cfg.lambda_cs * pull + cfg.lambda_b * beat + cfg.lambda_nce * nce + cfg.lambda_var * var
+    return {"loss": total, "pull": pull, "beat": beat, "nce": nce, "var": var}
+
+
+def tempo_losses(models: dict[str, nn.Module], x: torch.Tensor, xw: torch.Tensor, cfg: TrainConfig
+                 ) -> dict[str, torch.Tensor]:
+    td, dec = models["motion_tempo"], models["motion_decoder"]
+    d, c = td(x)
+    dw, cw = td(xw)
+    rec = F.mse_loss(dec(d, c), x) + F.mse_loss(dec(dw, cw), xw)
+    swap = F.mse_loss(dec(d, cw), x) + F.mse_loss(dec(dw, c), xw)
+    cm = F.mse_loss(c, cw)
+    return {"loss": rec + swap + cfg.lambda_cm * cm, "rec": rec, "swap": swap, "content": cm}
+
+
+def music_tempo_loss(models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice
+                     ) -> dict[str, torch.Tensor]:
+    with torch.no_grad():
+        target = models["motion_tempo"](x)[0][:, frames_mid]
+    pred = models["music_tempo"](mel_mid)
+    loss = F.mse_loss(pred, target)
+    return {"loss": loss}
+
+
+class Trainer:
+    """Owns models, optimisers and samplers; ``run_epoch(stage, epoch)`` is deterministic given the seed."""
+
+    def __init__(self, lib: Library, split: Split, cfg: TrainConfig) -> None:
+        torch.set_num_threads(cfg.threads)
+        self.lib, self.split, self.cfg = lib, split, cfg
+        idx = {n: i for i, n in enumerate(lib.names)}
+        self.train_idx = [idx[n] for n in split.train]
+        self.val_idx = [idx[n] for n in split.held_out]
+        self.norm: Norm = compute_norm(lib, self.train_idx)
+        torch.manual_seed(cfg.seed)
+        self.models = build_models(lib, cfg)
+        self.train_s = WindowSampler(lib, self.train_idx, self.norm)
+        self.val_s = WindowSampler(lib, self.val_idx or self.train_idx, self.norm)
+        self.optims = {st: torch.optim.AdamW([p for m in STAGE_MODULES[st] for p in self.models[m].parameters()],
+                                             lr=cfg.lr, weight_decay=cfg.weight_decay) for st in STAGES}
+
+    def _batch(self, stage: str, rng: np.random.Generator, sampler: WindowSampler, augment: bool
+               ) -> dict[str, torch.Tensor]:
+        r = self.lib.rates
+        if stage == "style":
+            j, mel, nb, _ = sampler.sample(rng, self.cfg.batch, r.window_frames, augment)
+            return {"mel": torch.from_numpy(sampler.mel_tensor(mel)), "motion": torch.from_numpy(sampler.motion_tensor(j)),
+                    "n_beats": torch.from_numpy(nb)}
+        j, mel, _, beats = sampler.sample(rng, self.cfg.batch, r.clip_frames, augment)
+        if stage == "motion_tempo":
+            jw = np.stack([random_time_warp(j[i], beats[i], rng)[0] for i in range(len(j))])
+            return {"x": torch.from_numpy(sampler.motion_tensor(j)), "xw": torch.from_numpy(sampler.motion_tensor(jw))}
+        q = r.window_frames // 2
+        mid = mel[:, q * r.mel_per_motion: (q + r.window_frames) * r.mel_per_motion]
+        return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid))}
+
+    def _losses(self, stage: str, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if stage == "style":
+            return style_losses(self.models, b["mel"], b["motion"], b["n_beats"], self.cfg)
+        if stage == "motion_tempo":
+            return tempo_losses(self.models, b["x"], b["xw"], self.cfg)
+        q = self.lib.rates.window_frames // 2
+        return music_tempo_loss(self.models, b["mel"], b["x"], slice(q, q + self.lib.rates.window_frames))
+
+    def run_epoch(self, stage: str, epoch: int, progress: Callable[[int, int], None] | None = None) -> dict[str, float]:
+        """One epoch of ``stage``: steps_per_epoch optimiser steps, then validation on held-out windows."""
+        rng = np.random.default_rng([self.cfg.seed, STAGES.index(stage), epoch])
+        torch.manual_seed(int(rng.integers(2**31)))
+        names = STAGE_MODULES[stage]
+        for m in self.models.values():
+            m.eval()
+        for n in names:
+            self.models[n].train()
+        opt = self.optims[stage]
+        sums: dict[str, float] = {}
+        for step in range(self.cfg.steps_per_epoch):
+            out = self._losses(stage, self._batch(stage, rng, self.train_s, True))
+            opt.zero_grad()
+            out["loss"].backward()
+            torch.nn.utils.clip_grad_norm_([p for n in names for p in self.models[n].parameters()], 5.0)
+            opt.step()
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if progress:
+                progress(step + 1, self.cfg.steps_per_epoch)
+        result = {f"train_{k}": v / self.cfg.steps_per_epoch for k, v in sums.items()}
+        result.update(self.validate(stage))
+        return result
+
+    def validate(self, stage: str) -> dict[str, float]:
+        """Mean losses on a fixed set of held-out windows (same windows every epoch)."""
+        rng = np.random.default_rng([self.cfg.seed, 1000 + STAGES.index(stage)])
+        for m in self.models.values():
+            m.eval()
+        sums: dict[str, float] = {}
+        with torch.inference_mode():
+            for _ in range(self.cfg.val_batches):
+                out = self._losses(stage, self._batch(stage, rng, self.val_s, False))
+                for k, v in out.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+        return {f"val_{k}": v / self.cfg.val_batches for k, v in sums.items()}
+
+    def state(self) -> dict[str, Any]:
+        """Everything needed to resume: model and optimiser state dicts."""
+        return {"models": {k: m.state_dict() for k, m in self.models.items()},
+                "optims": {k: o.state_dict() for k, o in self.optims.items()}}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        for k, m in self.models.items():
+            m.load_state_dict(state["models"][k], strict=True)
+        for k, o in self.optims.items():
+            o.load_state_dict(state["optims"][k])
