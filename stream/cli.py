@@ -82,9 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.set_defaults(func=_cmd_library_info)
-    from . import train_cli
+    from . import dance_cli, train_cli
 
     train_cli.add_parser(sub)
+    dance_cli.add_parser(sub)
     return p
 
 

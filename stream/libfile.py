@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from engine.config import Rates
-from engine.errors import ChoreoError, LibraryFormatError
+from engine.errors import ChoreoError, ConfigError, LibraryFormatError
 from engine.features import DB_MAX, DB_MIN, MotionBeatConfig
 from engine.library import FORMAT_VERSION, Library
 from engine.skeleton import Skeleton
@@ -121,7 +121,7 @@ def load_library(path: str | Path | None = None) -> Library:
     try:
         with np.load(str(p), allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())
-            if header.get("format") != MAGIC:
+            if not isinstance(header, dict) or header.get("format") != MAGIC:
                 raise LibraryFormatError(f"{p}: not a ChoreoGraph library")
             if header.get("version") != FORMAT_VERSION:
                 raise LibraryFormatError(f"{p}: library format version {header.get('version')}, this build "
@@ -176,7 +176,7 @@ def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where:
         )
     except LibraryFormatError:
         raise
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, ConfigError) as exc:
         raise LibraryFormatError(f"{where}: inconsistent library file ({exc})") from exc
     if lib.clip_perf.size and (lib.clip_perf.max() >= len(perfs) or lib.clip_perf.min() < 0):
         raise LibraryFormatError(f"{where}: clip index points past the performances")

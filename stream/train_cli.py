@@ -84,7 +84,7 @@ def run_train(args: argparse.Namespace) -> int:
         m.load_state_dict(trainer.models[k].state_dict(), strict=True)
     bundle.fingerprint = lib.fingerprint()
     meta = {"command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "", "split": split.to_json(),
-            "train_config": cfg.to_json(), "history": history, "torch": torch.__version__,
+            "train_config": cfg.to_json(), "history": history, "torch": str(torch.__version__),
             "library_fingerprint": lib.fingerprint(), "seconds": round(time.monotonic() - t0, 1)}
     paths = save_models(bundle, out, meta)
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.monotonic() - t0:.0f} s")

@@ -13,8 +13,8 @@ class StyleConfig:
     """S_m (4 conv blocks, 2 GRU, 1 linear), S_d (4 ST-GCN blocks, 2 GRU, 1 linear), B_m (4 linear)."""
 
     style_dim: int = 32
-    music_channels: tuple[int, int, int, int] = (16, 32, 48, 64)
-    motion_channels: tuple[int, int, int, int] = (32, 32, 64, 64)
+    music_channels: tuple[int, int, int, int] = (8, 16, 32, 64)
+    motion_channels: tuple[int, int, int, int] = (16, 32, 32, 64)
     gru_hidden: int = 64
     beat_hidden: int = 64
     dropout: float = 0.1

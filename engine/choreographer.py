@@ -1,0 +1,274 @@
+"""The step-wise ChoreoGraph engine: feed one 4-s music window per second, get one blended node back."""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .clipindex import ClipIndex
+from .config import RATES, Rates
+from .dtw import subsequence_dtw_batch
+from .errors import ConfigError
+from .models.bundle import ModelBundle
+from .models.warper import sample_frames
+
+log = logging.getLogger(__name__)
+
+VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Selection size, node-cost weights (eq. 4), blending and root handling."""
+
+    k: int = 512
+    lambda_s: float = 1.0  # style cost L_S (eq. 5)
+    lambda_c: float = 1.0  # action completeness L_C (eq. 6)
+    lambda_t: float = 2.0  # transition L_T (eq. 7), metres over all joints
+    lambda_cs: float = 1.0  # selection, eq. (1) style distance
+    lambda_b: float = 0.1  # selection, eq. (1) beat-count term
+    blend_frames: int = 6  # linear cross-fade after a switch of segment
+    root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
+    variant: str = "choreograph"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.k < 1:
+            raise ConfigError("k must be at least 1")
+        if self.blend_frames < 0:
+            raise ConfigError("blend_frames must be >= 0")
+
+
+@dataclass
+class Segment:
+    """K warped 4-s candidates inserted at second ``t``: clip ids and source positions per frame."""
+
+    t: int
+    clips: np.ndarray  # (K,) clip index
+    pos: np.ndarray  # (K, 80) fractional source frame for each warped frame
+    style: np.ndarray  # (K, 32)
+
+
+@dataclass
+class Node:
+    """The blended output for one second: 20 frames of world positions and what was chosen."""
+
+    t: int
+    world: np.ndarray  # (20, J, 3) metres, y up
+    local: np.ndarray  # (20, J, 3) root-relative, after alignment and blending
+    root: np.ndarray  # (20, 3) metres
+    beats: np.ndarray  # (b,) motion-beat frames within the node (from the warped source beats)
+    clip: int
+    segment_t: int
+    node_index: int  # which of the segment's four nodes (0..3)
+    cost: float
+    candidates: int
+
+
+@dataclass
+class _Chosen:
+    seg: Segment
+    k: int
+    a: int
+    yaw: float
+    last_local: np.ndarray  # (J, 3) last frame after rotation
+    last_beat: int  # last beat frame in node (0..19) or -20 when none
+    root_vel: np.ndarray  # (3,) last horizontal velocity (output frame)
+
+
+def yaw_matrix(theta: np.ndarray) -> np.ndarray:
+    """(...,) angles -> (..., 3, 3) rotations about y: x' = c x + s z, z' = -s x + c z."""
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def best_yaw(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Yaw that best maps poses p (..., J, 3) onto q (J, 3) in least squares (about the y axis)."""
+    a = (q[..., 0] * p[..., 0] + q[..., 2] * p[..., 2]).sum(-1)
+    b = (q[..., 0] * p[..., 2] - q[..., 2] * p[..., 0]).sum(-1)
+    return np.arctan2(b, a)
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+@dataclass
+class Choreographer:
+    """Owns the Dynamic Graph and the blending state. Not thread-safe: one worker owns it."""
+
+    index: ClipIndex
+    models: ModelBundle
+    cfg: EngineConfig = EngineConfig()
+    rates: Rates = RATES
+    t: int = 0
+    segments: deque[Segment] = field(default_factory=deque)
+    _prev: _Chosen | None = None
+    _root_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _rng: np.random.Generator | None = None
+
+    def __post_init__(self) -> None:
+        self.k = min(self.cfg.k, self.index.n_clips)
+        if self.cfg.k > self.index.n_clips:
+            log.info("k=%d is larger than the library (%d clips): using all clips", self.cfg.k, self.index.n_clips)
+        self._rng = np.random.default_rng(self.cfg.seed)
+        fps = self.rates.motion_fps
+        self._leak = 1.0 - 1.0 / (self.cfg.root_tau_s * fps) if self.cfg.root_tau_s > 0 else 1.0
+        w = self.rates.window_frames
+        self._mid = self.rates.window_frames // 2 + np.arange(w, dtype=np.float64)
+
+    def reset(self) -> None:
+        self.t = 0
+        self.segments.clear()
+        self._prev = None
+        self._root_pos = np.zeros(3)
+        self._rng = np.random.default_rng(self.cfg.seed)
+
+    # ------------------------------------------------------------- the step
+    def step(self, mel_window: np.ndarray, target: np.ndarray | None = None) -> Node:
+        """Feed m^t (240, 96) dB, the 4-s window starting at second t; returns the node for second t.
+
+        ``target`` optionally replaces T_m's predicted density (80,) (used by the live predictor).
+        """
+        t = self.t
+        s_m, beat_pred = self.models.music_style_and_beats(mel_window[None])
+        seg = self._insert(t, mel_window, s_m[0], float(beat_pred[0]), target)
+        self.segments.append(seg)
+        while self.segments and self.segments[0].t < t - 3:
+            self.segments.popleft()
+        node = self._choose(t, s_m[0])
+        self.t += 1
+        return node
+
+    def active_segments(self) -> list[Segment]:
+        """Segments whose node for the current second is a candidate (inserted t-3..t)."""
+        ages = (0,) if self.cfg.variant == "motion-graph" else (0, 1, 2, 3)
+        return [s for s in self.segments if self.t - s.t in ages]
+
+    def _insert(self, t: int, mel: np.ndarray, s_m: np.ndarray, beat_pred: float, target: np.ndarray | None) -> Segment:
+        ix, k = self.index, self.k
+        if self.cfg.variant == "random":
+            assert self._rng is not None
+            clips = self._rng.choice(ix.n_clips, size=k, replace=False)
+        else:
+            cost = (self.cfg.lambda_cs * np.linalg.norm(ix.style - s_m, axis=1)
+                    + self.cfg.lambda_b * np.abs(beat_pred - ix.mid_beats))
+            clips = np.argpartition(cost, k - 1)[:k] if k < ix.n_clips else np.arange(ix.n_clips)
+            clips = clips[np.argsort(cost[clips], kind="stable")]
+        if self.cfg.variant in ("no-retempo", "random"):
+            pos = np.broadcast_to(self._mid, (k, self._mid.shape[0])).copy()
+        else:
+            q = self.models.music_density(mel[None])[0] if target is None else np.asarray(target, np.float64)
+            _, _, _, pos = subsequence_dtw_batch(q, ix.density[clips])
+        return Segment(t, clips, pos, ix.style[clips])
+
+    def _frames(self, seg: Segment, k: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Root-relative joints of candidates k (n,) at warped frames (n, f) -> (n, f, J, 3)."""
+        p = seg.pos[k[:, None], frames]
+        i0 = np.floor(p).astype(np.int64)
+        i1 = np.minimum(i0 + 1, self.rates.clip_frames - 1)
+        w = (p - i0)[..., None, None]
+        c = seg.clips[k][:, None]
+        j = self.index.joints
+        return j[c, i0] * (1 - w) + j[c, i1] * w
+
+    def _beat_masks(self, seg: Segment, k: np.ndarray, a: int) -> np.ndarray:
+        """(n_k, 20) bool: which frames of node a of candidates k carry a (warped) source motion beat."""
+        n = self.rates.motion_fps
+        lo = a * n
+        p = np.rint(seg.pos[k, lo: lo + n]).astype(np.int64)  # (n_k, 20)
+        prev = np.rint(seg.pos[k, lo - 1]).astype(np.int64) if lo > 0 else p[:, 0] - 1
+        edges = np.concatenate([prev[:, None], p], axis=1)
+        cum = self.index.beat_cum[seg.clips[k][:, None], edges + 1]
+        return np.diff(cum, axis=1) > 0
+
+    def _node_beats(self, seg: Segment, k: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """First and last beat frame (0..19) of node a of candidates k; 20 / -20 when the node has none."""
+        n = self.rates.motion_fps
+        is_beat = self._beat_masks(seg, k, a)
+        idx = np.arange(n)
+        return np.where(is_beat, idx, n).min(axis=1), np.where(is_beat, idx, -n).max(axis=1)
+
+    def _choose(self, t: int, s_m: np.ndarray) -> Node:
+        cfg, n = self.cfg, self.rates.motion_fps
+        prev = self._prev
+        best: tuple[float, Segment, int, int, float] | None = None
+        n_cand = 0
+        for seg in self.active_segments():
+            a = t - seg.t
+            ks = np.arange(seg.clips.shape[0])
+            n_cand += ks.shape[0]
+            first = self._frames(seg, ks, np.full((ks.shape[0], 1), a * n))[:, 0]  # (K, J, 3)
+            cont = prev is not None and prev.seg is seg and prev.a == a - 1
+            if prev is None:
+                yaw = np.zeros(ks.shape[0])
+                l_t = np.zeros(ks.shape[0])
+            else:
+                yaw = best_yaw(first, prev.last_local)
+                if cont:
+                    yaw[prev.k] = prev.yaw
+                rot = yaw_matrix(yaw)
+                moved = np.einsum("kij,kpj->kpi", rot, first)
+                l_t = np.linalg.norm((moved - prev.last_local).reshape(ks.shape[0], -1), axis=1)
+            if cfg.variant == "motion-graph":
+                cost = cfg.lambda_t * l_t
+            else:
+                l_s = np.linalg.norm(seg.style - s_m, axis=1)
+                l_c = np.ones(ks.shape[0])
+                if cont and prev is not None:
+                    f, _ = self._node_beats(seg, ks[prev.k: prev.k + 1], a)
+                    v = float(f[0] + n - prev.last_beat)
+                    l_c[prev.k] = float(sigmoid(np.array((n - v) / 5.0)))
+                cost = cfg.lambda_s * l_s + cfg.lambda_c * l_c + cfg.lambda_t * l_t
+            if cfg.variant == "random":
+                assert self._rng is not None
+                cost = self._rng.random(ks.shape[0])
+            k = int(np.argmin(cost))
+            if best is None or cost[k] < best[0]:
+                best = (float(cost[k]), seg, k, a, float(yaw[k]))
+        assert best is not None
+        return self._emit(t, *best, n_cand)
+
+    def _emit(self, t: int, cost: float, seg: Segment, k: int, a: int, yaw: float, n_cand: int) -> Node:
+        n, prev = self.rates.motion_fps, self._prev
+        kk = np.array([k])
+        frames = a * n + np.arange(n)
+        local = self._frames(seg, kk, frames[None])[0]  # (20, J, 3)
+        p = seg.pos[k, frames]
+        c = int(seg.clips[k])
+        src_root = sample_frames(self.index.root[c], p)
+        before = sample_frames(self.index.root[c], np.array([max(p[0] - 1.0, 0.0)]))[0]
+        vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (20, 3)
+        rot = yaw_matrix(np.array(yaw))
+        local = local @ rot.T
+        vel = vel @ rot.T
+        cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
+        if prev is not None and not cont and self.cfg.blend_frames > 0:
+            b = min(self.cfg.blend_frames, n)
+            w = (np.arange(1, b + 1) / (b + 1))[:, None]
+            if prev.a < 3:  # the previous segment's own next second is still there: fade from it
+                pk = np.array([prev.k])
+                old = self._frames(prev.seg, pk, ((prev.a + 1) * n + np.arange(b))[None])[0]
+                old = old @ yaw_matrix(np.array(prev.yaw)).T
+            else:
+                old = np.repeat(prev.last_local[None], b, axis=0)
+            local[:b] = old * (1 - w[..., None]) + local[:b] * w[..., None]
+            vel[:b, [0, 2]] = prev.root_vel[[0, 2]] * (1 - w) + vel[:b, [0, 2]] * w
+        root = np.empty((n, 3))
+        pos = self._root_pos.copy()
+        for i in range(n):
+            pos[[0, 2]] = pos[[0, 2]] * self._leak + vel[i, [0, 2]]
+            pos[1] = src_root[i, 1]
+            root[i] = pos
+        self._root_pos = pos
+        mask = self._beat_masks(seg, kk, a)[0]
+        beats = np.flatnonzero(mask)
+        last = int(beats[-1]) if beats.size else -n
+        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy())
+        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand)

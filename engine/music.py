@@ -1,0 +1,115 @@
+"""Incremental music analysis: streaming log-mel (identical to the offline one) and 4-s windows."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .config import RATES, Rates
+from .features import LogMel
+
+log = logging.getLogger(__name__)
+
+
+class StreamingMel:
+    """Feed audio blocks of any size; get the log-mel frames that became complete.
+
+    Frame k is centred on sample k * hop with zeros before the stream start and (after
+    ``finish``) after its end, so the concatenated output equals ``LogMel.offline`` of the whole.
+    """
+
+    def __init__(self, rates: Rates = RATES, logmel: LogMel | None = None) -> None:
+        self.rates = rates
+        self.logmel = logmel or LogMel(rates)
+        self._buf = np.zeros(rates.n_fft // 2, np.float32)  # left zero padding
+        self._samples = 0
+        self._frames = 0
+
+    @property
+    def samples(self) -> int:
+        return self._samples
+
+    def feed(self, block: np.ndarray) -> np.ndarray:
+        """(n,) float32 mono -> (f, n_mels) new frames."""
+        block = np.nan_to_num(np.asarray(block, np.float32).reshape(-1), nan=0.0, posinf=0.0, neginf=0.0)
+        self._buf = np.concatenate([self._buf, block])
+        self._samples += block.shape[0]
+        return self._drain()
+
+    def finish(self) -> np.ndarray:
+        """Pad the end with zeros and return the last frames (those centred inside the signal)."""
+        total = self.logmel.n_frames(self._samples)
+        self._buf = np.concatenate([self._buf, np.zeros(self.rates.n_fft, np.float32)])
+        out = self._drain()
+        return out[: max(0, total - (self._frames - out.shape[0]))]
+
+    def _drain(self) -> np.ndarray:
+        r = self.rates
+        n = (self._buf.shape[0] - r.n_fft) // r.mel_hop + 1 if self._buf.shape[0] >= r.n_fft else 0
+        if n <= 0:
+            return np.zeros((0, r.n_mels), np.float32)
+        frames = self.logmel.frames_for(self._buf[: (n - 1) * r.mel_hop + r.n_fft])
+        self._buf = self._buf[n * r.mel_hop:]
+        self._frames += n
+        return frames
+
+
+class MelWindows:
+    """Accumulated mel frames and the 4-s windows m^t = frames [60 t, 60 t + 240).
+
+    At the end of the music (``close``) a window that runs past the last frame is completed by
+    mirroring the music backwards ('symmetric' padding), which keeps its tempo; music shorter
+    than one window is padded the same way (and logged).
+    """
+
+    def __init__(self, rates: Rates = RATES) -> None:
+        self.rates = rates
+        self._chunks: list[np.ndarray] = []
+        self._mel = np.zeros((0, rates.n_mels), np.float32)
+        self.closed = False
+
+    def extend(self, frames: np.ndarray) -> None:
+        if frames.shape[0]:
+            self._chunks.append(frames)
+
+    def close(self) -> None:
+        self.closed = True
+
+    @property
+    def mel(self) -> np.ndarray:
+        if self._chunks:
+            self._mel = np.concatenate([self._mel, *self._chunks])
+            self._chunks = []
+        return self._mel
+
+    @property
+    def n_frames(self) -> int:
+        return self._mel.shape[0] + sum(c.shape[0] for c in self._chunks)
+
+    def ready(self, t: int) -> bool:
+        """Whether m^t can be formed now."""
+        end = (t * self.rates.hop_seconds + self.rates.window_seconds) * self.rates.mel_fps
+        return self.n_frames >= end or (self.closed and self.n_frames > 0)
+
+    def window(self, t: int) -> np.ndarray:
+        """(240, n_mels) dB window starting at second t (needs ``ready(t)``)."""
+        r = self.rates
+        start = t * r.hop_seconds * r.mel_fps
+        mel = self.mel
+        w = mel[start: start + r.window_mel]
+        if w.shape[0] == r.window_mel:
+            return w
+        if not self.closed:
+            raise ValueError(f"window {t} is not complete yet")
+        return pad_symmetric(mel, start, r.window_mel)
+
+
+def pad_symmetric(mel: np.ndarray, start: int, length: int) -> np.ndarray:
+    """Frames [start, start+length) of mel, continuing past its end by mirroring (repeatedly)."""
+    if mel.shape[0] == 0:
+        return np.full((length, mel.shape[1]), -100.0, np.float32)
+    ext = mel
+    while ext.shape[0] < start + length:
+        ext = np.concatenate([ext, ext[::-1]])
+    return ext[start: start + length]

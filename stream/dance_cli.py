@@ -1,0 +1,128 @@
+"""`choreograph dance`: a whole song in, a dance of exactly its length out (.bvh, .npz or .json)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.choreographer import VARIANTS, EngineConfig
+from engine.dance import DanceResult, dance_offline
+from engine.errors import InputError
+from engine.features import LogMel
+
+from .audio_io import load_audio
+from .loader import Loaded, load_all
+from .progress import Progress
+
+log = logging.getLogger(__name__)
+OUTPUT_KINDS = (".bvh", ".npz", ".json")
+
+
+def add_engine_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
+    p.add_argument("--models", metavar="DIR", help="model folder with style.pt and tempo.pt (default: embedded)")
+    p.add_argument("--k", type=int, default=EngineConfig.k, help=f"clips selected per second (default {EngineConfig.k})")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def add_parser(sub: Any) -> None:
+    d = sub.add_parser("dance", help="make a dance for a music file",
+                       description="Choreograph a whole music file (wav/mp3/ogg/flac, any rate and channels) "
+                                   "with the library and models; the output lasts exactly as long as the music.")
+    d.add_argument("music", metavar="MUSIC", help="audio file")
+    d.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .bvh, .npz or .json")
+    d.add_argument("--variant", choices=VARIANTS, default="choreograph", help="pipeline variant (default choreograph)")
+    d.add_argument("--preview", metavar="PREVIEW", help="also render a stick-figure .gif or .mp4")
+    add_engine_args(d)
+    d.set_defaults(func=run_dance)
+
+
+def engine_config(args: argparse.Namespace, variant: str | None = None) -> EngineConfig:
+    return EngineConfig(k=args.k, seed=args.seed, variant=variant or getattr(args, "variant", "choreograph"))
+
+
+def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
+    """Decode, analyse and dance one file."""
+    rates = loaded.library.rates
+    audio = load_audio(music, rates.sample_rate)
+    duration = audio.shape[0] / rates.sample_rate
+    if duration < rates.window_seconds:
+        log.warning("%s is %.2f s long, shorter than one %d-s window: padding it", music, duration, rates.window_seconds)
+    if not np.any(np.abs(audio) > 1e-4):
+        log.warning("%s is silent: the dancer keeps the models' default tempo", music)
+    mel = LogMel(rates).offline(audio)
+    chor = loaded.engine(cfg)
+    bar = Progress(-(-int(round(duration * rates.motion_fps)) // rates.motion_fps), f"dancing {Path(music).name}",
+                   enabled=None if progress else False)
+    res = dance_offline(chor, mel, duration, progress=lambda i, n: bar.update(i))
+    bar.close()
+    if not np.isfinite(res.world).all():
+        raise InputError(f"{music}: the engine produced non-finite positions (please report this)")
+    return res
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
+    """Write by extension: .npz (positions, root, fps, joint names, nodes), .json, .bvh."""
+    lib = loaded.library
+    names = [lib.names[p] for p in loaded.index.clip_perf]
+    table = res.node_table(names, loaded.index.clip_start)
+    ext = out.suffix.lower()
+    if ext == ".npz":
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, positions=res.world, root=res.root, fps=np.int32(res.fps),
+                            joint_names=np.array(lib.skeleton.joint_names), parents=np.array(lib.skeleton.parents),
+                            nodes=np.array(json.dumps(table)))
+        _atomic_write(out, buf.getvalue())
+    elif ext == ".json":
+        doc = {"fps": res.fps, "duration_s": res.duration_s, "units": "metres", "up": "y",
+               "joint_names": list(lib.skeleton.joint_names), "parents": list(lib.skeleton.parents),
+               "positions": np.round(res.world, 5).tolist(), "root": np.round(res.root, 5).tolist(),
+               "nodes": table, "credits": sorted(set(lib.credits))}
+        _atomic_write(out, json.dumps(doc).encode())
+    elif ext == ".bvh":
+        from engine.bvh import positions_to_bvh
+
+        _atomic_write(out, positions_to_bvh(res.world, lib.skeleton, res.fps).encode())
+    else:
+        raise InputError(f"{out}: unknown output type {ext or '(none)'}; use one of {', '.join(OUTPUT_KINDS)}")
+
+
+def run_dance(args: argparse.Namespace) -> int:
+    out = Path(args.output)
+    if out.suffix.lower() not in OUTPUT_KINDS:
+        raise InputError(f"{out}: unknown output type; use one of {', '.join(OUTPUT_KINDS)}")
+    t0 = time.monotonic()
+    loaded = load_all(args.library, args.models)
+    res = choreograph_file(loaded, args.music, engine_config(args))
+    write_dance(res, loaded, out)
+    print(f"wrote {out}: {res.world.shape[0]} frames at {res.fps} fps ({res.duration_s:.2f} s), "
+          f"{len(res.nodes)} nodes, in {time.monotonic() - t0:.1f} s")
+    if args.preview:
+        from .preview import render_preview
+
+        render_preview(res, loaded.library.skeleton, Path(args.preview), args.music)
+        print(f"wrote preview {args.preview}")
+    return 0
