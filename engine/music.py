@@ -113,3 +113,58 @@ def pad_symmetric(mel: np.ndarray, start: int, length: int) -> np.ndarray:
     while ext.shape[0] < start + length:
         ext = np.concatenate([ext, ext[::-1]])
     return ext[start: start + length]
+
+
+def beat_period_frames(mel: np.ndarray, rates: Rates = RATES, lookback_s: float = 8.0,
+                       default_bpm: float = 120.0) -> float:
+    """Beat period in mel frames from the onset autocorrelation of the last ``lookback_s`` seconds
+    (librosa's tempo estimator); ``default_bpm`` for silence or too little audio."""
+    import librosa
+
+    from .features import onset_strength
+
+    tail = mel[-int(lookback_s * rates.mel_fps):]
+    onset = onset_strength(tail) if tail.shape[0] > rates.mel_fps else np.zeros(0)
+    bpm = default_bpm
+    if onset.shape[0] > rates.mel_fps and float(onset.max()) > 1e-3:
+        est = librosa.feature.tempo(onset_envelope=onset, sr=rates.sample_rate, hop_length=rates.mel_hop,
+                                    start_bpm=default_bpm, aggregate=np.median)
+        if np.isfinite(est).all() and float(est[0]) > 0:
+            bpm = float(est[0])
+    return 60.0 * rates.mel_fps / bpm
+
+
+def extrapolate(mel: np.ndarray, n_future: int, period: float) -> np.ndarray:
+    """Predict the next n_future mel frames by carrying the beat grid on: the music of a whole
+    number of beat periods earlier (at least n_future frames back, so only real frames are copied).
+    With too little music for that, the music so far is mirrored instead."""
+    if n_future <= 0:
+        return np.zeros((0, mel.shape[1]), np.float32)
+    if mel.shape[0] == 0:
+        return np.full((n_future, mel.shape[1]), -100.0, np.float32)
+    lag = int(round(max(1, int(np.ceil(n_future / period))) * period))
+    if lag > mel.shape[0]:
+        return pad_symmetric(mel, mel.shape[0], n_future)
+    start = mel.shape[0] - lag
+    return mel[start: start + n_future]
+
+
+def window_with_prediction(wins: MelWindows, t: int, period: float | None = None) -> tuple[np.ndarray, int]:
+    """m^t from the frames received so far, the missing future predicted by ``extrapolate``.
+
+    Returns (window (240, n_mels), number of predicted frames). With the whole window received (or
+    the music closed) it is exactly ``wins.window(t)`` and nothing is predicted.
+    """
+    r = wins.rates
+    start = t * r.hop_seconds * r.mel_fps
+    end = start + r.window_mel
+    mel = wins.mel
+    if mel.shape[0] >= end or wins.closed:
+        return wins.window(t), 0
+    p = period if period is not None else beat_period_frames(mel, r)
+    fut = extrapolate(mel, end - mel.shape[0], p)
+    if start >= mel.shape[0]:
+        win = fut[start - mel.shape[0]:]
+    else:
+        win = np.concatenate([mel[start:], fut])
+    return win[: r.window_mel], end - max(mel.shape[0], start)

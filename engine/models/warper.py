@@ -22,16 +22,14 @@ def sample_frames(x: np.ndarray, t: np.ndarray) -> np.ndarray:
     return x[i0] * (1 - w) + x[i1] * w
 
 
-def random_time_warp(x: np.ndarray, beats: np.ndarray, rng: np.random.Generator, p_shift: float = 0.6,
-                     max_shift: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Warp motion x (T, J, 3) so that randomly chosen beats move in time; the content is kept.
+def random_time_map(n: int, beats: np.ndarray, rng: np.random.Generator, p_shift: float = 0.6,
+                    max_shift: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random monotonic time map for n frames that moves randomly chosen beats.
 
     Each chosen beat moves by up to ``max_shift`` of the gap to its neighbouring anchor, so the
-    order of anchors never changes. Returns (warped (T, J, 3), src_beats (B,) the beats that were
-    moved, dst_beats (B,) their new fractional frame positions); ``warped`` at dst_beats equals x
-    at src_beats.
+    order of anchors never changes. Returns (t (n,) source frame time for every output frame,
+    src_beats (B,) the beats that were moved, dst_beats (B,) their new fractional positions).
     """
-    n = x.shape[0]
     b = np.unique(beats[(beats > 0) & (beats < n - 1)]).astype(np.float64)
     src = np.concatenate([[0.0], b, [n - 1.0]])
     dst = src.copy()
@@ -44,9 +42,24 @@ def random_time_warp(x: np.ndarray, beats: np.ndarray, rng: np.random.Generator,
         gap_l, gap_r = src[i] - lo, hi - src[i]
         if gap_l <= 0 and gap_r <= 0:
             continue
-        shift = rng.uniform(-max_shift * max(gap_l, 0.0), max_shift * max(gap_r, 0.0))
-        dst[i] = src[i] + shift
+        dst[i] = src[i] + rng.uniform(-max_shift * max(gap_l, 0.0), max_shift * max(gap_r, 0.0))
         moved.append(i)
-    t = piecewise_time_map(n, src, dst)
     idx = np.array(moved, dtype=np.int64)
-    return sample_frames(x, t), src[idx], dst[idx]
+    return piecewise_time_map(n, src, dst), src[idx], dst[idx]
+
+
+def random_time_warp(x: np.ndarray, beats: np.ndarray, rng: np.random.Generator, p_shift: float = 0.6,
+                     max_shift: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Warp motion x (T, J, 3) so that randomly chosen beats move in time; the content is kept.
+
+    Returns (warped (T, J, 3), src_beats, dst_beats); ``warped`` at dst_beats equals x at src_beats.
+    """
+    t, src, dst = random_time_map(x.shape[0], beats, rng, p_shift, max_shift)
+    return sample_frames(x, t), src, dst
+
+
+def beat_curve(beats: np.ndarray, n: int, sigma: float = 1.5) -> np.ndarray:
+    """(n,) sum of unit Gaussian bumps (sigma frames) at the given (fractional) beat frames."""
+    f = np.arange(n, dtype=np.float64)[:, None]
+    b = np.asarray(beats, np.float64)[None, :]
+    return np.exp(-0.5 * ((f - b) / sigma) ** 2).sum(axis=1) if b.size else np.zeros(n)

@@ -16,7 +16,7 @@ from ..library import Library
 from ..models.config import StyleConfig, TempoConfig
 from ..models.style import BeatHead, MotionStyle, MusicStyle
 from ..models.tempo import MotionTempo, MotionTempoDecoder, MusicTempo
-from ..models.warper import random_time_warp
+from ..models.warper import beat_curve, random_time_map, sample_frames
 from .data import Norm, Split, WindowSampler, compute_norm
 
 log = logging.getLogger(__name__)
@@ -40,6 +40,7 @@ class TrainConfig:
     lambda_var: float = 1.0  # variance hinge per dimension (against collapse)
     nce_temperature: float = 8.0  # on squared Euclidean distances
     lambda_cm: float = 0.1  # eq. (2) content-consistency weight
+    lambda_beat: float = 1.0  # anchors T_d's density to the motion beats (a curve of bumps at each beat)
     seed: int = 0
     threads: int = 2
     style: StyleConfig = StyleConfig()
@@ -97,15 +98,18 @@ def style_losses(models: dict[str, nn.Module], mel: torch.Tensor, motion: torch.
     return {"loss": total, "pull": pull, "beat": beat, "nce": nce, "var": var}
 
 
-def tempo_losses(models: dict[str, nn.Module], x: torch.Tensor, xw: torch.Tensor, cfg: TrainConfig
-                 ) -> dict[str, torch.Tensor]:
+def tempo_losses(models: dict[str, nn.Module], x: torch.Tensor, xw: torch.Tensor, beats: torch.Tensor,
+                 beats_w: torch.Tensor, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """Eq. (2) (as mean squared errors) plus the beat anchor: density vs. the beat curves (B, 160)."""
     td, dec = models["motion_tempo"], models["motion_decoder"]
     d, c = td(x)
     dw, cw = td(xw)
     rec = F.mse_loss(dec(d, c), x) + F.mse_loss(dec(dw, cw), xw)
     swap = F.mse_loss(dec(d, cw), x) + F.mse_loss(dec(dw, c), xw)
     cm = F.mse_loss(c, cw)
-    return {"loss": rec + swap + cfg.lambda_cm * cm, "rec": rec, "swap": swap, "content": cm}
+    anchor = F.mse_loss(d, beats) + F.mse_loss(dw, beats_w)
+    return {"loss": rec + swap + cfg.lambda_cm * cm + cfg.lambda_beat * anchor, "rec": rec, "swap": swap,
+            "content": cm, "beat_anchor": anchor}
 
 
 def music_tempo_loss(models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice
@@ -143,8 +147,14 @@ class Trainer:
                     "n_beats": torch.from_numpy(nb)}
         j, mel, _, beats = sampler.sample(rng, self.cfg.batch, r.clip_frames, augment)
         if stage == "motion_tempo":
-            jw = np.stack([random_time_warp(j[i], beats[i], rng)[0] for i in range(len(j))])
-            return {"x": torch.from_numpy(sampler.motion_tensor(j)), "xw": torch.from_numpy(sampler.motion_tensor(jw))}
+            n = r.clip_frames
+            maps = [random_time_map(n, beats[i], rng)[0] for i in range(len(j))]
+            jw = np.stack([sample_frames(j[i], maps[i]) for i in range(len(j))])
+            curves = np.stack([beat_curve(beats[i], n) for i in range(len(j))])
+            curves_w = np.stack([np.interp(maps[i], np.arange(n), curves[i]) for i in range(len(j))])
+            return {"x": torch.from_numpy(sampler.motion_tensor(j)), "xw": torch.from_numpy(sampler.motion_tensor(jw)),
+                    "beats": torch.from_numpy(curves.astype(np.float32)),
+                    "beats_w": torch.from_numpy(curves_w.astype(np.float32))}
         q = r.window_frames // 2
         mid = mel[:, q * r.mel_per_motion: (q + r.window_frames) * r.mel_per_motion]
         return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid))}
@@ -153,7 +163,7 @@ class Trainer:
         if stage == "style":
             return style_losses(self.models, b["mel"], b["motion"], b["n_beats"], self.cfg)
         if stage == "motion_tempo":
-            return tempo_losses(self.models, b["x"], b["xw"], self.cfg)
+            return tempo_losses(self.models, b["x"], b["xw"], b["beats"], b["beats_w"], self.cfg)
         q = self.lib.rates.window_frames // 2
         return music_tempo_loss(self.models, b["mel"], b["x"], slice(q, q + self.lib.rates.window_frames))
 
