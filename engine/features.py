@@ -11,6 +11,9 @@ from scipy.signal import find_peaks
 
 from .config import RATES, Rates
 
+# Bumped whenever a change alters stored features (beats, onsets, mel); part of the library fingerprint.
+FEATURES_VERSION = 2
+
 # Log-mel values are decibels of mel power of float audio in [-1, 1], clamped to this range.
 DB_MIN = -100.0
 DB_MAX = 40.0
@@ -77,12 +80,14 @@ def onset_strength(mel_db: np.ndarray, rates: Rates = RATES) -> np.ndarray:
 def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0) -> tuple[float, np.ndarray]:
     """librosa beat tracking on an onset envelope at mel rate.
 
-    Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty).
+    Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty). Beats are not
+    trimmed at the ends (librosa's ``trim=True`` dropped the last 20 s of some loud songs here).
     """
     if onset.shape[0] < 2 or not np.any(onset > 0):
         return 0.0, np.zeros(0)
     tempo, frames = librosa.beat.beat_track(onset_envelope=onset, sr=rates.sample_rate,
-                                            hop_length=rates.mel_hop, start_bpm=start_bpm, units="frames")
+                                            hop_length=rates.mel_hop, start_bpm=start_bpm, units="frames",
+                                            trim=False)
     return float(np.atleast_1d(tempo)[0]), np.asarray(frames, dtype=np.float64) / rates.mel_fps
 
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from .config import RATES, Rates
 from .errors import InputError
-from .features import LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
+from .features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
 from .skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -131,6 +131,7 @@ class Library:
     def fingerprint(self) -> str:
         """Short hash of the library's content (names, clip index and motion), for checkpoints."""
         h = hashlib.sha256()
+        h.update(f"features-v{FEATURES_VERSION}|".encode())
         h.update("|".join(self.names).encode())
         h.update(self.clip_perf.tobytes())
         h.update(self.clip_start.tobytes())

@@ -51,9 +51,16 @@ def engine_config(args: argparse.Namespace, variant: str | None = None) -> Engin
 
 def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
     """Decode, analyse and dance one file."""
+    return choreograph_audio(loaded, load_audio(music, loaded.library.rates.sample_rate), cfg, str(music), progress)
+
+
+def choreograph_audio(loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music",
+                      progress: bool = True) -> DanceResult:
+    """Analyse and dance mono audio (N,) at the library's sample rate."""
     rates = loaded.library.rates
-    audio = load_audio(music, rates.sample_rate)
     duration = audio.shape[0] / rates.sample_rate
+    if audio.shape[0] == 0:
+        raise InputError(f"{music}: no audio samples")
     if duration < rates.window_seconds:
         log.warning("%s is %.2f s long, shorter than one %d-s window: padding it", music, duration, rates.window_seconds)
     if not np.any(np.abs(audio) > 1e-4):

@@ -11,7 +11,7 @@ Tests never assert on how long something took.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pytest
@@ -110,3 +110,125 @@ def small_library(_small_library_built):
 def small_library_path(_small_library_built) -> Path:
     """The same library saved once per session as an .npz library file in a temp folder."""
     return _small_library_built[1]
+
+
+# ----------------------------------------------------------------- engine fixtures (library + models)
+# A tiny library cut from the embedded default library (one cha-cha, one rumba, one waltz, every other
+# clip: about 100 clips), models with seeded random weights for tests of shapes and mechanics, and the
+# trained models (the embedded ones, or quick-trained once per session) for tests that need trained
+# behaviour. Everything is built once per session and shared: read it, never modify it.
+TINY_LIBRARY_PERFORMANCES = ("DANCE_C_2", "DANCE_R_2", "DANCE_W_1")
+TINY_LIBRARY_CLIP_STRIDE = 2
+
+
+def sub_library(lib, names: Sequence[str], clip_stride: int = 1):
+    """A Library holding only the named performances (in that order) and every ``clip_stride``-th of their clips."""
+    import dataclasses
+
+    import numpy as np
+
+    perf = [lib.names.index(n) for n in names]
+    remap = np.full(len(lib.names), -1, np.int64)
+    remap[perf] = np.arange(len(perf))
+    sel = np.flatnonzero(np.isin(lib.clip_perf, perf))[::clip_stride]
+
+    def pick(xs: list) -> list:
+        return [xs[p] for p in perf]
+
+    return dataclasses.replace(
+        lib, names=pick(lib.names), genres=pick(lib.genres), sources=pick(lib.sources), credits=pick(lib.credits),
+        joints=pick(lib.joints), root=pick(lib.root), mel=pick(lib.mel), onset=pick(lib.onset), tempo=pick(lib.tempo),
+        music_beats=pick(lib.music_beats), motion_beats=pick(lib.motion_beats),
+        clip_perf=remap[lib.clip_perf[sel]], clip_start=lib.clip_start[sel].copy(),
+        clip_mid_beats=lib.clip_mid_beats[sel].copy())
+
+
+def random_bundle(lib, seed: int = 0):
+    """A ModelBundle with the quick (tiny) sizes and seeded random weights, normalised on ``lib``."""
+    import torch
+
+    from engine.models.bundle import ModelBundle
+    from engine.training.data import compute_norm
+    from engine.training.loops import TrainConfig
+
+    q = TrainConfig.quick(seed)
+    norm = compute_norm(lib, list(range(len(lib.names)))).to_tensors()
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        return ModelBundle.build(q.style, q.tempo, lib.skeleton, lib.rates, norm)
+    finally:
+        torch.random.set_rng_state(state)
+
+
+@pytest.fixture(scope="session")
+def default_library():
+    """The embedded default library (skips when the asset is missing)."""
+    from stream.libfile import DEFAULT_LIBRARY, load_library
+
+    return load_library(require_path(DEFAULT_LIBRARY, "the embedded default library"))
+
+
+@pytest.fixture(scope="session")
+def tiny_library(default_library):
+    """About 100 clips of three performances of the default library, in memory."""
+    return sub_library(default_library, TINY_LIBRARY_PERFORMANCES, TINY_LIBRARY_CLIP_STRIDE)
+
+
+@pytest.fixture(scope="session")
+def tiny_library_path(tiny_library, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny library saved once as a library file."""
+    from stream.libfile import save_library
+
+    return save_library(tiny_library, tmp_path_factory.mktemp("tiny_library") / "tiny_library.npz")
+
+
+@pytest.fixture(scope="session")
+def random_models(tiny_library):
+    """Quick-sized models with seeded random weights (fast; for shapes and mechanics, not behaviour)."""
+    return random_bundle(tiny_library)
+
+
+@pytest.fixture(scope="session")
+def random_models_dir(random_models, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``random_models`` saved as style.pt and tempo.pt in a temp folder (for --models)."""
+    from stream.model_io import save_models
+
+    d = tmp_path_factory.mktemp("random_models")
+    save_models(random_models, d, {"note": "random weights for tests"})
+    return d
+
+
+@pytest.fixture(scope="session")
+def tiny_index(tiny_library, random_models):
+    """The ClipIndex of the tiny library under the random models."""
+    from engine.clipindex import ClipIndex
+
+    return ClipIndex.build(tiny_library, random_models)
+
+
+@pytest.fixture(scope="session")
+def trained_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder with trained style.pt and tempo.pt: the embedded models when present, else models
+    trained once per session with ``choreograph train --quick`` on the default library (about a
+    minute: use only where a test needs trained behaviour, and mark it slow)."""
+    from stream.model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE
+
+    if (DEFAULT_MODELS / STYLE_FILE).is_file() and (DEFAULT_MODELS / TEMPO_FILE).is_file():
+        return DEFAULT_MODELS
+    from stream.cli import main
+    from stream.libfile import DEFAULT_LIBRARY
+
+    require_path(DEFAULT_LIBRARY, "the embedded default library")
+    out = tmp_path_factory.mktemp("quick_models")
+    rc = main(["train", "--quick", "--library", str(DEFAULT_LIBRARY), "--out", str(out)])
+    assert rc == 0, "quick training failed"
+    return out
+
+
+@pytest.fixture(scope="session")
+def trained_models(trained_models_dir: Path):
+    """The ModelBundle loaded from ``trained_models_dir``."""
+    from stream.model_io import load_models
+
+    return load_models(trained_models_dir)

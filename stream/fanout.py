@@ -1,0 +1,147 @@
+"""Fan-out to subscribers: one encoding per frame, a bounded latest-wins queue per subscriber, stall closing."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from websockets.asyncio.server import ServerConnection, broadcast
+from websockets.exceptions import ConnectionClosed
+
+from engine.wire import Message, to_wire
+
+log = logging.getLogger(__name__)
+
+CLOSE_STALLED = 1008
+CLOSE_GOING_AWAY = 1001
+
+
+@dataclass
+class FanoutStats:
+    """Counters shared by every subscriber (read by /healthz and /metrics)."""
+
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    status_sent: int = 0
+    closed_stalled: int = 0
+    subscribers_total: int = 0
+
+
+class Subscriber:
+    """One /poses connection.
+
+    A frame goes straight into the connection's write buffer while it is idle and below the write
+    limit; otherwise into a bounded queue where the newest frame pushes out the oldest (counted as
+    dropped), drained by this subscriber's own sender task. A subscriber that makes no progress for
+    ``stall_s`` while frames wait is closed with 1008; it never delays the others.
+    """
+
+    def __init__(self, ws: ServerConnection, fps: int, stats: FanoutStats, queue_frames: int = 32,
+                 stall_s: float = 2.0, write_limit: int = 2 ** 15) -> None:
+        self.ws = ws
+        self.fps = fps
+        self.stats = stats
+        self.queue: deque[bytes] = deque(maxlen=max(1, queue_frames))
+        self.stall_s = stall_s
+        self.write_limit = write_limit
+        self.dropped = 0
+        self.sent = 0
+        self.closing = False
+        self._sending = False
+        self._wake = asyncio.Event()
+        self._progress_at = time.monotonic()
+        self._queued_at = 0.0
+        self._task: asyncio.Task[None] | None = None
+        self._close_task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._sender(), name=f"subscriber-{id(self):x}")
+
+    def _buffered(self) -> int:
+        transport = self.ws.transport
+        return int(transport.get_write_buffer_size()) if transport is not None else 0
+
+    def offer(self, data: bytes, is_frame: bool = True) -> None:
+        """Hand over one encoded message (never blocks)."""
+        if self.closing:
+            return
+        now = time.monotonic()
+        if not self.queue and not self._sending and self._buffered() <= self.write_limit:
+            broadcast([self.ws], data)
+            self._progress_at = now
+            self._count(is_frame)
+            return
+        if not self.queue:
+            self._queued_at = now
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+            self.stats.frames_dropped += 1
+        self.queue.append(data)
+        self._wake.set()
+        if now - max(self._progress_at, self._queued_at) > self.stall_s:
+            self.close(CLOSE_STALLED, "stalled: not reading")
+
+    def _count(self, is_frame: bool) -> None:
+        if is_frame:
+            self.sent += 1
+            self.stats.frames_sent += 1
+        else:
+            self.stats.status_sent += 1
+
+    async def _sender(self) -> None:
+        try:
+            while not self.closing:
+                await self._wake.wait()
+                self._wake.clear()
+                while self.queue and not self.closing:
+                    data = self.queue.popleft()
+                    self._sending = True
+                    try:
+                        await self.ws.send(data)
+                    finally:
+                        self._sending = False
+                    self._progress_at = time.monotonic()
+                    self._count(True)
+        except ConnectionClosed:
+            pass
+
+    def close(self, code: int, reason: str) -> None:
+        """Close (in the background); the handler sees the connection end and unregisters it."""
+        if self.closing:
+            return
+        self.closing = True
+        self.queue.clear()
+        if code == CLOSE_STALLED:
+            self.stats.closed_stalled += 1
+            log.warning("closing stalled subscriber %s (%d frames dropped)", self.ws.remote_address, self.dropped)
+        self._close_task = asyncio.get_running_loop().create_task(self.ws.close(code, reason))
+
+    async def finish(self) -> None:
+        """Stop the sender task (after the connection closed)."""
+        self.closing = True
+        self._wake.set()
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        if self._close_task is not None:
+            await asyncio.gather(self._close_task, return_exceptions=True)
+
+
+class Group:
+    """The subscribers at one frame rate, and that rate's frame counter (``seq``, from server start)."""
+
+    def __init__(self, fps: int) -> None:
+        self.fps = fps
+        self.subs: set[Subscriber] = set()
+        self.seq = 0
+
+    def publish(self, msg: Message, is_frame: bool = True) -> None:
+        """Encode once and offer to every subscriber."""
+        if not self.subs:
+            return
+        data = to_wire(msg)
+        for s in list(self.subs):
+            s.offer(data, is_frame)

@@ -1,0 +1,157 @@
+"""The engine side of the server: hops -> streaming mel -> one Choreographer step per second, at a set latency."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+
+from engine.choreographer import Choreographer
+from engine.config import RATES, Rates
+from engine.dance import n_output_frames
+from engine.music import MelWindows, StreamingMel, window_with_prediction
+
+from .hops import Hop
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+FULL_LATENCY_S = float(RATES.window_seconds + RATES.hop_seconds)
+"""Latency at which every window is complete when its node is chosen: the 4-s window plus one hop
+(the last mel frames of a window need n_fft/2 samples past it). The stream then equals `choreograph dance`."""
+
+
+@dataclass(frozen=True)
+class NodeFrames:
+    """The node for second ``t`` as the server streams it."""
+
+    t: int
+    world: np.ndarray  # (20, J, 3) float32 metres, y up
+    beats: np.ndarray  # motion-beat frames within the node (0..19)
+    predicted: int  # mel frames of its window that were predicted rather than heard
+
+
+@dataclass(frozen=True)
+class HopResult:
+    """What one hop produced: nodes that became due, and how long the engine took (seconds)."""
+
+    nodes: tuple[NodeFrames, ...]
+    compute_s: float
+    duration_s: float | None = None  # set on the stream's last hop
+
+
+class LiveDancer:
+    """Owns a stream's StreamingMel, MelWindows and the Choreographer. Not thread-safe: one worker runs it.
+
+    The node for second t is chosen once audio up to ``t + latency_s`` has arrived, from
+    ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
+    end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
+    """
+
+    def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES) -> None:
+        if latency_s < 0 or not math.isfinite(latency_s):
+            raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency_s}")
+        self.chor = chor
+        self.latency_s = latency_s
+        self.rates = rates
+        self.begin()
+
+    def begin(self) -> HopResult:
+        """Start a new stream at music time 0; returns the nodes already due (node 0 at latency 0)."""
+        t0 = time.perf_counter()
+        self.chor.reset()
+        self.mel = StreamingMel(self.rates)
+        self.wins = MelWindows(self.rates)
+        self.next_t = 0
+        self.samples = 0
+        self.ended = False
+        nodes = self._due(0.0)
+        return HopResult(nodes, time.perf_counter() - t0)
+
+    def hop(self, hop: Hop) -> HopResult:
+        """Feed one hop; returns the nodes that became due (all remaining ones on the last hop)."""
+        t0 = time.perf_counter()
+        if self.ended:
+            raise RuntimeError("hop after the end of the stream")
+        self.wins.extend(self.mel.feed(hop.samples))
+        self.samples = hop.end
+        duration = None
+        if hop.last:
+            self.wins.extend(self.mel.finish())
+            self.wins.close()
+            self.ended = True
+            duration = self.samples / self.rates.sample_rate
+            n_nodes = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
+            nodes = self._upto(n_nodes)
+        else:
+            nodes = self._due(self.samples / self.rates.sample_rate)
+        return HopResult(nodes, time.perf_counter() - t0, duration)
+
+    def _due(self, audio_s: float) -> tuple[NodeFrames, ...]:
+        hop = self.rates.hop_seconds
+        n = int(math.floor((audio_s - self.latency_s) / hop + 1e-9)) + 1
+        return self._upto(n)
+
+    def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
+        out = []
+        while self.next_t < n_nodes:
+            win, predicted = window_with_prediction(self.wins, self.next_t)
+            node = self.chor.step(win)
+            out.append(NodeFrames(node.t, node.world.astype(np.float32), np.asarray(node.beats, np.int64), predicted))
+            self.next_t += 1
+        return tuple(out)
+
+
+class EngineThread:
+    """The one worker thread that owns the engine; the event loop hands it work and awaits the result."""
+
+    def __init__(self, keep: int = 2048) -> None:
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="choreo-engine")
+        self.hop_seconds: deque[float] = deque(maxlen=keep)
+        self.hops = 0
+
+    async def run(self, fn: Callable[..., T], *args: object) -> T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._pool, fn, *args)
+
+    def record(self, seconds: float) -> None:
+        self.hop_seconds.append(seconds)
+        self.hops += 1
+
+    def percentiles(self) -> dict[str, float | None]:
+        """Hop compute p50 / p99 / max in milliseconds over the recent hops (None before any)."""
+        if not self.hop_seconds:
+            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+        a = np.asarray(self.hop_seconds) * 1000.0
+        return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
+                "max_ms": round(float(a.max()), 2)}
+
+    def shutdown(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait, cancel_futures=True)
+
+
+def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6) -> float:
+    """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate).
+
+    Runs in the engine thread before the server accepts connections; returns the seconds it took."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    n = rates.hop_samples
+    clicks = np.zeros(seconds * n, np.float32)
+    clicks[:: rates.sample_rate // 2] = 1.0  # 120 bpm clicks
+    audio = (clicks + 0.01 * rng.standard_normal(clicks.shape[0])).astype(np.float32)
+    for latency in (0.0, FULL_LATENCY_S):
+        d = LiveDancer(chor, latency, rates)
+        for i in range(seconds):
+            d.hop(Hop(i, i * n, audio[i * n:(i + 1) * n], rates.sample_rate))
+        d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))
+    chor.reset()
+    return time.perf_counter() - t0
