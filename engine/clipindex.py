@@ -38,17 +38,37 @@ class ClipIndex:
         return int(self.joints.shape[0])
 
     @staticmethod
-    def build(lib: Library, models: ModelBundle) -> ClipIndex:
+    def learned_features(lib: Library, models: ModelBundle) -> tuple[np.ndarray, np.ndarray]:
+        """(style (C, 32), density (C, 160)): the model outputs per clip (the slow part of build)."""
+        r = lib.rates
+        joints = lib.all_clip_motion()
+        q = r.window_frames // 2
+        return models.motion_style_of(joints[:, q : q + r.window_frames]), models.motion_density(joints)
+
+    @staticmethod
+    def build(lib: Library, models: ModelBundle, learned: tuple[np.ndarray, np.ndarray] | None = None) -> ClipIndex:
+        """Index every clip; ``learned`` may supply cached ``learned_features`` of the same library and models."""
         models.check_library(lib.skeleton, lib.rates, "library")
         r = lib.rates
         joints = lib.all_clip_motion()
-        root = np.stack([lib.clip_motion(c)[1] for c in range(lib.n_clips)]).astype(np.float32)
-        q = r.window_frames // 2
-        style = models.motion_style_of(joints[:, q: q + r.window_frames])
-        density = models.motion_density(joints)
+        root = lib.all_clip_root()
+        style, density = learned if learned is not None else ClipIndex.learned_features(lib, models)
+        if style.shape[0] != lib.n_clips or density.shape != (lib.n_clips, r.clip_frames):
+            raise ValueError("cached clip features do not match the library")
         mask = np.zeros((lib.n_clips, r.clip_frames), np.int32)
         for c in range(lib.n_clips):
             mask[c, lib.clip_motion_beats(c)] = 1
-        beat_cum = np.concatenate([np.zeros((lib.n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1)
-        return ClipIndex(joints, root, style, density, lib.clip_mid_beats.astype(np.float32), beat_cum,
-                         lib.clip_perf.copy(), lib.clip_start.copy(), list(lib.names))
+        beat_cum = np.concatenate(
+            [np.zeros((lib.n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1
+        )
+        return ClipIndex(
+            joints,
+            root,
+            style,
+            density,
+            lib.clip_mid_beats.astype(np.float32),
+            beat_cum,
+            lib.clip_perf.copy(),
+            lib.clip_start.copy(),
+            list(lib.names),
+        )

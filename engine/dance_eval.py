@@ -34,15 +34,22 @@ class Piece:
 
 def windows(world: np.ndarray, frames: int) -> list[np.ndarray]:
     """Non-overlapping windows of ``frames`` frames (the tail shorter than a window is dropped)."""
-    return [world[i: i + frames] for i in range(0, world.shape[0] - frames + 1, frames)]
+    return [world[i : i + frames] for i in range(0, world.shape[0] - frames + 1, frames)]
 
 
-def variant_row(pieces: list[Piece], real: list[np.ndarray], root: int, rates: Rates = RATES,
-                beat_cfg: MotionBeatConfig = MotionBeatConfig(), kinetic_window_s: float = 10.0) -> dict[str, float]:
+def variant_row(
+    pieces: list[Piece],
+    real: list[np.ndarray],
+    root: int,
+    rates: Rates = RATES,
+    beat_cfg: MotionBeatConfig | None = None,
+    kinetic_window_s: float = 10.0,
+) -> dict[str, float]:
     """Means over pieces of motion2audio / audio2motion (squared 60-fps frames) and BAS; FPD and FMD
     of all pieces pooled against the real motion; FID_k and diversity over 10-s windows (kinetic
     features, normalised by the real windows); the largest joint jump at node boundaries (metres)."""
     fps = rates.motion_fps
+    beat_cfg = beat_cfg or MotionBeatConfig()
     m2a, a2m, bas = [], [], []
     for p in pieces:
         db = motion_beats(p.world, fps, beat_cfg) / fps
@@ -54,9 +61,11 @@ def variant_row(pieces: list[Piece], real: list[np.ndarray], root: int, rates: R
     real_w = [w for r in real for w in windows(r, int(kinetic_window_s * fps))]
     jumps = [max_boundary_jump(p.world, p.boundaries) for p in pieces if p.boundaries.size]
     row = {
-        "motion2audio": float(np.nanmean(m2a)), "audio2motion": float(np.nanmean(a2m)),
+        "motion2audio": float(np.nanmean(m2a)),
+        "audio2motion": float(np.nanmean(a2m)),
         "beat_align_score": float(np.nanmean(bas)),
-        "fpd": fpd([p.world for p in pieces], real, root=root), "fmd": fmd([p.world for p in pieces], real, root=root),
+        "fpd": fpd([p.world for p in pieces], real, root=root),
+        "fmd": fmd([p.world for p in pieces], real, root=root),
         "fid_k": fid_k(gen_w, real_w, fps) if len(gen_w) > 1 else float("nan"),
         "diversity": float("nan"),
         "max_boundary_jump_m": float(np.nanmax(jumps)) if jumps else float("nan"),

@@ -68,8 +68,7 @@ def _one(q: np.ndarray, d: np.ndarray, pos: np.ndarray) -> tuple[float, int, int
 
 
 @numba.njit(cache=True, parallel=PARALLEL, nogil=True)
-def _batch(q: np.ndarray, d: np.ndarray, cost: np.ndarray, start: np.ndarray, end: np.ndarray,
-           pos: np.ndarray) -> None:
+def _batch(q: np.ndarray, d: np.ndarray, cost: np.ndarray, start: np.ndarray, end: np.ndarray, pos: np.ndarray) -> None:
     for k in numba.prange(d.shape[0]):
         c, s, e = _one(q, d[k], pos[k])
         cost[k] = c
@@ -77,7 +76,9 @@ def _batch(q: np.ndarray, d: np.ndarray, cost: np.ndarray, start: np.ndarray, en
         end[k] = e
 
 
-def subsequence_dtw_batch(query: np.ndarray, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def subsequence_dtw_batch(
+    query: np.ndarray, sources: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Align one query against K sources with cost |query[n] - source[m]|.
 
     query: (N,) target tempo-density (e.g. 80 samples); sources: (K, M) with M >= N / 2 (e.g. 160).

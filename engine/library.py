@@ -124,9 +124,19 @@ class Library:
         b = b[(b >= s) & (b < s + self.rates.clip_seconds)]
         return b - s
 
+    def _clip_frame_index(self) -> np.ndarray:
+        """(C, 160) indices of every clip frame into the performances' concatenated frames."""
+        offsets = np.concatenate([[0], np.cumsum([j.shape[0] for j in self.joints])])[:-1]
+        start = offsets[self.clip_perf] + self.clip_start * self.rates.motion_fps
+        return start[:, None] + np.arange(self.rates.clip_frames)
+
     def all_clip_motion(self) -> np.ndarray:
-        """(C, 160, J, 3) float32 root-relative joints of every clip (a copy)."""
-        return np.stack([self.clip_motion(c)[0] for c in range(self.n_clips)]).astype(np.float32)
+        """(C, 160, J, 3) float32 root-relative joints of every clip (one gather, a copy)."""
+        return np.concatenate(self.joints).astype(np.float32, copy=False)[self._clip_frame_index()]
+
+    def all_clip_root(self) -> np.ndarray:
+        """(C, 160, 3) float32 root trajectory of every clip."""
+        return np.concatenate(self.root).astype(np.float32, copy=False)[self._clip_frame_index()]
 
     def fingerprint(self) -> str:
         """Short hash of the library's content (names, clip index and motion), for checkpoints."""

@@ -29,14 +29,19 @@ OUTPUT_KINDS = (".bvh", ".npz", ".json")
 def add_engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
     p.add_argument("--models", metavar="DIR", help="model folder with style.pt and tempo.pt (default: embedded)")
-    p.add_argument("--k", type=int, default=EngineConfig.k, help=f"clips selected per second (default {EngineConfig.k})")
+    p.add_argument(
+        "--k", type=int, default=EngineConfig.k, help=f"clips selected per second (default {EngineConfig.k})"
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
 
 def add_parser(sub: Any) -> None:
-    d = sub.add_parser("dance", help="make a dance for a music file",
-                       description="Choreograph a whole music file (wav/mp3/ogg/flac, any rate and channels) "
-                                   "with the library and models; the output lasts exactly as long as the music.")
+    d = sub.add_parser(
+        "dance",
+        help="make a dance for a music file",
+        description="Choreograph a whole music file (wav/mp3/ogg/flac, any rate and channels) "
+        "with the library and models; the output lasts exactly as long as the music.",
+    )
     d.add_argument("music", metavar="MUSIC", help="audio file")
     d.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .bvh, .npz or .json")
     d.add_argument("--variant", choices=VARIANTS, default="choreograph", help="pipeline variant (default choreograph)")
@@ -46,7 +51,7 @@ def add_parser(sub: Any) -> None:
 
 
 def engine_config(args: argparse.Namespace, variant: str | None = None) -> EngineConfig:
-    return EngineConfig(k=args.k, seed=args.seed, variant=variant or getattr(args, "variant", "choreograph"))
+    return EngineConfig(k=args.k, seed=args.seed, variant=str(variant or getattr(args, "variant", "choreograph")))
 
 
 def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
@@ -54,21 +59,27 @@ def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progr
     return choreograph_audio(loaded, load_audio(music, loaded.library.rates.sample_rate), cfg, str(music), progress)
 
 
-def choreograph_audio(loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music",
-                      progress: bool = True) -> DanceResult:
+def choreograph_audio(
+    loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music", progress: bool = True
+) -> DanceResult:
     """Analyse and dance mono audio (N,) at the library's sample rate."""
     rates = loaded.library.rates
     duration = audio.shape[0] / rates.sample_rate
     if audio.shape[0] == 0:
         raise InputError(f"{music}: no audio samples")
     if duration < rates.window_seconds:
-        log.warning("%s is %.2f s long, shorter than one %d-s window: padding it", music, duration, rates.window_seconds)
+        log.warning(
+            "%s is %.2f s long, shorter than one %d-s window: padding it", music, duration, rates.window_seconds
+        )
     if not np.any(np.abs(audio) > 1e-4):
         log.warning("%s is silent: the dancer keeps the models' default tempo", music)
     mel = LogMel(rates).offline(audio)
     chor = loaded.engine(cfg)
-    bar = Progress(-(-int(round(duration * rates.motion_fps)) // rates.motion_fps), f"dancing {Path(music).name}",
-                   enabled=None if progress else False)
+    bar = Progress(
+        -(-int(round(duration * rates.motion_fps)) // rates.motion_fps),
+        f"dancing {Path(music).name}",
+        enabled=None if progress else False,
+    )
     res = dance_offline(chor, mel, duration, progress=lambda i, n: bar.update(i))
     bar.close()
     if not np.isfinite(res.world).all():
@@ -99,15 +110,29 @@ def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
         import io
 
         buf = io.BytesIO()
-        np.savez_compressed(buf, positions=res.world, root=res.root, fps=np.int32(res.fps),
-                            joint_names=np.array(lib.skeleton.joint_names), parents=np.array(lib.skeleton.parents),
-                            nodes=np.array(json.dumps(table)))
+        np.savez_compressed(
+            buf,
+            positions=res.world,
+            root=res.root,
+            fps=np.int32(res.fps),
+            joint_names=np.array(lib.skeleton.joint_names),
+            parents=np.array(lib.skeleton.parents),
+            nodes=np.array(json.dumps(table)),
+        )
         _atomic_write(out, buf.getvalue())
     elif ext == ".json":
-        doc = {"fps": res.fps, "duration_s": res.duration_s, "units": "metres", "up": "y",
-               "joint_names": list(lib.skeleton.joint_names), "parents": list(lib.skeleton.parents),
-               "positions": np.round(res.world, 5).tolist(), "root": np.round(res.root, 5).tolist(),
-               "nodes": table, "credits": sorted(set(lib.credits))}
+        doc = {
+            "fps": res.fps,
+            "duration_s": res.duration_s,
+            "units": "metres",
+            "up": "y",
+            "joint_names": list(lib.skeleton.joint_names),
+            "parents": list(lib.skeleton.parents),
+            "positions": np.round(res.world, 5).tolist(),
+            "root": np.round(res.root, 5).tolist(),
+            "nodes": table,
+            "credits": sorted(set(lib.credits)),
+        }
         _atomic_write(out, json.dumps(doc).encode())
     elif ext == ".bvh":
         from engine.bvh import positions_to_bvh
@@ -125,8 +150,10 @@ def run_dance(args: argparse.Namespace) -> int:
     loaded = load_all(args.library, args.models)
     res = choreograph_file(loaded, args.music, engine_config(args))
     write_dance(res, loaded, out)
-    print(f"wrote {out}: {res.world.shape[0]} frames at {res.fps} fps ({res.duration_s:.2f} s), "
-          f"{len(res.nodes)} nodes, in {time.monotonic() - t0:.1f} s")
+    print(
+        f"wrote {out}: {res.world.shape[0]} frames at {res.fps} fps ({res.duration_s:.2f} s), "
+        f"{len(res.nodes)} nodes, in {time.monotonic() - t0:.1f} s"
+    )
     if args.preview:
         from .preview import render_preview
 

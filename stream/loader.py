@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import tempfile
 import time
-
-import torch
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
+import torch
 
 from engine.choreographer import Choreographer, EngineConfig
 from engine.clipindex import ClipIndex
@@ -15,7 +19,7 @@ from engine.library import Library
 from engine.models.bundle import ModelBundle
 
 from .libfile import DEFAULT_LIBRARY, load_library
-from .model_io import DEFAULT_MODELS, load_models
+from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_models
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +39,7 @@ class Loaded:
         return Choreographer(self.index, self.models, cfg, self.library.rates)
 
 
-def load_all(library: str | Path | None = None, models: str | Path | None = None,
-             inference_threads: int = 1) -> Loaded:
+def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1) -> Loaded:
     """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
 
     The per-clip index is computed with torch's default threads; afterwards torch uses
@@ -47,8 +50,45 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     lib = load_library(lp)
     bundle = load_models(mp)
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
-    index = ClipIndex.build(lib, bundle)
+    index = ClipIndex.build(lib, bundle, _cached_features(lib, bundle, lp, mp))
     torch.set_num_threads(inference_threads)
     dt = time.monotonic() - t0
     log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
     return Loaded(lib, bundle, index, lp, mp, dt)
+
+
+def cache_dir() -> Path:
+    """Where derived per-clip features are cached ($CHOREOGRAPH_CACHE, else $XDG_CACHE_HOME/choreograph)."""
+    env = os.environ.get("CHOREOGRAPH_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "choreograph"
+
+
+def _file_key(*paths: Path) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        st = p.stat()
+        h.update(f"{p.resolve()}|{st.st_size}|{st.st_mtime_ns}|".encode())
+    return h.hexdigest()[:20]
+
+
+def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path) -> tuple[np.ndarray, np.ndarray]:
+    """S_d and T_d of every clip, from the cache when the library and model files are unchanged."""
+    path = cache_dir() / f"clipfeatures-{lib.fingerprint()}-{_file_key(lp, mp / STYLE_FILE, mp / TEMPO_FILE)}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return z["style"], z["density"]
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
+    style, density = ClipIndex.learned_features(lib, bundle)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".clipfeatures.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, style=style, density=density)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.warning("could not write the feature cache %s (%s)", path, exc)
+    return style, density

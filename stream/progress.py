@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 
@@ -28,6 +29,10 @@ class Progress:
         eta = (now - self.t0) / frac * (1 - frac) if frac > 0 else 0.0
         self.stream.write(f"\r{self.what} [{bar:<30}] {done}/{self.total} {label[:30]:<30} eta {eta:5.0f}s")
         self.stream.flush()
+
+    def step_callback(self) -> Callable[[int, int], None]:
+        """A ``progress(done, total)`` callback for library code that reports steps."""
+        return lambda done, total: self.update(done)
 
     def close(self) -> None:
         if self.enabled:

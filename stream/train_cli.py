@@ -27,10 +27,13 @@ STATE_FILE = "train_state.pt"
 
 
 def add_parser(sub: Any) -> None:
-    t = sub.add_parser("train", help="train the style and tempo models on a library",
-                       description="Train S_m/S_d/B_m, then T_d/T'_d, then T_m (T_d frozen) on a library, "
-                                   "split by performance. Checkpoints after every epoch; rerunning the same "
-                                   "command resumes. Writes style.pt, tempo.pt and split.json to --out.")
+    t = sub.add_parser(
+        "train",
+        help="train the style and tempo models on a library",
+        description="Train S_m/S_d/B_m, then T_d/T'_d, then T_m (T_d frozen) on a library, "
+        "split by performance. Checkpoints after every epoch; rerunning the same "
+        "command resumes. Writes style.pt, tempo.pt and split.json to --out.",
+    )
     t.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
     t.add_argument("--out", default="runs/models", metavar="DIR", help="output folder (default: runs/models)")
     t.add_argument("--epochs", type=int, metavar="N", help="epochs for every stage (default: the config's)")
@@ -59,33 +62,48 @@ def run_train(args: argparse.Namespace) -> int:
     if state_path.exists() and not args.fresh:
         st = load_checkpoint(state_path)
         if st.get("config") != cfg.to_json() or st.get("fingerprint") != lib.fingerprint():
-            raise CheckpointError(f"{state_path}: saved training state is for another config or library; "
-                                  "use --fresh to start over")
+            raise CheckpointError(
+                f"{state_path}: saved training state is for another config or library; use --fresh to start over"
+            )
         trainer.load_state(st["trainer"])
         done, history = dict(st["done"]), list(st["history"])
         print(f"resuming from {state_path}: " + ", ".join(f"{s} {done[s]}/{cfg.epochs[s]}" for s in STAGES))
-    print(f"training on {len(split.train)} performances, holding out {len(split.held_out)}: "
-          f"{', '.join(split.held_out)}")
+    print(
+        f"training on {len(split.train)} performances, holding out {len(split.held_out)}: {', '.join(split.held_out)}"
+    )
     for stage in STAGES:
         total = cfg.epochs[stage]
         for epoch in range(done[stage], total):
             bar = Progress(cfg.steps_per_epoch, f"{stage} epoch {epoch + 1}/{total}")
-            res = trainer.run_epoch(stage, epoch, progress=lambda i, n: bar.update(i))
+            losses = trainer.run_epoch(stage, epoch, progress=bar.step_callback())
             bar.close()
-            res = {"stage": stage, "epoch": epoch + 1, **{k: round(v, 5) for k, v in res.items()}}
-            history.append(res)
-            print(f"{stage} epoch {epoch + 1}/{total}: train {res['train_loss']:.4f}  val {res['val_loss']:.4f}",
-                  flush=True)
+            history.append({"stage": stage, "epoch": epoch + 1, **{k: round(v, 5) for k, v in losses.items()}})
+            parts = "  ".join(f"{k} {v:.4f}" for k, v in losses.items() if k.startswith("val_"))
+            print(f"{stage} epoch {epoch + 1}/{total}: train {losses['train_loss']:.4f}  {parts}", flush=True)
             done[stage] = epoch + 1
-            save_checkpoint({"config": cfg.to_json(), "fingerprint": lib.fingerprint(), "done": done,
-                             "history": history, "trainer": trainer.state()}, state_path)
+            save_checkpoint(
+                {
+                    "config": cfg.to_json(),
+                    "fingerprint": lib.fingerprint(),
+                    "done": done,
+                    "history": history,
+                    "trainer": trainer.state(),
+                },
+                state_path,
+            )
     bundle = ModelBundle.build(cfg.style, cfg.tempo, lib.skeleton, lib.rates, trainer.norm.to_tensors())
     for k, m in bundle.modules().items():
         m.load_state_dict(trainer.models[k].state_dict(), strict=True)
     bundle.fingerprint = lib.fingerprint()
-    meta = {"command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "", "split": split.to_json(),
-            "train_config": cfg.to_json(), "history": history, "torch": str(torch.__version__),
-            "library_fingerprint": lib.fingerprint(), "seconds": round(time.monotonic() - t0, 1)}
+    meta = {
+        "command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "",
+        "split": split.to_json(),
+        "train_config": cfg.to_json(),
+        "history": history,
+        "torch": str(torch.__version__),
+        "library_fingerprint": lib.fingerprint(),
+        "seconds": round(time.monotonic() - t0, 1),
+    }
     paths = save_models(bundle, out, meta)
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.monotonic() - t0:.0f} s")
     return 0

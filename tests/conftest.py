@@ -185,7 +185,13 @@ def tiny_library_path(tiny_library, tmp_path_factory: pytest.TempPathFactory) ->
 
 @pytest.fixture(scope="session")
 def random_models(tiny_library):
-    """Quick-sized models with seeded random weights (fast; for shapes and mechanics, not behaviour)."""
+    """Quick-sized models with seeded random weights (fast; for shapes and mechanics, not behaviour).
+
+    Sets torch to one thread, as ``stream.loader.load_all`` does for inference: one window per hop
+    is latency-bound, and two threads on a busy 2-core machine make each step ~40x slower."""
+    import torch
+
+    torch.set_num_threads(1)
     return random_bundle(tiny_library)
 
 
@@ -228,7 +234,10 @@ def trained_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def trained_models(trained_models_dir: Path):
-    """The ModelBundle loaded from ``trained_models_dir``."""
+    """The ModelBundle loaded from ``trained_models_dir`` (torch set to one thread, as for ``random_models``)."""
+    import torch
+
     from stream.model_io import load_models
 
+    torch.set_num_threads(1)
     return load_models(trained_models_dir)

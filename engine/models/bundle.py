@@ -39,21 +39,36 @@ class ModelBundle:
     meta: dict[str, Any] | None = None
 
     @staticmethod
-    def build(style_cfg: StyleConfig, tempo_cfg: TempoConfig, skeleton: Skeleton, rates: Rates,
-              norm: dict[str, torch.Tensor]) -> ModelBundle:
+    def build(
+        style_cfg: StyleConfig, tempo_cfg: TempoConfig, skeleton: Skeleton, rates: Rates, norm: dict[str, torch.Tensor]
+    ) -> ModelBundle:
         adj = torch.from_numpy(skeleton.adjacency())
         j = skeleton.n_joints
-        b = ModelBundle(style_cfg, tempo_cfg, skeleton, rates, norm,
-                        MusicStyle(style_cfg, rates.n_mels), MotionStyle(style_cfg, adj), BeatHead(style_cfg),
-                        MotionTempo(tempo_cfg, j, rates.clip_frames), MotionTempoDecoder(tempo_cfg, j, rates.clip_frames),
-                        MusicTempo(tempo_cfg, rates.n_mels, rates.window_frames, rates.mel_per_motion))
+        b = ModelBundle(
+            style_cfg,
+            tempo_cfg,
+            skeleton,
+            rates,
+            norm,
+            MusicStyle(style_cfg, rates.n_mels),
+            MotionStyle(style_cfg, adj),
+            BeatHead(style_cfg),
+            MotionTempo(tempo_cfg, j, rates.clip_frames),
+            MotionTempoDecoder(tempo_cfg, j, rates.clip_frames),
+            MusicTempo(tempo_cfg, rates.n_mels, rates.window_frames, rates.mel_per_motion),
+        )
         b.eval()
         return b
 
     def modules(self) -> dict[str, nn.Module]:
-        return {"music_style": self.music_style, "motion_style": self.motion_style, "beat_head": self.beat_head,
-                "motion_tempo": self.motion_tempo, "motion_decoder": self.motion_decoder,
-                "music_tempo": self.music_tempo}
+        return {
+            "music_style": self.music_style,
+            "motion_style": self.motion_style,
+            "beat_head": self.beat_head,
+            "motion_tempo": self.motion_tempo,
+            "motion_decoder": self.motion_decoder,
+            "music_tempo": self.music_tempo,
+        }
 
     def eval(self) -> None:
         for m in self.modules().values():
@@ -82,7 +97,7 @@ class ModelBundle:
         out = []
         with torch.inference_mode():
             for i in range(0, joints.shape[0], batch):
-                out.append(self.motion_style(self._motion(joints[i: i + batch])).numpy())
+                out.append(self.motion_style(self._motion(joints[i : i + batch])).numpy())
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.style_cfg.style_dim), np.float32)
 
     def motion_density(self, joints: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -90,7 +105,7 @@ class ModelBundle:
         out = []
         with torch.inference_mode():
             for i in range(0, joints.shape[0], batch):
-                out.append(self.motion_tempo(self._motion(joints[i: i + batch]))[0].numpy())
+                out.append(self.motion_tempo(self._motion(joints[i : i + batch]))[0].numpy())
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.rates.clip_frames), np.float32)
 
     def music_density(self, mel: np.ndarray) -> np.ndarray:
@@ -101,14 +116,27 @@ class ModelBundle:
     # -------------------------------------------------------------- checkpoints
     def to_checkpoints(self, meta: dict[str, Any]) -> dict[str, dict[str, Any]]:
         """Two checkpoint dicts of plain types and tensors: 'style' (S_m, S_d, B_m) and 'tempo' (T_d, T'_d, T_m)."""
-        common = {"format_version": CHECKPOINT_VERSION, "skeleton": self.skeleton.to_json(),
-                  "rates": self.rates.to_dict(), "norm": {k: self.norm[k].clone() for k in NORM_KEYS},
-                  "fingerprint": self.fingerprint, "meta": meta}
+        common = {
+            "format_version": CHECKPOINT_VERSION,
+            "skeleton": self.skeleton.to_json(),
+            "rates": self.rates.to_dict(),
+            "norm": {k: self.norm[k].clone() for k in NORM_KEYS},
+            "fingerprint": self.fingerprint,
+            "meta": meta,
+        }
         return {
-            "style": {**common, "kind": "style", "config": config_to_dict(self.style_cfg),
-                      "state": {k: self.modules()[k].state_dict() for k in ("music_style", "motion_style", "beat_head")}},
-            "tempo": {**common, "kind": "tempo", "config": config_to_dict(self.tempo_cfg),
-                      "state": {k: self.modules()[k].state_dict() for k in ("motion_tempo", "motion_decoder", "music_tempo")}},
+            "style": {
+                **common,
+                "kind": "style",
+                "config": config_to_dict(self.style_cfg),
+                "state": {k: self.modules()[k].state_dict() for k in ("music_style", "motion_style", "beat_head")},
+            },
+            "tempo": {
+                **common,
+                "kind": "tempo",
+                "config": config_to_dict(self.tempo_cfg),
+                "state": {k: self.modules()[k].state_dict() for k in ("motion_tempo", "motion_decoder", "music_tempo")},
+            },
         }
 
     @staticmethod
@@ -118,16 +146,23 @@ class ModelBundle:
             if not isinstance(ck, dict) or ck.get("kind") != kind:
                 raise CheckpointError(f"{where}: not a {kind} checkpoint")
             if ck.get("format_version") != CHECKPOINT_VERSION:
-                raise CheckpointError(f"{where}: {kind} checkpoint format version {ck.get('format_version')}, "
-                                      f"this build reads {CHECKPOINT_VERSION}")
+                raise CheckpointError(
+                    f"{where}: {kind} checkpoint format version {ck.get('format_version')}, "
+                    f"this build reads {CHECKPOINT_VERSION}"
+                )
         if style["skeleton"] != tempo["skeleton"] or style["rates"] != tempo["rates"]:
             raise CheckpointError(f"{where}: style and tempo checkpoints were trained for different skeletons or rates")
         try:
             skel = Skeleton.from_json(style["skeleton"])
             rates = Rates.from_dict(style["rates"])
             norm = {k: style["norm"][k] for k in NORM_KEYS}
-            b = ModelBundle.build(config_from_dict(StyleConfig, style["config"]),
-                                  config_from_dict(TempoConfig, tempo["config"]), skel, rates, norm)
+            b = ModelBundle.build(
+                config_from_dict(StyleConfig, style["config"]),
+                config_from_dict(TempoConfig, tempo["config"]),
+                skel,
+                rates,
+                norm,
+            )
             mods = b.modules()
             for ck in (style, tempo):
                 for k, sd in ck["state"].items():
@@ -144,8 +179,10 @@ class ModelBundle:
     def check_library(self, skeleton: Skeleton, rates: Rates, where: str) -> None:
         """CheckpointError if the models were trained for another skeleton or rates than a library's."""
         if skeleton != self.skeleton:
-            raise CheckpointError(f"{where}: models were trained for skeleton {self.skeleton.name} "
-                                  f"({self.skeleton.n_joints} joints), the library has {skeleton.name} "
-                                  f"({skeleton.n_joints} joints)")
+            raise CheckpointError(
+                f"{where}: models were trained for skeleton {self.skeleton.name} "
+                f"({self.skeleton.n_joints} joints), the library has {skeleton.name} "
+                f"({skeleton.n_joints} joints)"
+            )
         if rates != self.rates:
             raise CheckpointError(f"{where}: models were trained with other rates than the library's")

@@ -35,14 +35,20 @@ class STGCNBlock(nn.Module):
     """Spatio-temporal graph convolution: graph conv over joints (fixed normalised adjacency with a
     learned edge-importance mask) then a temporal conv, with a residual. x: (B, C, T, J)."""
 
+    adjacency: torch.Tensor
+
     def __init__(self, c_in: int, c_out: int, adjacency: torch.Tensor, stride: int = 1, dropout: float = 0.0) -> None:
         super().__init__()
         self.register_buffer("adjacency", adjacency.clone())
         self.importance = nn.Parameter(torch.ones_like(adjacency))
         self.gcn = nn.Conv2d(c_in, c_out, 1)
-        self.tcn = nn.Sequential(nn.BatchNorm2d(c_out), nn.ReLU(),
-                                 nn.Conv2d(c_out, c_out, (9, 1), (stride, 1), (4, 0)),
-                                 nn.BatchNorm2d(c_out), nn.Dropout(dropout))
+        self.tcn = nn.Sequential(
+            nn.BatchNorm2d(c_out),
+            nn.ReLU(),
+            nn.Conv2d(c_out, c_out, (9, 1), (stride, 1), (4, 0)),
+            nn.BatchNorm2d(c_out),
+            nn.Dropout(dropout),
+        )
         if c_in == c_out and stride == 1:
             self.res: nn.Module = nn.Identity()
         else:
@@ -65,7 +71,7 @@ class MotionStyle(nn.Module):
         self.bn_in = nn.BatchNorm1d(3 * adjacency.shape[0])
         layers = []
         c_in = 3
-        for c, s in zip(chans, strides):
+        for c, s in zip(chans, strides, strict=True):
             layers.append(STGCNBlock(c_in, c, adjacency, stride=s, dropout=cfg.dropout))
             c_in = c
         self.blocks = nn.ModuleList(layers)
@@ -87,14 +93,27 @@ class BeatHead(nn.Module):
     def __init__(self, cfg: StyleConfig) -> None:
         super().__init__()
         h = cfg.beat_hidden
-        self.net = nn.Sequential(nn.Linear(cfg.style_dim, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(),
-                                 nn.Linear(h, h // 2), nn.ReLU(), nn.Linear(h // 2, 1))
+        self.net = nn.Sequential(
+            nn.Linear(cfg.style_dim, h),
+            nn.ReLU(),
+            nn.Linear(h, h),
+            nn.ReLU(),
+            nn.Linear(h, h // 2),
+            nn.ReLU(),
+            nn.Linear(h // 2, 1),
+        )
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         return self.net(s).squeeze(-1)
 
 
-def style_cost(s_m: torch.Tensor, s_d: torch.Tensor, beat_pred: torch.Tensor, n_beats: torch.Tensor,
-               lambda_cs: float = 1.0, lambda_b: float = 0.1) -> torch.Tensor:
+def style_cost(
+    s_m: torch.Tensor,
+    s_d: torch.Tensor,
+    beat_pred: torch.Tensor,
+    n_beats: torch.Tensor,
+    lambda_cs: float = 1.0,
+    lambda_b: float = 0.1,
+) -> torch.Tensor:
     """Eq. (1) between every music window and every clip: (M, 32), (K, 32), (M,), (K,) -> (M, K)."""
     return lambda_cs * torch.cdist(s_m, s_d) + lambda_b * (beat_pred[:, None] - n_beats[None, :]).abs()

@@ -29,8 +29,9 @@ class _UNet1d(nn.Module):
         for s in strides:
             self.down.append(_conv(c, channels, s))
             c = channels
-        self.up = nn.ModuleList([_deconv(2 * channels if i else channels, channels, s)
-                                 for i, s in enumerate(reversed(strides))])
+        self.up = nn.ModuleList(
+            [_deconv(2 * channels if i else channels, channels, s) for i, s in enumerate(reversed(strides))]
+        )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         skips = []
@@ -62,11 +63,14 @@ class MotionTempo(nn.Module):
         self.frames = frames
         self.inp = nn.Linear(3 * n_joints, cfg.d_model)
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
-        self.tf = nn.TransformerEncoder(_encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False)
+        self.tf = nn.TransformerEncoder(
+            _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False
+        )
         self.unet = _UNet1d(cfg.d_model, cfg.conv_channels, (2, 2, 2, 2, 2))
         self.to_hidden = nn.Linear(cfg.conv_channels * (frames // 32), cfg.hidden)
-        self.content = nn.Sequential(nn.Linear(cfg.hidden, cfg.hidden // 2), nn.GELU(),
-                                     nn.Linear(cfg.hidden // 2, cfg.content_dim))
+        self.content = nn.Sequential(
+            nn.Linear(cfg.hidden, cfg.hidden // 2), nn.GELU(), nn.Linear(cfg.hidden // 2, cfg.content_dim)
+        )
         self.density = nn.Conv1d(cfg.conv_channels, 1, 1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,12 +95,17 @@ class MotionTempoDecoder(nn.Module):
         self.n_joints = n_joints
         self.bottom_steps = frames // 32
         self.c = cfg.conv_channels
-        self.from_content = nn.Sequential(nn.Linear(cfg.content_dim, cfg.hidden // 2), nn.GELU(),
-                                          nn.Linear(cfg.hidden // 2, cfg.conv_channels * self.bottom_steps))
+        self.from_content = nn.Sequential(
+            nn.Linear(cfg.content_dim, cfg.hidden // 2),
+            nn.GELU(),
+            nn.Linear(cfg.hidden // 2, cfg.conv_channels * self.bottom_steps),
+        )
         self.unet = _UNet1d(2, cfg.conv_channels, (2, 2, 2, 2, 2))
         self.mix = nn.Conv1d(2 * cfg.conv_channels, cfg.d_model, 1)
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
-        self.tf = nn.TransformerEncoder(_encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False)
+        self.tf = nn.TransformerEncoder(
+            _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False
+        )
         self.out = nn.Linear(cfg.d_model, 3 * n_joints)
 
     def forward(self, density: torch.Tensor, content: torch.Tensor) -> torch.Tensor:
@@ -131,8 +140,9 @@ class MusicTempo(nn.Module):
         super().__init__()
         self.inp = nn.Conv1d(n_mels, cfg.d_model, mel_per_frame, mel_per_frame)
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
-        self.tf = nn.TransformerEncoder(_encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), cfg.music_layers,
-                                        enable_nested_tensor=False)
+        self.tf = nn.TransformerEncoder(
+            _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), cfg.music_layers, enable_nested_tensor=False
+        )
         self.unet = _UNet1d(cfg.d_model, cfg.conv_channels, (2, 2, 2, 2, 1))
         self.density = nn.Conv1d(cfg.conv_channels, 1, 1)
 

@@ -30,7 +30,7 @@ def split_by_performance(lib: Library, held_out_fraction: float = 0.15, seed: in
     single performance stays in training), chosen by a seeded shuffle."""
     rng = np.random.default_rng(seed)
     by_genre: dict[str, list[str]] = {}
-    for name, genre, mel in zip(lib.names, lib.genres, lib.mel):
+    for name, genre, mel in zip(lib.names, lib.genres, lib.mel, strict=True):
         if mel is not None:
             by_genre.setdefault(genre or "", []).append(name)
     held: list[str] = []
@@ -63,13 +63,17 @@ class Norm:
 
 
 def compute_norm(lib: Library, perf_idx: list[int]) -> Norm:
-    mels = [lib.mel[p] for p in perf_idx if lib.mel[p] is not None]
+    mels = [m for p in perf_idx if (m := lib.mel[p]) is not None]
     mel = np.concatenate(mels) if mels else np.zeros((1, lib.rates.n_mels), np.float32)
     joints = np.concatenate([lib.joints[p] for p in perf_idx])
     # one std per axis (not per joint) keeps the pose's proportions; a shared mean pose per joint
     std = np.maximum(joints.reshape(-1, 3).std(axis=0), 1e-3)
-    return Norm(mel.mean(0).astype(np.float32), np.maximum(mel.std(0), 1e-3).astype(np.float32),
-                joints.mean(0).astype(np.float32), np.broadcast_to(std, joints.shape[1:]).astype(np.float32).copy())
+    return Norm(
+        mel.mean(0).astype(np.float32),
+        np.maximum(mel.std(0), 1e-3).astype(np.float32),
+        joints.mean(0).astype(np.float32),
+        np.broadcast_to(std, joints.shape[1:]).astype(np.float32).copy(),
+    )
 
 
 def yaw_rotate(x: np.ndarray, angle: float) -> np.ndarray:
@@ -100,21 +104,22 @@ class WindowSampler:
         x = (mel - self.norm.mel_mean) / self.norm.mel_std
         return np.ascontiguousarray(x.transpose(0, 2, 1), dtype=np.float32)
 
-    def sample(self, rng: np.random.Generator, batch: int, frames: int, augment: bool = True
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    def sample(
+        self, rng: np.random.Generator, batch: int, frames: int, augment: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
         """(joints (B, frames, J, 3) metres, mel (B, frames*3, 96) dB, n_beats (B,), beats per window)."""
         joints, mels, nb, beats = [], [], [], []
         for _ in range(batch):
             p = self.perfs[int(rng.choice(len(self.perfs), p=self.weights))]
             t = self.lib.joints[p].shape[0]
             s = int(rng.integers(0, t - frames + 1))
-            j = self.lib.joints[p][s: s + frames]
+            j = self.lib.joints[p][s : s + frames]
             if augment:
                 j = yaw_rotate(j, float(rng.uniform(0, 2 * np.pi)))
             mel = self.lib.mel[p]
             assert mel is not None
             joints.append(j)
-            mels.append(mel[s * self.mpf: (s + frames) * self.mpf])
+            mels.append(mel[s * self.mpf : (s + frames) * self.mpf])
             b = self.lib.motion_beats[p]
             b = b[(b >= s) & (b < s + frames)] - s
             beats.append(b)

@@ -48,11 +48,16 @@ class TrainConfig:
 
     @staticmethod
     def quick(seed: int = 0) -> TrainConfig:
-        return TrainConfig(epochs={"style": 3, "motion_tempo": 3, "music_tempo": 3}, steps_per_epoch=4,
-                           val_batches=1, batch=8, lr=2e-3, seed=seed,
-                           style=StyleConfig(music_channels=(4, 8, 8, 8), motion_channels=(8, 8, 8, 8),
-                                             gru_hidden=16, beat_hidden=16),
-                           tempo=TempoConfig(d_model=32, n_heads=2, conv_channels=32, hidden=64, content_dim=32))
+        return TrainConfig(
+            epochs={"style": 3, "motion_tempo": 3, "music_tempo": 3},
+            steps_per_epoch=4,
+            val_batches=1,
+            batch=8,
+            lr=2e-3,
+            seed=seed,
+            style=StyleConfig(music_channels=(4, 8, 8, 8), motion_channels=(8, 8, 8, 8), gru_hidden=16, beat_hidden=16),
+            tempo=TempoConfig(d_model=32, n_heads=2, conv_channels=32, hidden=64, content_dim=32),
+        )
 
     def to_json(self) -> dict[str, Any]:
         from ..models.config import config_to_dict
@@ -77,13 +82,16 @@ def build_models(lib: Library, cfg: TrainConfig) -> dict[str, nn.Module]:
     }
 
 
-STAGE_MODULES = {"style": ("music_style", "motion_style", "beat_head"),
-                 "motion_tempo": ("motion_tempo", "motion_decoder"),
-                 "music_tempo": ("music_tempo",)}
+STAGE_MODULES = {
+    "style": ("music_style", "motion_style", "beat_head"),
+    "motion_tempo": ("motion_tempo", "motion_decoder"),
+    "music_tempo": ("music_tempo",),
+}
 
 
-def style_losses(models: dict[str, nn.Module], mel: torch.Tensor, motion: torch.Tensor, n_beats: torch.Tensor,
-                 cfg: TrainConfig) -> dict[str, torch.Tensor]:
+def style_losses(
+    models: dict[str, nn.Module], mel: torch.Tensor, motion: torch.Tensor, n_beats: torch.Tensor, cfg: TrainConfig
+) -> dict[str, torch.Tensor]:
     s_m = models["music_style"](mel[:, None])
     s_d = models["motion_style"](motion)
     pred = models["beat_head"](s_m)
@@ -98,8 +106,14 @@ def style_losses(models: dict[str, nn.Module], mel: torch.Tensor, motion: torch.
     return {"loss": total, "pull": pull, "beat": beat, "nce": nce, "var": var}
 
 
-def tempo_losses(models: dict[str, nn.Module], x: torch.Tensor, xw: torch.Tensor, beats: torch.Tensor,
-                 beats_w: torch.Tensor, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+def tempo_losses(
+    models: dict[str, nn.Module],
+    x: torch.Tensor,
+    xw: torch.Tensor,
+    beats: torch.Tensor,
+    beats_w: torch.Tensor,
+    cfg: TrainConfig,
+) -> dict[str, torch.Tensor]:
     """Eq. (2) (as mean squared errors) plus the beat anchor: density vs. the beat curves (B, 160)."""
     td, dec = models["motion_tempo"], models["motion_decoder"]
     d, c = td(x)
@@ -108,12 +122,18 @@ def tempo_losses(models: dict[str, nn.Module], x: torch.Tensor, xw: torch.Tensor
     swap = F.mse_loss(dec(d, cw), x) + F.mse_loss(dec(dw, c), xw)
     cm = F.mse_loss(c, cw)
     anchor = F.mse_loss(d, beats) + F.mse_loss(dw, beats_w)
-    return {"loss": rec + swap + cfg.lambda_cm * cm + cfg.lambda_beat * anchor, "rec": rec, "swap": swap,
-            "content": cm, "beat_anchor": anchor}
+    return {
+        "loss": rec + swap + cfg.lambda_cm * cm + cfg.lambda_beat * anchor,
+        "rec": rec,
+        "swap": swap,
+        "content": cm,
+        "beat_anchor": anchor,
+    }
 
 
-def music_tempo_loss(models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice
-                     ) -> dict[str, torch.Tensor]:
+def music_tempo_loss(
+    models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice
+) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         target = models["motion_tempo"](x)[0][:, frames_mid]
     pred = models["music_tempo"](mel_mid)
@@ -135,16 +155,26 @@ class Trainer:
         self.models = build_models(lib, cfg)
         self.train_s = WindowSampler(lib, self.train_idx, self.norm)
         self.val_s = WindowSampler(lib, self.val_idx or self.train_idx, self.norm)
-        self.optims = {st: torch.optim.AdamW([p for m in STAGE_MODULES[st] for p in self.models[m].parameters()],
-                                             lr=cfg.lr, weight_decay=cfg.weight_decay) for st in STAGES}
+        self.optims = {
+            st: torch.optim.AdamW(
+                [p for m in STAGE_MODULES[st] for p in self.models[m].parameters()],
+                lr=cfg.lr,
+                weight_decay=cfg.weight_decay,
+            )
+            for st in STAGES
+        }
 
-    def _batch(self, stage: str, rng: np.random.Generator, sampler: WindowSampler, augment: bool
-               ) -> dict[str, torch.Tensor]:
+    def _batch(
+        self, stage: str, rng: np.random.Generator, sampler: WindowSampler, augment: bool
+    ) -> dict[str, torch.Tensor]:
         r = self.lib.rates
         if stage == "style":
             j, mel, nb, _ = sampler.sample(rng, self.cfg.batch, r.window_frames, augment)
-            return {"mel": torch.from_numpy(sampler.mel_tensor(mel)), "motion": torch.from_numpy(sampler.motion_tensor(j)),
-                    "n_beats": torch.from_numpy(nb)}
+            return {
+                "mel": torch.from_numpy(sampler.mel_tensor(mel)),
+                "motion": torch.from_numpy(sampler.motion_tensor(j)),
+                "n_beats": torch.from_numpy(nb),
+            }
         j, mel, _, beats = sampler.sample(rng, self.cfg.batch, r.clip_frames, augment)
         if stage == "motion_tempo":
             n = r.clip_frames
@@ -152,11 +182,14 @@ class Trainer:
             jw = np.stack([sample_frames(j[i], maps[i]) for i in range(len(j))])
             curves = np.stack([beat_curve(beats[i], n) for i in range(len(j))])
             curves_w = np.stack([np.interp(maps[i], np.arange(n), curves[i]) for i in range(len(j))])
-            return {"x": torch.from_numpy(sampler.motion_tensor(j)), "xw": torch.from_numpy(sampler.motion_tensor(jw)),
-                    "beats": torch.from_numpy(curves.astype(np.float32)),
-                    "beats_w": torch.from_numpy(curves_w.astype(np.float32))}
+            return {
+                "x": torch.from_numpy(sampler.motion_tensor(j)),
+                "xw": torch.from_numpy(sampler.motion_tensor(jw)),
+                "beats": torch.from_numpy(curves.astype(np.float32)),
+                "beats_w": torch.from_numpy(curves_w.astype(np.float32)),
+            }
         q = r.window_frames // 2
-        mid = mel[:, q * r.mel_per_motion: (q + r.window_frames) * r.mel_per_motion]
+        mid = mel[:, q * r.mel_per_motion : (q + r.window_frames) * r.mel_per_motion]
         return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid))}
 
     def _losses(self, stage: str, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -207,8 +240,10 @@ class Trainer:
 
     def state(self) -> dict[str, Any]:
         """Everything needed to resume: model and optimiser state dicts."""
-        return {"models": {k: m.state_dict() for k, m in self.models.items()},
-                "optims": {k: o.state_dict() for k, o in self.optims.items()}}
+        return {
+            "models": {k: m.state_dict() for k, m in self.models.items()},
+            "optims": {k: o.state_dict() for k, o in self.optims.items()},
+        }
 
     def load_state(self, state: dict[str, Any]) -> None:
         for k, m in self.models.items():

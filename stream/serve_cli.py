@@ -1,0 +1,225 @@
+"""`choreograph serve`, `choreograph devices` and `choreograph send-audio`: the live commands."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from engine.errors import ConfigError, InputError
+
+from .clock import Clock
+from .dance_cli import add_engine_args, engine_config
+from .worker import FULL_LATENCY_S
+
+log = logging.getLogger(__name__)
+BUNDLED_MUSIC = Path(__file__).parent / "assets" / "music"
+AUDIO_EXTS = (".ogg", ".wav", ".flac", ".mp3")
+
+
+def latency_arg(text: str) -> float:
+    """Seconds >= 0, or 'full' (the 4-s window plus one hop: identical to `choreograph dance`)."""
+    if text.strip().lower() == "full":
+        return FULL_LATENCY_S
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"latency must be seconds or 'full', got {text!r}") from exc
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"latency must be >= 0 seconds, got {text!r}")
+    return v
+
+
+def _device(text: str) -> int | str:
+    return int(text) if text.isdigit() else text
+
+
+def bundled_song() -> Path | None:
+    """The song shipped in stream/assets/music (replayed by a bare `choreograph serve`), if any."""
+    if not BUNDLED_MUSIC.is_dir():
+        return None
+    songs = sorted(p for p in BUNDLED_MUSIC.iterdir() if p.suffix.lower() in AUDIO_EXTS)
+    return songs[0] if songs else None
+
+
+def add_parser(sub: Any) -> None:
+    s = sub.add_parser("serve", help="listen to music and stream a dance over WebSockets",
+                       description="Dance to music as it plays and stream the poses to every subscriber of "
+                                   "ws://HOST:PORT/poses?fps=20|30|60. Without a source option it replays the "
+                                   "bundled song in a loop.")
+    src = s.add_mutually_exclusive_group()
+    src.add_argument("--replay", metavar="FILE", help="replay an audio file as if it were live")
+    src.add_argument("--mic", nargs="?", const="", metavar="DEVICE",
+                     help="listen to an input device (index or name; default: the system's default input)")
+    src.add_argument("--ingest", action="store_true", help="take audio from a publisher on ws://HOST:PORT/ingest")
+    s.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay speed (default 1: real time)")
+    s.add_argument("--loop", action="store_true", help="replay the file over and over as one stream")
+    s.add_argument("--latency", type=latency_arg, default=0.0, metavar="S",
+                   help=f"seconds between hearing the music and sending its pose: 0 (default, live: the engine "
+                        f"predicts the coming window) up to 'full' ({FULL_LATENCY_S:g} s: the same dance as "
+                        f"`choreograph dance`)")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    s.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port)")
+    s.add_argument("--stall", type=float, default=2.0, metavar="S",
+                   help="close a subscriber that reads nothing for S seconds (default 2)")
+    add_engine_args(s)
+    s.set_defaults(func=run_serve)
+
+    d = sub.add_parser("devices", help="list audio input devices", description="List the input devices "
+                       "PortAudio sees (for `serve --mic DEVICE` and `send-audio --mic DEVICE`).")
+    d.set_defaults(func=run_devices)
+
+    a = sub.add_parser("send-audio", help="publish audio to a server started with --ingest",
+                       description="Send a file (at real-time pace) or a microphone to ws://HOST:PORT/ingest.")
+    what = a.add_mutually_exclusive_group(required=True)
+    what.add_argument("file", nargs="?", metavar="FILE", help="audio file to send")
+    what.add_argument("--mic", action="store_true", help="send an input device instead (see --device)")
+    a.add_argument("url", metavar="URL", help="the server's ingest address, e.g. ws://127.0.0.1:8765/ingest")
+    a.add_argument("--device", metavar="DEVICE", help="with --mic: input device index or name (default: system's)")
+    a.add_argument("--speed", type=float, default=1.0, metavar="X", help="file pace (default 1: real time)")
+    a.set_defaults(func=run_send_audio)
+
+
+# ---------------------------------------------------------------------------------------------- serve
+def run_serve(args: argparse.Namespace) -> int:
+    t0 = time.monotonic()
+    if args.speed <= 0:
+        raise ConfigError("--speed must be positive")
+    if args.speed != 1.0 and args.replay is None and (args.mic is not None or args.ingest):
+        raise ConfigError("--speed applies to --replay only")
+    return asyncio.run(_serve(args, t0))
+
+
+async def _serve(args: argparse.Namespace, t0: float) -> int:
+    from .loader import load_all
+    from .server import ChoreoServer, ServerConfig
+    from .sources import MicSource, ReplaySource
+
+    replay = args.replay
+    loop_replay = args.loop
+    if replay is None and args.mic is None and not args.ingest:
+        song = bundled_song()
+        if song is None:
+            raise InputError("no source: give --replay FILE, --mic [DEVICE] or --ingest")
+        replay, loop_replay = str(song), True
+    clock = Clock(args.speed if replay else 1.0)
+    source: Any = None
+    if replay is not None:
+        source = ReplaySource(replay, clock, loop=loop_replay)
+    elif args.mic is not None:
+        source = MicSource(_device(args.mic) if args.mic else None)
+    loaded = await asyncio.to_thread(load_all, args.library, args.models)
+    cfg = ServerConfig(host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall)
+    server = ChoreoServer(loaded, engine_config(args), cfg, clock)
+    try:
+        await server.start()
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    stop = asyncio.Event()
+    _install_signals(stop)
+    print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
+          f"({loaded.index.n_clips} clips, k={args.k}, latency {args.latency:g} s)", flush=True)
+    print(f"  poses    {server.url('/poses?fps=20')}   (fps=20, 30 or 60)", flush=True)
+    if args.ingest:
+        print(f"  ingest   {server.url('/ingest')}   (choreograph send-audio FILE {server.url('/ingest')})")
+    print(f"  health   {server.url('/healthz')}", flush=True)
+    print(f"  metrics  {server.url('/metrics')}", flush=True)
+    if replay is not None:
+        print(f"  source   replay {replay} at {args.speed:g}x{' in a loop' if loop_replay else ''}", flush=True)
+    elif args.mic is not None:
+        print(f"  source   microphone {args.mic or '(default input)'}", flush=True)
+    print("Ctrl-C stops.", flush=True)
+    waiters: list[asyncio.Task[Any]] = [asyncio.create_task(stop.wait())]
+    if source is not None:
+        play = server.play(source)
+        waiters.append(play)
+    try:
+        done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            if task is not waiters[0] and task.exception() is not None:
+                raise task.exception()  # type: ignore[misc]
+        if not stop.is_set() and server.pipeline.streams_started:
+            # the replay ended: let the last frames and the 'ended' status go out, unless stopped first
+            finish = asyncio.create_task(server.pipeline.wait_done(server.pipeline.streams_started))
+            await asyncio.wait([finish, waiters[0]], return_when=asyncio.FIRST_COMPLETED)
+            finish.cancel()
+    finally:
+        for w in waiters:
+            w.cancel()
+        await server.stop()
+    print("choreograph serve: stopped", flush=True)
+    return 0
+
+
+def _install_signals(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    count = {"n": 0}
+
+    def on_signal(signame: str) -> None:
+        count["n"] += 1
+        if count["n"] == 1:
+            print(f"choreograph serve: {signame}: closing subscribers (again to force)", file=sys.stderr, flush=True)
+            stop.set()
+        else:
+            print(f"choreograph serve: {signame} again: exiting now", file=sys.stderr, flush=True)
+            os._exit(130)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, on_signal, sig.name)
+        except (NotImplementedError, RuntimeError):  # not the main thread, or a platform without it
+            pass
+
+
+# ---------------------------------------------------------------------------------------------- devices
+def run_devices(args: argparse.Namespace) -> int:
+    from .sources import input_devices
+
+    devs = input_devices()
+    if not devs:
+        print("no audio input devices found")
+        return 0
+    for d in devs:
+        mark = "*" if d["default"] else " "
+        print(f"{mark} {d['index']:>3}  {d['name']}  ({d['hostapi']}, {d['channels']} ch, {d['sample_rate']:g} Hz)")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- send-audio
+def run_send_audio(args: argparse.Namespace) -> int:
+    if args.speed <= 0:
+        raise ConfigError("--speed must be positive")
+    return asyncio.run(_send(args))
+
+
+async def _send(args: argparse.Namespace) -> int:
+    from .sender import WebSocketSink
+    from .sources import MicSource, ReplaySource
+
+    sink = WebSocketSink(args.url)
+    source: Any = (ReplaySource(args.file, Clock(args.speed)) if args.file
+                   else MicSource(_device(args.device) if args.device else None))
+    stop = asyncio.Event()
+    _install_signals(stop)
+    task = asyncio.create_task(source.run(sink))
+    stopper = asyncio.create_task(stop.wait())
+    t0 = time.monotonic()
+    try:
+        await asyncio.wait([task, stopper], return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stopper.cancel()
+        if not task.done():
+            task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await sink.end()
+    if task.done() and not task.cancelled() and task.exception() is not None:
+        raise task.exception()  # type: ignore[misc]
+    print(f"sent {sink.samples / max(1, sink.fmt.sample_rate if sink.fmt else 1):.1f} s of audio "
+          f"in {time.monotonic() - t0:.1f} s to {args.url}")
+    return 0

@@ -1,0 +1,277 @@
+"""Audio sources: a file replayed as if live, a microphone, and a network publisher; all feed one AudioSink."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection
+from websockets.exceptions import ConnectionClosed
+
+from engine.config import RATES, Rates
+from engine.errors import InputError
+from engine.wire import AudioBlock, AudioEnd, AudioFormat, Status, WireError, from_wire
+
+from .audio_io import load_audio
+from .clock import Clock
+
+log = logging.getLogger(__name__)
+
+PORTAUDIO_HINT = ("the PortAudio library is missing: install the OS package libportaudio2 "
+                  "(Debian/Ubuntu: sudo apt-get install libportaudio2; macOS: brew install portaudio)")
+
+
+class AudioSink(Protocol):
+    """Where every source delivers its audio (the server's Pipeline)."""
+
+    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "") -> int: ...
+
+    async def feed(self, block: np.ndarray) -> None: ...
+
+    async def end(self, lost: bool = False, detail: str = "") -> None: ...
+
+
+class ReplaySource:
+    """A decoded file fed in blocks at real-time pace on ``clock`` (a faster clock replays faster)."""
+
+    kind = "replay"
+
+    def __init__(self, audio: np.ndarray | str | Path, clock: Clock, loop: bool = False, block_s: float = 0.1,
+                 rates: Rates = RATES, name: str = "") -> None:
+        if isinstance(audio, (str, Path)):
+            name = name or Path(audio).name
+            audio = load_audio(audio, rates.sample_rate)
+        self.audio = np.asarray(audio, np.float32).reshape(-1)
+        if self.audio.shape[0] == 0:
+            raise InputError(f"{name or 'replay'}: no samples to replay")
+        self.clock = clock
+        self.loop = loop
+        self.rates = rates
+        self.block = max(1, int(round(block_s * rates.sample_rate)))
+        self.name = name
+        self.overflows = 0
+
+    async def run(self, sink: AudioSink) -> None:
+        sr = self.rates.sample_rate
+        await sink.begin(self.kind, sr, 1, self.name)
+        c0 = self.clock.now()
+        sent = 0
+        try:
+            while True:
+                for s0 in range(0, self.audio.shape[0], self.block):
+                    b = self.audio[s0: s0 + self.block]
+                    await self.clock.sleep_until(c0 + (sent + b.shape[0]) / sr)
+                    await sink.feed(b)
+                    sent += b.shape[0]
+                if not self.loop:
+                    break
+        except asyncio.CancelledError:
+            await asyncio.shield(sink.end(detail="replay stopped"))
+            raise
+        await sink.end(detail="end of file")
+
+
+def import_sounddevice() -> Any:
+    """The sounddevice module, or InputError saying which OS package provides PortAudio."""
+    try:
+        import sounddevice
+    except OSError as exc:
+        raise InputError(f"cannot use audio devices: {PORTAUDIO_HINT} ({exc})") from exc
+    return sounddevice
+
+
+def input_devices() -> list[dict[str, Any]]:
+    """The input devices PortAudio sees: index, name, host API, channels, default sample rate."""
+    sd = import_sounddevice()
+    try:
+        devs = sd.query_devices()
+        apis = sd.query_hostapis()
+        default_in = sd.default.device[0]
+    except Exception as exc:  # PortAudio errors are plain Exceptions with a message
+        raise InputError(f"cannot list audio devices: {exc}") from exc
+    return [{"index": i, "name": d["name"], "hostapi": apis[d["hostapi"]]["name"],
+             "channels": int(d["max_input_channels"]), "sample_rate": float(d["default_samplerate"]),
+             "default": i == default_in}
+            for i, d in enumerate(devs) if d["max_input_channels"] > 0]
+
+
+class MicSource:
+    """A sounddevice InputStream. Its callback (a PortAudio thread) only copies each block into a bounded
+    queue through ``loop.call_soon_threadsafe``; a full queue drops the block and counts an overflow, as
+    does PortAudio's own input-overflow flag. No block for ``lost_after_s`` ends the stream as lost; the
+    next block begins a new one.
+
+    ``stream_factory`` replaces ``sounddevice.InputStream`` (tests pass a fake with the same interface).
+    """
+
+    kind = "mic"
+
+    def __init__(self, device: int | str | None = None, sample_rate: int | None = None, channels: int = 1,
+                 block_s: float = 0.05, queue_blocks: int = 64, lost_after_s: float = 2.0,
+                 stream_factory: Callable[..., Any] | None = None) -> None:
+        self.device = device
+        self.sample_rate = sample_rate
+        self.channels = channels
+        self.block_s = block_s
+        self.queue_blocks = queue_blocks
+        self.lost_after_s = lost_after_s
+        self.stream_factory = stream_factory
+        self.overflows = 0
+        self.blocks = 0
+        self._q: deque[np.ndarray | None] = deque()
+        self._wake = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def _open(self) -> tuple[Any, int]:
+        factory = self.stream_factory
+        rate = self.sample_rate
+        if factory is None:
+            sd = import_sounddevice()
+            factory = sd.InputStream
+            if rate is None:
+                try:
+                    rate = int(sd.query_devices(self.device, "input")["default_samplerate"])
+                except Exception as exc:
+                    raise InputError(f"no usable input device {self.device!r}: {exc}") from exc
+        rate = rate or 48_000
+        try:
+            stream = factory(device=self.device, channels=self.channels, samplerate=rate,
+                             blocksize=max(1, int(rate * self.block_s)), dtype="float32", callback=self.callback)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(f"cannot open input device {self.device!r}: {exc}") from exc
+        return stream, rate
+
+    def callback(self, indata: np.ndarray, frames: int, time_info: Any, status: Any) -> None:
+        """The PortAudio callback: copy, hand to the event loop, nothing else."""
+        loop = self._loop
+        if loop is None:
+            return
+        overflow = bool(getattr(status, "input_overflow", False))
+        try:
+            loop.call_soon_threadsafe(self._put, indata.copy(), overflow)
+        except RuntimeError:  # the loop closed while the device was still running
+            pass
+
+    def _put(self, block: np.ndarray, overflow: bool) -> None:
+        if overflow:
+            self.overflows += 1
+        if len(self._q) >= self.queue_blocks:
+            self.overflows += 1
+            return
+        self._q.append(block)
+        self._wake.set()
+
+    def stop(self) -> None:
+        """Finish after the blocks already delivered (call on the event loop)."""
+        self._q.append(None)
+        self._wake.set()
+
+    async def _next(self, timeout: float | None) -> np.ndarray | None:
+        while not self._q:
+            self._wake.clear()
+            await asyncio.wait_for(self._wake.wait(), timeout)
+        return self._q.popleft()
+
+    async def run(self, sink: AudioSink) -> None:
+        self._loop = asyncio.get_running_loop()
+        stream, rate = self._open()
+        stream.start()
+        streaming = False
+        reported = 0
+        try:
+            while True:
+                try:
+                    block = await self._next(self.lost_after_s if streaming else None)
+                except TimeoutError:
+                    await sink.end(lost=True, detail=f"no audio from the device for {self.lost_after_s:g} s")
+                    streaming = False
+                    continue
+                if block is None:
+                    break
+                if not streaming:
+                    await sink.begin(self.kind, rate, self.channels, str(self.device or "default input"))
+                    streaming = True
+                self.blocks += 1
+                await sink.feed(block)
+                if self.overflows > reported:
+                    log.warning("microphone input overflow: %d block(s) lost so far", self.overflows)
+                    reported = self.overflows
+        finally:
+            try:
+                stream.stop()
+                stream.close()
+            finally:
+                if streaming:
+                    await asyncio.shield(sink.end(detail="microphone stopped"))
+
+
+CLOSE_BUSY = 1013
+CLOSE_PROTOCOL = 1002
+
+
+class IngestGate:
+    """Accepts one publisher at a time on /ingest: a format header, then PCM blocks, then ``end``.
+
+    A second publisher is closed with 1013 (try again later); a malformed message closes with 1002 and
+    ends the stream as lost, as does a disconnect without ``end``.
+    """
+
+    kind = "ingest"
+
+    def __init__(self, sink: AudioSink, format_timeout_s: float = 10.0) -> None:
+        self.sink = sink
+        self.format_timeout_s = format_timeout_s
+        self.publisher: ServerConnection | None = None
+        self.overflows = 0
+        self.publishers_total = 0
+
+    async def handle(self, ws: ServerConnection) -> None:
+        if self.publisher is not None:
+            await ws.close(CLOSE_BUSY, "another publisher is connected")
+            return
+        self.publisher = ws
+        self.publishers_total += 1
+        try:
+            await self._publish(ws)
+        finally:
+            self.publisher = None
+
+    async def _publish(self, ws: ServerConnection) -> None:
+        try:
+            first = await asyncio.wait_for(ws.recv(), self.format_timeout_s)
+            fmt = from_wire(first)
+            if not isinstance(fmt, AudioFormat):
+                raise WireError(f"the first message must be a format header, got {fmt.TYPE}")
+        except (TimeoutError, WireError, ConnectionClosed) as exc:
+            log.warning("publisher %s rejected: %s", ws.remote_address, exc or "no format header in time")
+            await ws.close(CLOSE_PROTOCOL, str(exc)[:120] or "no format header")
+            return
+        sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name)
+        await ws.send(Status(state="started", stream=sid, detail="publishing").to_wire())
+        lost, detail = True, "publisher disconnected"
+        try:
+            async for data in ws:
+                msg = from_wire(data)
+                if isinstance(msg, AudioBlock):
+                    await self.sink.feed(fmt.decode(msg.data))
+                elif isinstance(msg, AudioEnd):
+                    lost, detail = False, msg.detail or "publisher ended"
+                    break
+                else:
+                    raise WireError(f"unexpected {msg.TYPE} message from a publisher")
+        except WireError as exc:
+            detail = f"bad message: {exc}"
+            await ws.close(CLOSE_PROTOCOL, str(exc)[:120])
+        except ConnectionClosed:
+            pass
+        finally:
+            await asyncio.shield(self.sink.end(lost=lost, detail=detail))
+        if not lost:
+            await ws.close(1000, "stream ended")
