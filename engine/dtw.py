@@ -12,38 +12,46 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-# Serial by default: a parallel numba region leaves spinning worker threads that slow the torch
-# inference sharing the same cores (measured: 5-10x slower model calls right after a parallel DTW).
-PARALLEL = False
+# Serial on purpose: a parallel numba region left spinning worker threads that slowed the torch
+# inference sharing the cores 5-10x; the serial kernel with reused scratch rows takes ~3 ms for K=512.
 STEPS = np.array([[1, 1], [1, 2], [2, 1]], dtype=np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
-def _one(q: np.ndarray, d: np.ndarray, pos: np.ndarray) -> tuple[float, int, int]:
+def _one(q: np.ndarray, d: np.ndarray, pos: np.ndarray, acc: np.ndarray, step: np.ndarray) -> tuple[float, int, int]:
+    """One alignment. acc: (3, M) scratch rows (n, n-1, n-2 cyclically); step: (N, M) int8 scratch."""
     n_q, n_d = q.shape[0], d.shape[0]
     inf = np.inf
-    acc = np.full((n_q + 2, n_d + 2), inf)
-    step = np.zeros((n_q, n_d), np.int8)
     for m in range(n_d):
-        acc[2, m + 2] = abs(q[0] - d[m])
+        acc[0, m] = abs(q[0] - d[m])
+        acc[1, m] = inf
+        acc[2, m] = inf
     for n in range(1, n_q):
+        cur, p1, p2 = n % 3, (n - 1) % 3, (n - 2) % 3
+        qn = q[n]
+        acc[cur, 0] = inf
         for m in range(n_d):
-            c = abs(q[n] - d[m])
-            best = acc[n + 1, m + 1]  # (1, 1)
+            c = abs(qn - d[m])
+            best = inf
             s = 0
-            v = acc[n + 1, m]  # (1, 2)
-            if v < best:
-                best, s = v, 1
-            v = acc[n, m + 1]  # (2, 1)
-            if v < best:
-                best, s = v, 2
-            acc[n + 2, m + 2] = best + c
+            if m >= 1:
+                best = acc[p1, m - 1]  # (1, 1)
+                if m >= 2:
+                    v = acc[p1, m - 2]  # (1, 2)
+                    if v < best:
+                        best, s = v, 1
+                if n >= 2:
+                    v = acc[p2, m - 1]  # (2, 1)
+                    if v < best:
+                        best, s = v, 2
+            acc[cur, m] = best + c
             step[n, m] = s
+    last = (n_q - 1) % 3
     end = 0
-    cost = acc[n_q + 1, 2]
+    cost = acc[last, 0]
     for m in range(1, n_d):
-        if acc[n_q + 1, m + 2] < cost:
-            cost, end = acc[n_q + 1, m + 2], m
+        if acc[last, m] < cost:
+            cost, end = acc[last, m], m
     # backtrack; rows skipped by a (2, 1) step get the midpoint of their neighbours
     for i in range(n_q):
         pos[i] = -1.0
@@ -63,14 +71,15 @@ def _one(q: np.ndarray, d: np.ndarray, pos: np.ndarray) -> tuple[float, int, int
     for i in range(1, n_q - 1):
         if pos[i] < 0:
             pos[i] = 0.5 * (pos[i - 1] + pos[i + 1])
-    start = int(pos[0])
-    return cost, start, end
+    return cost, int(pos[0]), end
 
 
-@numba.njit(cache=True, parallel=PARALLEL, nogil=True)
+@numba.njit(cache=True, nogil=True)
 def _batch(q: np.ndarray, d: np.ndarray, cost: np.ndarray, start: np.ndarray, end: np.ndarray, pos: np.ndarray) -> None:
-    for k in numba.prange(d.shape[0]):
-        c, s, e = _one(q, d[k], pos[k])
+    acc = np.empty((3, d.shape[1]))
+    step = np.zeros((q.shape[0], d.shape[1]), np.int8)
+    for k in range(d.shape[0]):
+        c, s, e = _one(q, d[k], pos[k], acc, step)
         cost[k] = c
         start[k] = s
         end[k] = e

@@ -1,0 +1,111 @@
+"""Engine benchmarks: per-step time at K=512, batched DTW vs a librosa loop, and `choreograph dance` wall time.
+
+Prints one JSON line per measurement. Machines here are shared and noisy: medians and ratios
+measured in the same run are what to compare.
+
+    python bench/bench_engine.py [--library LIB] [--models DIR] [--k 512] [--steps 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import librosa
+import numpy as np
+import soundfile as sf
+
+from engine.choreographer import EngineConfig
+from engine.dtw import STEPS, subsequence_dtw_batch
+from engine.features import LogMel
+from engine.music import MelWindows
+from stream.audio_io import load_audio
+from stream.loader import load_all
+
+MUSIC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "music"
+SONGS = ["Kevin_MacLeod_-_P_I_Tchaikovsky_Dance_of_the_Sugar_Plum_Fairy.hq.ogg", "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"]
+
+
+def emit(**kw: object) -> None:
+    print(json.dumps(kw), flush=True)
+
+
+def bench_steps(args: argparse.Namespace) -> None:
+    loaded = load_all(args.library, args.models)
+    audio = load_audio(MUSIC / SONGS[1], loaded.library.rates.sample_rate)
+    wins = MelWindows(loaded.library.rates)
+    wins.extend(LogMel(loaded.library.rates).offline(audio))
+    wins.close()
+    chor = loaded.engine(EngineConfig(k=args.k))
+    for t in range(3):  # warm-up (JIT, first inference)
+        chor.step(wins.window(t))
+    chor.reset()
+    times = []
+    for t in range(args.steps):
+        t0 = time.perf_counter()
+        chor.step(wins.window(t))
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1000
+    emit(bench="engine_step", k=chor.k, steps=len(ms), median_ms=round(float(np.median(ms)), 2),
+         p99_ms=round(float(np.percentile(ms, 99)), 2), max_ms=round(float(ms.max()), 2),
+         target_median_ms=40, target_p99_ms=120)
+    # DTW: the batched kernel against looping librosa over the same K candidates
+    rng = np.random.default_rng(0)
+    q = chor.models.music_density(wins.window(5)[None])[0].astype(np.float64)
+    idx = rng.choice(chor.index.n_clips, size=chor.k, replace=False)
+    src = chor.index.density[idx].astype(np.float64)
+    subsequence_dtw_batch(q, src)
+    bt = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        subsequence_dtw_batch(q, src)
+        bt.append(time.perf_counter() - t0)
+    lt = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for k in range(src.shape[0]):
+            librosa.sequence.dtw(C=np.abs(q[:, None] - src[k][None, :]), subseq=True, step_sizes_sigma=STEPS)
+        lt.append(time.perf_counter() - t0)
+    emit(bench="dtw_batch_vs_librosa", k=int(src.shape[0]), batched_median_ms=round(1000 * float(np.median(bt)), 2),
+         librosa_loop_median_ms=round(1000 * float(np.median(lt)), 1), speedup=round(float(np.median(lt) / np.median(bt)), 1),
+         target_speedup=20)
+
+
+def bench_dance(args: argparse.Namespace) -> None:
+    rate = 44100
+    parts = [librosa.load(str(MUSIC / s), sr=rate, mono=True)[0] for s in SONGS]
+    song = np.concatenate(parts)[: 180 * rate]
+    with tempfile.TemporaryDirectory() as d:
+        wav = Path(d) / "three_minutes.wav"
+        sf.write(wav, song, rate)
+        cmd = [sys.executable, "-m", "stream.cli", "dance", str(wav), "-o", str(Path(d) / "out.npz"), "--k", str(args.k)]
+        if args.library:
+            cmd += ["--library", args.library]
+        if args.models:
+            cmd += ["--models", args.models]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+    emit(bench="dance_3min", seconds_of_music=round(len(song) / rate, 1), wall_s=round(wall, 2), target_wall_s=15)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--library")
+    p.add_argument("--models")
+    p.add_argument("--k", type=int, default=512)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--skip-dance", action="store_true")
+    args = p.parse_args()
+    bench_steps(args)
+    if not args.skip_dance:
+        bench_dance(args)
+
+
+if __name__ == "__main__":
+    main()
