@@ -9,39 +9,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .clipindex import ClipIndex
-from .config import RATES, Rates
+from .config import RATES, VARIANTS, EngineConfig, Rates
 from .dtw import subsequence_dtw_batch
-from .errors import ConfigError
 from .models.bundle import ModelBundle
 from .models.warper import sample_frames
 
+__all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment"]
+
 log = logging.getLogger(__name__)
-
-VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    """Selection size, node-cost weights (eq. 4), blending and root handling."""
-
-    k: int = 512
-    lambda_s: float = 1.0  # style cost L_S (eq. 5)
-    lambda_c: float = 1.0  # action completeness L_C (eq. 6)
-    lambda_t: float = 2.0  # transition L_T (eq. 7), metres over all joints
-    lambda_cs: float = 1.0  # selection, eq. (1) style distance
-    lambda_b: float = 0.1  # selection, eq. (1) beat-count term
-    blend_frames: int = 6  # linear cross-fade after a switch of segment
-    root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
-    variant: str = "choreograph"
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
-        if self.k < 1:
-            raise ConfigError("k must be at least 1")
-        if self.blend_frames < 0:
-            raise ConfigError("blend_frames must be >= 0")
 
 
 @dataclass
@@ -79,6 +54,7 @@ class _Chosen:
     last_local: np.ndarray  # (J, 3) last frame after rotation
     last_beat: int  # last beat frame in node (0..19) or -20 when none
     root_vel: np.ndarray  # (3,) last horizontal velocity (output frame)
+    last_height: float  # root height of the last frame (metres)
 
 
 def yaw_matrix(theta: np.ndarray) -> np.ndarray:
@@ -243,11 +219,14 @@ class Choreographer:
         p = seg.pos[k, frames]
         c = int(seg.clips[k])
         src_root = sample_frames(self.index.root[c], p)
-        before = sample_frames(self.index.root[c], np.array([max(p[0] - 1.0, 0.0)]))[0]
+        # the step into the node's first frame follows the warp: from the segment's previous frame
+        prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
+        before = sample_frames(self.index.root[c], np.array([max(prev_p, 0.0)]))[0]
         vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (20, 3)
         rot = yaw_matrix(np.array(yaw))
         local = local @ rot.T
         vel = vel @ rot.T
+        height = src_root[:, 1].copy()
         cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
         if prev is not None and not cont and self.cfg.blend_frames > 0:
             b = min(self.cfg.blend_frames, n)
@@ -256,19 +235,23 @@ class Choreographer:
                 pk = np.array([prev.k])
                 old = self._frames(prev.seg, pk, ((prev.a + 1) * n + np.arange(b))[None])[0]
                 old = old @ yaw_matrix(np.array(prev.yaw)).T
+                old_p = prev.seg.pos[prev.k, (prev.a + 1) * n + np.arange(b)]
+                old_h = sample_frames(self.index.root[int(prev.seg.clips[prev.k])], old_p)[:, 1]
             else:
                 old = np.repeat(prev.last_local[None], b, axis=0)
+                old_h = np.full(b, prev.last_height)
             local[:b] = old * (1 - w[..., None]) + local[:b] * w[..., None]
+            height[:b] = old_h * (1 - w[:, 0]) + height[:b] * w[:, 0]
             vel[:b, [0, 2]] = prev.root_vel[[0, 2]] * (1 - w) + vel[:b, [0, 2]] * w
         root = np.empty((n, 3))
         pos = self._root_pos.copy()
         for i in range(n):
             pos[[0, 2]] = pos[[0, 2]] * self._leak + vel[i, [0, 2]]
-            pos[1] = src_root[i, 1]
+            pos[1] = height[i]
             root[i] = pos
         self._root_pos = pos
         mask = self._beat_masks(seg, kk, a)[0]
         beats = np.flatnonzero(mask)
         last = int(beats[-1]) if beats.size else -n
-        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy())
+        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]))
         return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand)

@@ -1,4 +1,4 @@
-"""The one place that defines sample rate, hop, window and feature frame rates."""
+"""The one place that defines sample rate, hop, window and feature frame rates, and engine settings."""
 
 from __future__ import annotations
 
@@ -89,3 +89,30 @@ class Rates:
 
 
 RATES = Rates()
+
+
+VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Selection size, node-cost weights (eq. 4), blending and root handling."""
+
+    k: int = 512
+    lambda_s: float = 1.0  # style cost L_S (eq. 5)
+    lambda_c: float = 1.0  # action completeness L_C (eq. 6)
+    lambda_t: float = 2.0  # transition L_T (eq. 7), metres over all joints
+    lambda_cs: float = 1.0  # selection, eq. (1) style distance
+    lambda_b: float = 0.1  # selection, eq. (1) beat-count term
+    blend_frames: int = 6  # linear cross-fade after a switch of segment
+    root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
+    variant: str = "choreograph"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.k < 1:
+            raise ConfigError("k must be at least 1")
+        if self.blend_frames < 0:
+            raise ConfigError("blend_frames must be >= 0")

@@ -24,7 +24,7 @@ class DanceResult:
     fps: int
     nodes: list[Node]
     duration_s: float
-    padded: bool
+    padded: bool  # the music was shorter than one 4-s window and was padded
 
     @property
     def boundaries(self) -> np.ndarray:
@@ -76,4 +76,4 @@ def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
     world = np.concatenate([nd.world for nd in nodes])[:n_frames]
     root = np.concatenate([nd.root for nd in nodes])[:n_frames]
     return DanceResult(world.astype(np.float32), root.astype(np.float32), r.motion_fps, nodes, duration_s,
-                       padded=mel.shape[0] < (n_nodes - 1 + r.window_seconds) * r.mel_fps)
+                       padded=mel.shape[0] < r.window_mel)

@@ -12,7 +12,7 @@ from scipy.signal import find_peaks
 from .config import RATES, Rates
 
 # Bumped whenever a change alters stored features (beats, onsets, mel); part of the library fingerprint.
-FEATURES_VERSION = 2
+FEATURES_VERSION = 3
 
 # Log-mel values are decibels of mel power of float audio in [-1, 1], clamped to this range.
 DB_MIN = -100.0
@@ -80,15 +80,23 @@ def onset_strength(mel_db: np.ndarray, rates: Rates = RATES) -> np.ndarray:
 def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0) -> tuple[float, np.ndarray]:
     """librosa beat tracking on an onset envelope at mel rate.
 
-    Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty). Beats are not
-    trimmed at the ends (librosa's ``trim=True`` dropped the last 20 s of some loud songs here).
+    Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty). librosa's own edge
+    trimming (``trim=True``) dropped the last 20 s of beats of some loud songs here, so beats are
+    tracked untrimmed and only leading/trailing beats with little onset under them (below a quarter
+    of the median beat's onset strength, e.g. in silence before the music starts) are removed.
     """
     if onset.shape[0] < 2 or not np.any(onset > 0):
         return 0.0, np.zeros(0)
     tempo, frames = librosa.beat.beat_track(onset_envelope=onset, sr=rates.sample_rate,
                                             hop_length=rates.mel_hop, start_bpm=start_bpm, units="frames",
                                             trim=False)
-    return float(np.atleast_1d(tempo)[0]), np.asarray(frames, dtype=np.float64) / rates.mel_fps
+    frames = np.asarray(frames, dtype=np.int64)
+    if frames.size:
+        lo, hi = np.maximum(frames - 2, 0), np.minimum(frames + 3, onset.shape[0])
+        strength = np.array([onset[a:b].max() for a, b in zip(lo, hi, strict=True)])
+        strong = np.flatnonzero(strength >= 0.25 * np.median(strength))
+        frames = frames[strong[0]: strong[-1] + 1] if strong.size else frames[:0]
+    return float(np.atleast_1d(tempo)[0]), frames.astype(np.float64) / rates.mel_fps
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,7 @@ class Hello(_Wire):
     skeleton: str = ""
     source: str = ""
     stream: int = 0
+    epoch_t0: float = 0.0  # the current stream's music time 0 as Unix time (0: no stream)
     units: str = "metres"
     up: str = "y"
     handedness: str = "right"
@@ -98,7 +99,8 @@ class Hello(_Wire):
                 "skeleton": {"name": self.skeleton, "joint_names": list(self.joint_names),
                              "parents": list(self.parents), "rest_offsets": pack_array(self.rest_offsets)},
                 "units": self.units, "axes": {"up": self.up, "handedness": self.handedness},
-                "latency_s": self.latency_s, "state": self.state, "source": self.source, "stream": self.stream}
+                "latency_s": self.latency_s, "state": self.state, "source": self.source, "stream": self.stream,
+                "epoch_t0": self.epoch_t0}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Hello:
@@ -112,6 +114,7 @@ class Hello(_Wire):
                        rest_offsets=offsets, latency_s=float(_field(d, "latency_s", (int, float), "hello")),
                        state=str(d.get("state", "")), skeleton=str(sk.get("name", "")),
                        source=str(d.get("source", "")), stream=int(d.get("stream", 0)),
+                       epoch_t0=float(d.get("epoch_t0", 0.0)),
                        units=str(_field(d, "units", str, "hello")), up=str(axes["up"]),
                        handedness=str(axes["handedness"]), version=int(d["v"]))
         except (KeyError, TypeError, ValueError) as exc:
@@ -187,6 +190,7 @@ class AudioFormat(_Wire):
     channels: int = 1
     dtype: str = "f32le"  # interleaved little-endian samples: f32le or s16le
     name: str = ""  # what is playing, for logs
+    duration_s: float | None = None  # the stream's length when the publisher knows it (a file)
     version: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
@@ -211,13 +215,14 @@ class AudioFormat(_Wire):
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "sample_rate": self.sample_rate, "channels": self.channels,
-                "dtype": self.dtype, "name": self.name}
+                "dtype": self.dtype, "name": self.name, "duration_s": self.duration_s}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AudioFormat:
         return cls(sample_rate=int(_field(d, "sample_rate", int, "format")),
                    channels=int(_field(d, "channels", int, "format")), dtype=str(_field(d, "dtype", str, "format")),
-                   name=str(d.get("name", "")), version=int(d["v"]))
+                   name=str(d.get("name", "")),
+                   duration_s=None if d.get("duration_s") is None else float(d["duration_s"]), version=int(d["v"]))
 
 
 @dataclass(frozen=True)

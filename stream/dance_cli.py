@@ -9,18 +9,17 @@ import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from engine.choreographer import VARIANTS, EngineConfig
-from engine.dance import DanceResult, dance_offline
+from engine.config import VARIANTS, EngineConfig
 from engine.errors import InputError
-from engine.features import LogMel
 
-from .audio_io import load_audio
-from .loader import Loaded, load_all
-from .progress import Progress
+if TYPE_CHECKING:  # the heavy imports (torch, librosa, numba) wait until a command runs
+    import numpy as np
+
+    from engine.dance import DanceResult
+
+    from .loader import Loaded
 
 log = logging.getLogger(__name__)
 OUTPUT_KINDS = (".bvh", ".npz", ".json")
@@ -56,6 +55,8 @@ def engine_config(args: argparse.Namespace, variant: str | None = None) -> Engin
 
 def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
     """Decode, analyse and dance one file."""
+    from .audio_io import load_audio
+
     return choreograph_audio(loaded, load_audio(music, loaded.library.rates.sample_rate), cfg, str(music), progress)
 
 
@@ -63,6 +64,13 @@ def choreograph_audio(
     loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music", progress: bool = True
 ) -> DanceResult:
     """Analyse and dance mono audio (N,) at the library's sample rate."""
+    import numpy as np
+
+    from engine.dance import dance_offline
+    from engine.features import LogMel
+
+    from .progress import Progress
+
     rates = loaded.library.rates
     duration = audio.shape[0] / rates.sample_rate
     if audio.shape[0] == 0:
@@ -102,6 +110,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
     """Write by extension: .npz (positions, root, fps, joint names, nodes), .json, .bvh."""
+    import numpy as np
+
     lib = loaded.library
     names = [lib.names[p] for p in loaded.index.clip_perf]
     table = res.node_table(names, loaded.index.clip_start)
@@ -146,6 +156,8 @@ def run_dance(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.suffix.lower() not in OUTPUT_KINDS:
         raise InputError(f"{out}: unknown output type; use one of {', '.join(OUTPUT_KINDS)}")
+    from .loader import load_all
+
     t0 = time.monotonic()
     loaded = load_all(args.library, args.models)
     res = choreograph_file(loaded, args.music, engine_config(args))

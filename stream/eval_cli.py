@@ -8,20 +8,19 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from engine.choreographer import VARIANTS
-from engine.dance_eval import Piece, variant_row
+from engine.config import VARIANTS
 from engine.errors import InputError
-from engine.evaluation import evaluate_models
-from engine.features import LogMel, music_beats, onset_strength
-from engine.training.data import Split, split_by_performance
 
-from .audio_io import load_audio
-from .dance_cli import add_engine_args, choreograph_audio, engine_config
-from .loader import Loaded, load_all
+from .dance_cli import add_engine_args, engine_config
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from engine.training.data import Split
+
+    from .loader import Loaded
 
 log = logging.getLogger(__name__)
 COLUMNS = ("motion2audio", "audio2motion", "beat_align_score", "fpd", "fmd", "fid_k", "diversity",
@@ -47,6 +46,8 @@ def add_parser(sub: Any) -> None:
 
 
 def model_split(loaded: Loaded) -> Split:
+    from engine.training.data import Split, split_by_performance
+
     meta = loaded.models.meta or {}
     if "split" in meta:
         return Split.from_json(meta["split"])
@@ -68,10 +69,16 @@ def print_table(rows: dict[str, dict[str, float]]) -> None:
 
 
 def _music_beats(audio_mel: np.ndarray) -> np.ndarray:
+    from engine.features import music_beats, onset_strength
+
     return music_beats(onset_strength(audio_mel))[1]
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from engine.evaluation import evaluate_models
+
+    from .loader import load_all
+
     loaded = load_all(args.library, args.models)
     if args.what == "models":
         t0 = time.monotonic()
@@ -85,6 +92,13 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_dance_eval(loaded: Loaded, args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from engine.dance_eval import Piece, variant_row
+    from engine.features import LogMel
+
+    from .audio_io import load_audio
+    from .dance_cli import choreograph_audio
     from .importers.dwm import import_dwm
 
     lib = loaded.library

@@ -34,25 +34,43 @@ class Timeline:
     def __init__(self, rates: Rates = RATES) -> None:
         self.rates = rates
         self.nodes: dict[int, NodeFrames] = {}
-        self.duration_s: float | None = None
+        self.duration_s: float | None = None  # the stream's length once its audio ended
+        self.expected_s: float | None = None  # the length the source announced (a file's), if any
+        self.complete = False  # every node of the stream has been chosen
         self._changed = asyncio.Event()
 
     def add(self, node: NodeFrames) -> None:
         self.nodes[node.t] = node
         self._notify()
 
+    def expect(self, duration_s: float) -> None:
+        """The source knows the stream's length in advance: no frame past it is sent."""
+        self.expected_s = duration_s
+        self._notify()
+
     def end(self, duration_s: float) -> None:
+        """The audio ended after ``duration_s`` seconds."""
         self.duration_s = duration_s
         self._notify()
 
+    def finish(self) -> None:
+        """The engine chose the stream's last node."""
+        self.complete = True
+        self._notify()
+
     def n_frames(self, fps: int) -> int | None:
-        """Frames of the whole stream at ``fps`` once it has ended (the length of `choreograph dance`)."""
-        return None if self.duration_s is None else n_output_frames(self.duration_s, fps)
+        """Frames of the stream at ``fps`` (the length of `choreograph dance`), once known.
+
+        Before the audio ends that is only known when the source announced it. At low latency a
+        stream that ends unannounced (a microphone, a publisher without a length) may have sent up to
+        the music clock's lead of frames past its end."""
+        d = self.duration_s if self.duration_s is not None else self.expected_s
+        return None if d is None else n_output_frames(d, fps)
 
     async def wait_node(self, t: int) -> bool:
-        """Wait for node t; False when the stream ended without it."""
+        """Wait for node t; False when the stream was completed without it."""
         while t not in self.nodes:
-            if self.duration_s is not None:
+            if self.complete:
                 return False
             ev = self._changed
             await ev.wait()
@@ -154,16 +172,25 @@ class Pipeline:
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
         self._streams: dict[int, Stream] = {}
+        self.stopped = False  # after ``stop`` the sink ignores everything
 
     # ------------------------------------------------------------------ the sink
-    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "") -> int:
-        """A new stream starts at music time 0 (ends the current one first, if any)."""
+    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "",
+                    expected_s: float | None = None) -> int:
+        """A new stream starts at music time 0 (ends the current one first, if any).
+
+        ``expected_s``: the stream's length when the source knows it (a file), so that no frame past
+        the end goes out even at latency 0."""
+        if self.stopped:
+            return 0
         if self.current is not None:
             await self.end(detail="replaced by a new stream")
         self.streams_started += 1
         info = StreamInfo(self.streams_started, kind, name)
         self.current = Stream(info, self.clock, sample_rate, channels, self.rates)
         self._streams[info.id] = self.current
+        if expected_s is not None:
+            self.current.timeline.expect(expected_s)
         for old in [k for k in self._streams if k <= info.id - 8]:
             del self._streams[old]
         log.info("stream %d from %s%s: %d Hz, %d channel(s)", info.id, kind, f" ({name})" if name else "",
@@ -174,6 +201,8 @@ class Pipeline:
     async def feed(self, block: np.ndarray) -> None:
         """Samples of the current stream, in its format, as they arrive."""
         s = self.current
+        if self.stopped:
+            return
         if s is None:
             raise InputError("audio before the stream began")
         mono = s.converter.convert(block)
@@ -186,13 +215,15 @@ class Pipeline:
     async def end(self, lost: bool = False, detail: str = "") -> None:
         """The current stream ended (``lost``: it vanished without saying so)."""
         s = self.current
-        if s is None:
+        if s is None or self.stopped:
             return
         self.current = None
         hops = s.scheduler.feed(s.converter.flush())
         hops.append(s.scheduler.finish())
-        s.music.advance(s.scheduler.samples / self.rates.sample_rate)
+        duration = s.scheduler.samples / self.rates.sample_rate
+        s.music.advance(duration)
         s.music.end()
+        s.timeline.end(duration)
         for hop in hops:
             await self.jobs.put((s, hop))
         await self.jobs.put(_End(s, lost, detail))
@@ -213,6 +244,8 @@ class Pipeline:
                 await self._do(job)
             except Exception:  # an engine bug must not stop the server: log it, keep serving
                 log.exception("engine failed on %s", type(job).__name__)
+                if isinstance(job, tuple) and job[1].last:
+                    job[0].timeline.finish()  # let the stream end with the nodes it has
 
     async def _do(self, job: _Job) -> None:
         if isinstance(job, _Begin):
@@ -239,6 +272,7 @@ class Pipeline:
             s.timeline.add(node)
         if res.duration_s is not None:
             s.timeline.end(res.duration_s)
+            s.timeline.finish()
 
     async def _finish(self, job: _End) -> None:
         s = job.stream
@@ -261,14 +295,16 @@ class Pipeline:
                 break
             t = (i * n // fps) // n
             if not await s.timeline.wait_node(t):
-                total = s.timeline.n_frames(fps)
-                if total is None or i >= total:
-                    break
+                break
             tau = i / fps
             await s.music.wait_until(tau + self.latency_s)
-            pos, beat = s.timeline.sample(i, fps)
-            group.publish(Pose(seq=group.seq, t=tau, sent=time.time(), positions=pos, frame=i, stream=s.id,
-                               beat=beat))
+            total = s.timeline.n_frames(fps)
+            if total is not None and i >= total:  # the audio ended while this frame waited
+                break
+            if group.subs:
+                pos, beat = s.timeline.sample(i, fps)
+                group.publish(Pose(seq=group.seq, t=tau, sent=time.time(), positions=pos, frame=i, stream=s.id,
+                                   beat=beat))
             group.seq += 1
             i += 1
             if s.progress.get(fps) != t:
@@ -300,6 +336,7 @@ class Pipeline:
 
     async def stop(self) -> None:
         """Cancel the engine task and every pacer (the server is shutting down)."""
+        self.stopped = True
         tasks = [t for t in (self._task,) if t is not None]
         for s in (self.playing, self.current):
             if s is not None:

@@ -32,14 +32,16 @@ class WebSocketSink:
         self.samples = 0
         self.stream_ids: list[int] = []
 
-    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "") -> int:
+    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "",
+                    expected_s: float | None = None) -> int:
         if self.ws is not None:
             await self.end(detail="new stream")
         try:
             self.ws = await connect(self.url, compression=None, open_timeout=self.open_timeout_s, max_size=2 ** 22)
         except (OSError, InvalidStatus, TimeoutError) as exc:
             raise InputError(f"cannot publish to {self.url}: {exc}") from exc
-        self.fmt = AudioFormat(sample_rate=sample_rate, channels=channels, dtype="f32le", name=name or kind)
+        self.fmt = AudioFormat(sample_rate=sample_rate, channels=channels, dtype="f32le", name=name or kind,
+                               duration_s=expected_s)
         await self.ws.send(self.fmt.to_wire())
         try:
             reply = from_wire(await asyncio.wait_for(self.ws.recv(), self.open_timeout_s))

@@ -122,7 +122,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
     stop = asyncio.Event()
-    _install_signals(stop)
+    sigs = _install_signals(stop)
     print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
           f"({loaded.index.n_clips} clips, k={args.k}, latency {args.latency:g} s)", flush=True)
     print(f"  poses    {server.url('/poses?fps=20')}   (fps=20, 30 or 60)", flush=True)
@@ -153,11 +153,13 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         for w in waiters:
             w.cancel()
         await server.stop()
+        _remove_signals(sigs)
     print("choreograph serve: stopped", flush=True)
     return 0
 
 
-def _install_signals(stop: asyncio.Event) -> None:
+def _install_signals(stop: asyncio.Event) -> list[signal.Signals]:
+    """SIGINT/SIGTERM set ``stop``; a second one exits at once. Returns the signals to remove later."""
     loop = asyncio.get_running_loop()
     count = {"n": 0}
 
@@ -170,11 +172,20 @@ def _install_signals(stop: asyncio.Event) -> None:
             print(f"choreograph serve: {signame} again: exiting now", file=sys.stderr, flush=True)
             os._exit(130)
 
+    installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, on_signal, sig.name)
-        except (NotImplementedError, RuntimeError):  # not the main thread, or a platform without it
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or no such support
             pass
+    return installed
+
+
+def _remove_signals(sigs: list[signal.Signals]) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in sigs:
+        loop.remove_signal_handler(sig)
 
 
 # ---------------------------------------------------------------------------------------------- devices
@@ -206,7 +217,7 @@ async def _send(args: argparse.Namespace) -> int:
     source: Any = (ReplaySource(args.file, Clock(args.speed)) if args.file
                    else MicSource(_device(args.device) if args.device else None))
     stop = asyncio.Event()
-    _install_signals(stop)
+    sigs = _install_signals(stop)
     task = asyncio.create_task(source.run(sink))
     stopper = asyncio.create_task(stop.wait())
     t0 = time.monotonic()
@@ -218,8 +229,9 @@ async def _send(args: argparse.Namespace) -> int:
             task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         await sink.end()
+        _remove_signals(sigs)
     if task.done() and not task.cancelled() and task.exception() is not None:
         raise task.exception()  # type: ignore[misc]
-    print(f"sent {sink.samples / max(1, sink.fmt.sample_rate if sink.fmt else 1):.1f} s of audio "
-          f"in {time.monotonic() - t0:.1f} s to {args.url}")
+    rate = sink.fmt.sample_rate if sink.fmt else 1
+    print(f"sent {sink.samples / rate:.1f} s of audio in {time.monotonic() - t0:.1f} s to {args.url}")
     return 0

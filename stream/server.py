@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 import time
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -46,6 +47,7 @@ class ServerConfig:
     close_timeout_s: float = 2.0
     hop_queue: int = 8  # hops waiting for the engine before sources must wait
     max_subscribers: int = 5000
+    sndbuf: int | None = None  # kernel send buffer per subscriber (smaller: stalls show sooner); None: the OS's
     warm_up: bool = True
 
     def __post_init__(self) -> None:
@@ -99,9 +101,11 @@ class ChoreoServer:
         self.ready_s: float | None = None
         self.warm_up_s = 0.0
         self._server: Server | None = None
+        self._port: int | None = None
         self._source_task: asyncio.Task[None] | None = None
         self.ready = asyncio.Event()
         self.stopped = asyncio.Event()
+        self._subs_changed = asyncio.Condition()
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -114,14 +118,16 @@ class ChoreoServer:
         self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                    compression=None, write_limit=self.cfg.write_limit,
                                    close_timeout=self.cfg.close_timeout_s, max_size=2 ** 22)
+        self._port = int(self._server.sockets[0].getsockname()[1])
         self.state = "waiting"
         self.ready_s = time.monotonic() - self.started_at
         self.ready.set()
 
     @property
     def port(self) -> int:
-        assert self._server is not None, "server not started"
-        return int(self._server.sockets[0].getsockname()[1])
+        """The port listened on (the one the OS chose for port 0)."""
+        assert self._port is not None, "server not started"
+        return self._port
 
     def url(self, path: str = "/poses") -> str:
         host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
@@ -189,7 +195,12 @@ class ChoreoServer:
         hello = Hello(fps=fps, joint_names=self.skeleton.joint_names, parents=self.skeleton.parents,
                       rest_offsets=self.offsets, latency_s=self.cfg.latency_s, state=p.state,
                       skeleton=self.skeleton.name, source=self.source.kind if self.source else
-                      ("ingest" if self.gate else ""), stream=s.id if s else 0)
+                      ("ingest" if self.gate else ""), stream=s.id if s else 0,
+                      epoch_t0=s.music.epoch_t0 if s else 0.0)
+        if self.cfg.sndbuf is not None:
+            sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
+            if sock is not None:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.cfg.sndbuf)
         try:
             await ws.send(hello.to_wire())
         except ConnectionClosed:
@@ -199,6 +210,7 @@ class ChoreoServer:
         group = self.groups[fps]
         group.subs.add(sub)
         self.stats.subscribers_total += 1
+        await self._notify_subscribers()
         try:
             async for _ in ws:  # subscribers send nothing we need; reading notices the close
                 pass
@@ -207,6 +219,16 @@ class ChoreoServer:
         finally:
             group.subs.discard(sub)
             await sub.finish()
+            await self._notify_subscribers()
+
+    async def _notify_subscribers(self) -> None:
+        async with self._subs_changed:
+            self._subs_changed.notify_all()
+
+    async def wait_subscribers(self, n: int) -> None:
+        """Wait until at least ``n`` subscribers are connected (and past their hello)."""
+        async with self._subs_changed:
+            await self._subs_changed.wait_for(lambda: self.n_subscribers >= n)
 
     # ------------------------------------------------------------------ health and metrics
     @property

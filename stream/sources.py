@@ -29,7 +29,8 @@ PORTAUDIO_HINT = ("the PortAudio library is missing: install the OS package libp
 class AudioSink(Protocol):
     """Where every source delivers its audio (the server's Pipeline)."""
 
-    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "") -> int: ...
+    async def begin(self, kind: str, sample_rate: int, channels: int, name: str = "",
+                    expected_s: float | None = None) -> int: ...
 
     async def feed(self, block: np.ndarray) -> None: ...
 
@@ -58,7 +59,7 @@ class ReplaySource:
 
     async def run(self, sink: AudioSink) -> None:
         sr = self.rates.sample_rate
-        await sink.begin(self.kind, sr, 1, self.name)
+        await sink.begin(self.kind, sr, 1, self.name, None if self.loop else self.audio.shape[0] / sr)
         c0 = self.clock.now()
         sent = 0
         try:
@@ -253,7 +254,7 @@ class IngestGate:
             log.warning("publisher %s rejected: %s", ws.remote_address, exc or "no format header in time")
             await ws.close(CLOSE_PROTOCOL, str(exc)[:120] or "no format header")
             return
-        sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name)
+        sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name, fmt.duration_s)
         await ws.send(Status(state="started", stream=sid, detail="publishing").to_wire())
         lost, detail = True, "publisher disconnected"
         try:

@@ -11,16 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from engine.errors import CheckpointError, ConfigError
-from engine.models.bundle import ModelBundle
-from engine.training.data import Split, split_by_performance
-from engine.training.loops import STAGES, TrainConfig, Trainer
-
-from .libfile import load_library
-from .model_io import load_checkpoint, save_checkpoint, save_models
-from .progress import Progress
 
 log = logging.getLogger(__name__)
 STATE_FILE = "train_state.pt"
@@ -44,6 +35,16 @@ def add_parser(sub: Any) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from engine.models.bundle import ModelBundle
+    from engine.training.data import split_by_performance
+    from engine.training.loops import STAGES, TrainConfig, Trainer
+
+    from .libfile import load_library
+    from .model_io import load_checkpoint, save_checkpoint, save_models
+    from .progress import Progress
+
     t0 = time.monotonic()
     lib = load_library(args.library)
     cfg = TrainConfig.quick(args.seed) if args.quick else TrainConfig(seed=args.seed)
@@ -108,6 +109,3 @@ def run_train(args: argparse.Namespace) -> int:
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.monotonic() - t0:.0f} s")
     return 0
 
-
-def load_split(path: Path) -> Split:
-    return Split.from_json(json.loads(path.read_text()))

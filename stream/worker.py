@@ -56,12 +56,17 @@ class LiveDancer:
     end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
     """
 
-    def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES) -> None:
+    def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
+                 keep_s: int = 16) -> None:
         if latency_s < 0 or not math.isfinite(latency_s):
             raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency_s}")
+        if keep_s < rates.window_seconds + 8:
+            raise ValueError("keep_s must cover a window and the beat-period look-back")
         self.chor = chor
         self.latency_s = latency_s
         self.rates = rates
+        self.rebase_after = rebase_after_s * rates.mel_fps
+        self.keep = keep_s * rates.mel_fps
         self.begin()
 
     def begin(self) -> HopResult:
@@ -71,6 +76,7 @@ class LiveDancer:
         self.mel = StreamingMel(self.rates)
         self.wins = MelWindows(self.rates)
         self.next_t = 0
+        self.base = 0  # whole seconds of mel dropped from the front of ``wins`` (a long stream stays small)
         self.samples = 0
         self.ended = False
         nodes = self._due(0.0)
@@ -103,11 +109,27 @@ class LiveDancer:
     def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
         out = []
         while self.next_t < n_nodes:
-            win, predicted = window_with_prediction(self.wins, self.next_t)
+            win, predicted = window_with_prediction(self.wins, self.next_t - self.base)
             node = self.chor.step(win)
             out.append(NodeFrames(node.t, node.world.astype(np.float32), np.asarray(node.beats, np.int64), predicted))
             self.next_t += 1
+        self._rebase()
         return tuple(out)
+
+    def _rebase(self) -> None:
+        """Drop old mel once the stream is long: keep the next window and ``keep_s`` seconds of history
+        (the beat-period estimate looks 8 s back), so every window is the same as without dropping."""
+        fps = self.rates.mel_fps * self.rates.hop_seconds
+        n = self.wins.n_frames
+        if n < self.rebase_after or self.wins.closed:
+            return
+        shift = min((self.next_t - self.base) * fps, n - self.keep) // fps
+        if shift <= 0:
+            return
+        kept = self.wins.mel[shift * fps:].copy()
+        self.wins = MelWindows(self.rates)
+        self.wins.extend(kept)
+        self.base += shift
 
 
 class EngineThread:
@@ -155,3 +177,21 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6) -> floa
         d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))
     chor.reset()
     return time.perf_counter() - t0
+
+
+def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: Rates = RATES,
+               **dancer: float) -> tuple[np.ndarray, list[NodeFrames]]:
+    """The server's 20-fps dance of mono ``audio`` at ``latency_s``, without sockets or clocks.
+
+    The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets);
+    returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes. For evaluations."""
+    from .hops import HopScheduler
+
+    d = LiveDancer(chor, latency_s, rates, **dancer)  # type: ignore[arg-type]
+    nodes = list(d.begin().nodes)
+    sched = HopScheduler(rates)
+    for hop in [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]:
+        nodes += d.hop(hop).nodes
+    n = n_output_frames(audio.shape[0] / rates.sample_rate, rates.motion_fps)
+    world = np.concatenate([nd.world for nd in nodes])[:n]
+    return world, nodes

@@ -241,3 +241,32 @@ def trained_models(trained_models_dir: Path):
 
     torch.set_num_threads(1)
     return load_models(trained_models_dir)
+
+
+# ----------------------------------------------------------------- live server fixtures
+SERVER_SONG = "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
+SERVER_SONG_SECONDS = 12.0
+
+
+@pytest.fixture(scope="session")
+def server_loaded(request: pytest.FixtureRequest):
+    """The default library with trained models, loaded once for the server tests (``stream.loader.Loaded``).
+
+    ``CHOREO_TEST_MODELS=DIR`` uses the models in DIR instead of ``trained_models_dir`` (which falls
+    back to quick-training when the embedded models are missing)."""
+    from stream.libfile import DEFAULT_LIBRARY
+    from stream.loader import load_all
+
+    env = os.environ.get("CHOREO_TEST_MODELS")
+    models = Path(env) if env else request.getfixturevalue("trained_models_dir")
+    return load_all(require_path(DEFAULT_LIBRARY, "the embedded default library"), models)
+
+
+@pytest.fixture(scope="session")
+def server_song(music_dir: Path):
+    """The first 12 s of a real song, mono float32 at the engine rate (the server tests replay it)."""
+    from engine.config import RATES
+    from stream.audio_io import load_audio
+
+    audio = load_audio(require_path(music_dir / SERVER_SONG, "the test song"), RATES.sample_rate)
+    return audio[: int(SERVER_SONG_SECONDS * RATES.sample_rate)]

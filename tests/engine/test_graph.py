@@ -328,7 +328,29 @@ def test_root_height_is_blended_at_a_switch() -> None:
     assert [n.clip for n in nodes] == [0, 1, 1]
     world = np.concatenate([n.world for n in nodes])
     step_y = np.abs(np.diff(world[:, :, 1], axis=0)).max()
-    assert step_y <= 0.3 / 3, f"the body drops {step_y:.3f} m in one frame at the switch"
+    # the clip's own vertical joint motion (pure clip-1 frames) plus one blend step of the 0.3 m drop
+    own = np.abs(np.diff(nodes[2].world[:, :, 1], axis=0)).max()
+    assert step_y <= own + 0.3 / (6 + 1) + 1e-6, f"the body drops {step_y:.3f} m in one frame at the switch"
+    hard = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, blend_frames=0)
+    unblended = np.concatenate([hard.step(window(style[0])).world, hard.step(window(style[1])).world])
+    assert np.abs(np.diff(unblended[:, :, 1], axis=0)).max() > 0.25  # the drop the blend removes
+
+
+@pytest.mark.parametrize("slope,start", [(0.5, 40), (2.0, 0)])
+def test_root_velocity_follows_the_warp_across_node_boundaries(slope: float, start: int) -> None:
+    """A clip walking at v m/frame, warped uniformly at ``slope`` source frames per output frame,
+    continued over three nodes: the root must move slope * v every frame, also into the first
+    frame of each following node (the warped previous frame is pos[a*20 - 1], not pos[a*20] - 1)."""
+    v = 0.02
+    ix = hand_index(n_clips=1, root_speed=v, same_pose=True)
+    q = np.interp(start + slope * np.arange(80), np.arange(F), ix.density[0])  # T_m: the clip's own T_d, warped
+    chor = engine(ix, k=1, variant="choreograph", root_tau_s=0.0)
+    nodes = [chor.step(window(ix.style[0], q)) for _ in range(3)]
+    assert [(n.segment_t, n.node_index) for n in nodes] == [(0, 0), (0, 1), (0, 2)]
+    np.testing.assert_allclose(np.diff(chor.segments[0].pos[0, :60]), slope)
+    steps = np.diff(np.concatenate([n.root for n in nodes])[:, 0])
+    bad = np.flatnonzero(np.abs(steps - slope * v) > 1e-3 * v) + 1
+    assert bad.size == 0, f"root steps of {np.round(steps[bad - 1] / v, 2)} v (expected {slope} v) at frames {bad}"
 
 
 # ----------------------------------------------------------------- real motion (tiny library)

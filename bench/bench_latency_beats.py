@@ -1,0 +1,106 @@
+"""Beat alignment of the live dance at several latencies (JSON lines on stdout, progress on stderr).
+
+    .venv/bin/python bench/bench_latency_beats.py                         # the two shared songs
+    .venv/bin/python bench/bench_latency_beats.py --pairs ../shared/data/dance-with-melody --models DIR
+
+Runs the server's own hop path (stream.worker.dance_live: hops -> LiveDancer -> Choreographer, no
+sockets) on held-out music at --latency 0, 1, 2 and full, and reports motion2audio, audio2motion and
+the Beat Align Score per latency (means over the pieces), with the ratio of motion2audio to full.
+With --pairs, the held-out performances of the models' split are danced too and their real dances
+form a reference row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from engine.dance_eval import Piece  # noqa: E402
+from engine.features import LogMel, motion_beats, music_beats, onset_strength  # noqa: E402
+from engine.metrics import beat_align_score, beat_alignment  # noqa: E402
+from stream.audio_io import load_audio  # noqa: E402
+from stream.dance_cli import engine_config  # noqa: E402
+from stream.loader import load_all  # noqa: E402
+from stream.worker import FULL_LATENCY_S, dance_live  # noqa: E402
+
+MUSIC = REPO.parent / "shared" / "data" / "music"
+
+
+def beats_row(pieces: list[Piece], fps: int, beat_cfg) -> dict[str, float]:
+    m2a, a2m, bas = [], [], []
+    for p in pieces:
+        db = motion_beats(p.world, fps, beat_cfg) / fps
+        x, y = beat_alignment(db, p.music_beats_s)
+        m2a.append(x)
+        a2m.append(y)
+        bas.append(beat_align_score(db, p.music_beats_s))
+    return {"motion2audio": round(float(np.nanmean(m2a)), 3), "audio2motion": round(float(np.nanmean(a2m)), 3),
+            "beat_align_score": round(float(np.nanmean(bas)), 4), "pieces": len(pieces)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--music", nargs="*", type=Path, default=sorted(MUSIC.glob("*.ogg")))
+    ap.add_argument("--seconds", type=float, default=60.0, help="dance the first S seconds of each song")
+    ap.add_argument("--pairs", type=Path, default=None, help="Dance with Melody folder: held-out pairs too")
+    ap.add_argument("--latencies", nargs="*", type=float, default=[0.0, 1.0, 2.0, FULL_LATENCY_S])
+    ap.add_argument("--library", default=None)
+    ap.add_argument("--models", default=None)
+    ap.add_argument("--k", type=int, default=512)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    loaded = load_all(args.library, args.models)
+    lib = loaded.library
+    sr, fps = lib.rates.sample_rate, lib.rates.motion_fps
+    logmel = LogMel(lib.rates)
+    music: list[tuple[str, np.ndarray, np.ndarray]] = []
+    for m in args.music:
+        audio = load_audio(m, sr)[: int(args.seconds * sr)]
+        music.append((m.name, audio, music_beats(onset_strength(logmel.offline(audio)))[1]))
+    real: list[Piece] = []
+    if args.pairs:
+        from stream.eval_cli import model_split
+        from stream.importers.dwm import import_dwm
+
+        held = set(model_split(loaded).held_out)
+        for perf in import_dwm(args.pairs):
+            if perf.name not in held or perf.audio is None:
+                continue
+            n = min(perf.n_frames, int(args.seconds * fps))
+            audio = perf.audio[: int(round(n / fps * sr))]
+            beats = music_beats(onset_strength(logmel.offline(audio)))[1]
+            music.append((perf.name, audio, beats))
+            real.append(Piece(perf.name, perf.world()[:n].astype(np.float32), beats, np.zeros(0, np.int64)))
+    rows = {}
+    for lat in args.latencies:
+        pieces = []
+        t0 = time.monotonic()
+        for name, audio, beats in music:
+            chor = loaded.engine(engine_config(args))
+            world, _ = dance_live(chor, audio, lat)
+            pieces.append(Piece(name, world, beats, np.zeros(0, np.int64)))
+        rows[lat] = beats_row(pieces, fps, lib.beat_config)
+        rows[lat]["seconds"] = round(time.monotonic() - t0, 1)
+        print(f"[bench_latency_beats] latency {lat:g} done", file=sys.stderr, flush=True)
+    full = rows.get(FULL_LATENCY_S, {}).get("motion2audio")
+    for lat, row in rows.items():
+        ratio = round(row["motion2audio"] / full, 3) if full else None
+        print(json.dumps({"bench": "latency_beats", "latency_s": lat, **row, "m2a_vs_full": ratio,
+                          "k": args.k, "models": str(loaded.models_path),
+                          "music": [m[0] for m in music]}), flush=True)
+    if real:
+        ref = beats_row(real, fps, lib.beat_config)
+        print(json.dumps({"bench": "latency_beats", "latency_s": "real dance", **ref}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
