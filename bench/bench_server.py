@@ -97,7 +97,7 @@ def summarise(rows: list[tuple[int, float, float, float]], within_ms: float) -> 
 
 
 async def loadgen(url: str, n: int, seconds: float) -> None:
-    """Open n subscribers (staggered), record for ``seconds``, print one JSON summary."""
+    """Open n subscribers (staggered), record for ``seconds``, print one JSON line of raw results."""
     per: list[list[tuple[int, float, float, float]]] = [[] for _ in range(n)]
     ready = [asyncio.Event() for _ in range(n)]
     tasks = []
@@ -107,11 +107,48 @@ async def loadgen(url: str, n: int, seconds: float) -> None:
             await asyncio.gather(*(r.wait() for r in ready[: i + 1]))
     res = await asyncio.gather(*tasks, return_exceptions=True)
     errors = [repr(r) for r in res if isinstance(r, BaseException)]
-    rows = [r for p in per for r in p]
+    late = [round((r[3] - r[2]) * 1000.0, 1) for p in per for r in p]
     missed = sum(int(np.sum(np.diff([r[0] for r in p]) - 1)) for p in per if len(p) > 1)
-    s = summarise(rows, 100.0)
-    s.update(subscribers=n, connected=n - len(errors), missed_frames=missed, errors=errors[:3])
-    print(json.dumps(s), flush=True)
+    print(json.dumps({"late_ms": late, "connected": n - len(errors), "missed": missed, "errors": errors[:3]}),
+          flush=True)
+
+
+def run_loadgen(url: str, n: int, procs: int, seconds: float, server_pid: int) -> dict[str, Any]:
+    """n subscribers split over ``procs`` load-generator processes; merged results and server RSS samples."""
+    sizes = [n // procs + (1 if i < n % procs else 0) for i in range(procs)]
+    gens = [subprocess.Popen([sys.executable, __file__, "--loadgen", url, "--subscribers", str(k),
+                              "--fanout-seconds", str(seconds)], stdout=subprocess.PIPE, text=True)
+            for k in sizes if k]
+    samples: list[float] = []
+    outs = []
+    for g in gens:
+        while True:
+            try:
+                out, _ = g.communicate(timeout=2.0)
+                outs.append(out)
+                break
+            except subprocess.TimeoutExpired:
+                samples.append(rss_mb(server_pid))
+    late: list[float] = []
+    connected = missed = 0
+    errors: list[str] = []
+    for out in outs:
+        if not out.strip():
+            errors.append("load generator failed")
+            continue
+        r = json.loads(out.strip().splitlines()[-1])
+        late += r["late_ms"]
+        connected += r["connected"]
+        missed += r["missed"]
+        errors += r["errors"]
+    a = np.asarray(late)
+    res: dict[str, Any] = {"subscribers": n, "loadgen_processes": len(gens), "connected": connected,
+                           "frames": int(a.size), "missed_frames": missed, "errors": errors[:3]}
+    if a.size:
+        res.update(late_p50_ms=pct(a, 50), late_p99_ms=pct(a, 99), late_max_ms=round(float(a.max()), 1),
+                   within_100ms=round(float(np.mean(a <= 100.0)), 4))
+    res["rss_samples"] = samples
+    return res
 
 
 def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen[str], float, str, str]:
@@ -144,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--subscribers", type=int, default=100)
     ap.add_argument("--fps", type=int, default=30)
     ap.add_argument("--fanout-seconds", type=float, default=15.0)
+    ap.add_argument("--loadgen-procs", type=int, default=1, help="load-generator processes (default 1)")
     ap.add_argument("--loadgen", metavar="URL", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.loadgen:
@@ -167,17 +205,9 @@ def main(argv: list[str] | None = None) -> int:
         rss0 = rss_mb(proc.pid)
         cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
         fan_url = url.replace("fps=20", f"fps={args.fps}")
-        gen = subprocess.Popen([sys.executable, __file__, "--loadgen", fan_url, "--subscribers", str(args.subscribers),
-                                "--fanout-seconds", str(args.fanout_seconds)], stdout=subprocess.PIPE, text=True)
-        samples = []
-        while gen.poll() is None:
-            try:
-                gen.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                samples.append(rss_mb(proc.pid))
-        out = gen.stdout.read() if gen.stdout else ""
+        result = run_loadgen(fan_url, args.subscribers, args.loadgen_procs, args.fanout_seconds, proc.pid)
+        samples = result.pop("rss_samples")
         server_cpu = round(100 * (cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0), 1)
-        result = json.loads(out.strip().splitlines()[-1]) if out.strip() else {"error": "load generator failed"}
         h2 = json.loads(urllib.request.urlopen(f"{base}/healthz", timeout=10).read())
         emit(bench="fanout", fps=args.fps, **result, server_rss_mb_before=rss0,
              server_rss_mb_max=max(samples) if samples else rss0, server_rss_mb_after=rss_mb(proc.pid),

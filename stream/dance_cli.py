@@ -158,6 +158,12 @@ def run_dance(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: unknown output type; use one of {', '.join(OUTPUT_KINDS)}")
     from .loader import load_all
 
+    if args.preview:
+        from .preview import check_preview_path
+
+        check_preview_path(args.preview)  # fail before the work, not after it
+    if not Path(args.music).is_file():
+        raise InputError(f"{args.music}: no such audio file")
     t0 = time.monotonic()
     loaded = load_all(args.library, args.models)
     res = choreograph_file(loaded, args.music, engine_config(args))

@@ -168,7 +168,6 @@ class Pipeline:
         self.playing: Stream | None = None  # the stream being danced (may lag behind ``current``)
         self.streams_started = 0
         self.predicted_frames = 0
-        self.overflows = 0
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
         self._streams: dict[int, Stream] = {}

@@ -236,7 +236,7 @@ class ChoreoServer:
         return sum(len(g.subs) for g in self.groups.values())
 
     def overflows(self) -> int:
-        return int(getattr(self.source, "overflows", 0)) + self.pipeline.overflows
+        return int(getattr(self.source, "overflows", 0))
 
     def health(self) -> dict[str, Any]:
         p = self.pipeline
