@@ -90,6 +90,10 @@ class Rates:
 
 RATES = Rates()
 
+FULL_LATENCY_S = float(RATES.window_seconds + RATES.hop_seconds)
+"""Latency at which every window is complete when its node is chosen: the 4-s window plus one hop
+(the last mel frames of a window need n_fft/2 samples past it). The stream then equals `choreograph dance`."""
+
 
 VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
 

@@ -10,8 +10,12 @@ import numpy as np
 
 from .errors import InputError
 
-PROTOCOL_VERSION = 1
-"""Bumped on any change a client must know about; messages of another version are rejected."""
+PROTOCOL_VERSION = 2
+"""Bumped on any change a client must know about; messages of another version are rejected.
+2: bone rotations in ``pose`` (``rotations``, ``music_beat``) and the bones' rest pose in ``hello``."""
+
+QUATERNION_ORDER = "xyzw"
+"""Rotations are unit quaternions (x, y, z, w), scalar last."""
 
 POSE_FPS = (20, 30, 60)
 """Frame rates a subscriber may ask for: 20 is the engine's own, 30 and 60 are interpolated."""
@@ -32,6 +36,10 @@ def pack_array(a: np.ndarray) -> dict[str, Any]:
     """An array as {shape, data}: raw little-endian float32 bytes in C order."""
     a = np.ascontiguousarray(a, dtype="<f4")
     return {"shape": list(a.shape), "data": a.tobytes()}
+
+
+def _no_rows(cols: int) -> np.ndarray:
+    return np.zeros((0, cols), np.float32)
 
 
 def unpack_array(d: Any, what: str) -> np.ndarray:
@@ -92,13 +100,22 @@ class Hello(_Wire):
     units: str = "metres"
     up: str = "y"
     handedness: str = "right"
+    bone_names: tuple[str, ...] = ()  # VRM 1.0 humanoid bone names; pose rotations use this order
+    bone_parents: tuple[int, ...] = ()  # parent index per bone, -1 for hips
+    bone_rest: np.ndarray = field(default_factory=lambda: _no_rows(3))  # (B, 3) T-pose bone heads, metres
+    floor_y: float = 0.0  # the height of the floor the positions stand on (world y)
+    audio: str = ""  # path of the replayed file on this server's HTTP port ("" when there is none)
     version: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "fps": self.fps,
                 "skeleton": {"name": self.skeleton, "joint_names": list(self.joint_names),
                              "parents": list(self.parents), "rest_offsets": pack_array(self.rest_offsets)},
+                "bones": {"names": list(self.bone_names), "parents": list(self.bone_parents),
+                          "rest_positions": pack_array(self.bone_rest.reshape(-1, 3)),
+                          "quaternion": QUATERNION_ORDER},
                 "units": self.units, "axes": {"up": self.up, "handedness": self.handedness},
+                "floor_y": self.floor_y, "audio": self.audio,
                 "latency_s": self.latency_s, "state": self.state, "source": self.source, "stream": self.stream,
                 "epoch_t0": self.epoch_t0}
 
@@ -110,20 +127,31 @@ class Hello(_Wire):
             names = tuple(str(n) for n in sk["joint_names"])
             parents = tuple(int(p) for p in sk["parents"])
             offsets = unpack_array(sk["rest_offsets"], "hello rest_offsets")
+            bones = d.get("bones") or {}
+            if not isinstance(bones, dict):
+                raise WireError("hello message: 'bones' is not a map")
+            bone_names = tuple(str(n) for n in bones.get("names", ()))
+            bone_parents = tuple(int(p) for p in bones.get("parents", ()))
+            rest = unpack_array(bones["rest_positions"], "hello bones") if "rest_positions" in bones else _no_rows(3)
+            if not len(bone_names) == len(bone_parents) == rest.shape[0]:
+                raise WireError(f"hello message: {len(bone_names)} bone names, {len(bone_parents)} parents, "
+                                f"{rest.shape[0]} rest positions")
             return cls(fps=int(_field(d, "fps", int, "hello")), joint_names=names, parents=parents,
                        rest_offsets=offsets, latency_s=float(_field(d, "latency_s", (int, float), "hello")),
                        state=str(d.get("state", "")), skeleton=str(sk.get("name", "")),
                        source=str(d.get("source", "")), stream=int(d.get("stream", 0)),
                        epoch_t0=float(d.get("epoch_t0", 0.0)),
                        units=str(_field(d, "units", str, "hello")), up=str(axes["up"]),
-                       handedness=str(axes["handedness"]), version=int(d["v"]))
+                       handedness=str(axes["handedness"]), bone_names=bone_names, bone_parents=bone_parents,
+                       bone_rest=rest, floor_y=float(d.get("floor_y", 0.0)), audio=str(d.get("audio", "")),
+                       version=int(d["v"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise WireError(f"hello message: {exc}") from exc
 
 
 @dataclass(frozen=True)
 class Pose(_Wire):
-    """One frame: world positions (J, 3) float32 metres, root included, for music time ``t``."""
+    """One frame: world positions (J, 3) float32 metres, root included, and local bone rotations (B, 4)."""
 
     TYPE: ClassVar[str] = "pose"
     seq: int  # per fps, counted from server start: a gap is the number of frames this client missed
@@ -133,20 +161,26 @@ class Pose(_Wire):
     frame: int = 0  # frame index within the stream at this fps (t = frame / fps)
     stream: int = 0
     beat: bool = False  # a motion beat of the chosen dance falls on this frame
+    rotations: np.ndarray = field(default_factory=lambda: _no_rows(4))  # (B, 4) local bone rotations, xyzw
+    music_beat: bool = False  # a beat of the music falls on this frame
     version: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "seq": self.seq, "t": self.t, "sent": self.sent,
-                "frame": self.frame, "stream": self.stream, "beat": self.beat,
-                "positions": pack_array(self.positions)}
+                "frame": self.frame, "stream": self.stream, "beat": self.beat, "music_beat": self.music_beat,
+                "positions": pack_array(self.positions), "rotations": pack_array(self.rotations.reshape(-1, 4))}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Pose:
+        rot = d.get("rotations")
+        rotations = _no_rows(4) if rot is None else unpack_array(rot, "pose rotations")
+        if rotations.ndim != 2 or rotations.shape[1] != 4:
+            raise WireError(f"pose message: rotations have shape {rotations.shape}, expected (B, 4)")
         return cls(seq=int(_field(d, "seq", int, "pose")), t=float(_field(d, "t", (int, float), "pose")),
                    sent=float(_field(d, "sent", (int, float), "pose")),
                    positions=unpack_array(_field(d, "positions", dict, "pose"), "pose positions"),
                    frame=int(d.get("frame", 0)), stream=int(d.get("stream", 0)), beat=bool(d.get("beat", False)),
-                   version=int(d["v"]))
+                   rotations=rotations, music_beat=bool(d.get("music_beat", False)), version=int(d["v"]))
 
 
 @dataclass(frozen=True)

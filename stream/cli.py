@@ -1,4 +1,6 @@
-"""The `choreograph` command line: library, train, eval, dance and (later) serve subcommands."""
+"""The `choreograph` command line: library, train, eval, dance, serve and the clients' vmc and record.
+
+The one module of stream/ that may import clients/ (to register their subcommands)."""
 
 from __future__ import annotations
 
@@ -88,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     dance_cli.add_parser(sub)
     eval_cli.add_parser(sub)
     serve_cli.add_parser(sub)
+    from clients import cli as clients_cli
+
+    clients_cli.add_parser(sub)
     return p
 
 

@@ -13,6 +13,7 @@ from engine.choreographer import Choreographer
 from engine.config import RATES, Rates
 from engine.dance import n_output_frames
 from engine.errors import InputError
+from engine.retarget import Rig, nlerp
 from engine.wire import Pose, Status
 
 from .clock import Clock, MusicClock
@@ -21,6 +22,7 @@ from .hops import AudioConverter, Hop, HopScheduler
 from .worker import EngineThread, HopResult, LiveDancer, NodeFrames
 
 log = logging.getLogger(__name__)
+_NO_ROTATIONS = np.zeros((0, 4), np.float32)
 
 
 class Timeline:
@@ -93,6 +95,25 @@ class Timeline:
         beat = bool(j0 * fps > (i - 1) * n and np.any(node.beats == k))
         return pos, beat
 
+    def frame(self, i: int, fps: int) -> tuple[np.ndarray, bool, np.ndarray | None, bool]:
+        """Frame i at fps: positions and motion beat as ``sample``, the local bone rotations (B, 4)
+        interpolated the same way (normalised lerp of the node's 20-fps quaternions; None without a
+        rig), and whether a music beat falls on it (the frame whose span [i / fps, (i + 1) / fps) holds it)."""
+        pos, beat = self.sample(i, fps)
+        n = self.rates.motion_fps
+        j0, rem = divmod(i * n, fps)
+        node = self.nodes[j0 // n]
+        k = j0 % n
+        rot = node.rotations
+        if rot is not None and rem:
+            frac = rem / fps
+            rot = nlerp(rot[k], rot[k + 1], frac) if k + 1 < n else nlerp(rot[k - 1], rot[k], 1.0 + frac)
+        elif rot is not None:
+            rot = rot[k]
+        t0 = node.t * self.rates.hop_seconds
+        music_beat = bool(np.any(np.floor((t0 + node.music_beats) * fps + 1e-9).astype(np.int64) == i))
+        return pos, beat, rot, music_beat
+
     def trim(self, below: int) -> None:
         """Forget nodes before ``below`` (every pacer has passed them)."""
         for t in [t for t in self.nodes if t < below]:
@@ -156,12 +177,12 @@ class Pipeline:
     """
 
     def __init__(self, chor: Choreographer, engine: EngineThread, clock: Clock, latency_s: float,
-                 groups: dict[int, Group], rates: Rates = RATES, hop_queue: int = 8) -> None:
+                 groups: dict[int, Group], rates: Rates = RATES, hop_queue: int = 8, rig: Rig | None = None) -> None:
         self.rates = rates
         self.clock = clock
         self.latency_s = latency_s
         self.engine = engine
-        self.dancer = LiveDancer(chor, latency_s, rates)
+        self.dancer = LiveDancer(chor, latency_s, rates, rig=rig)
         self.groups = groups
         self.jobs: asyncio.Queue[_Job] = asyncio.Queue(maxsize=hop_queue)
         self.current: Stream | None = None  # the stream being fed
@@ -301,9 +322,9 @@ class Pipeline:
             if total is not None and i >= total:  # the audio ended while this frame waited
                 break
             if group.subs:
-                pos, beat = s.timeline.sample(i, fps)
+                pos, beat, rot, music_beat = s.timeline.frame(i, fps)
                 group.publish(Pose(seq=group.seq, t=tau, sent=time.time(), positions=pos, frame=i, stream=s.id,
-                                   beat=beat))
+                                   beat=beat, music_beat=music_beat, rotations=_NO_ROTATIONS if rot is None else rot))
             group.seq += 1
             i += 1
             if s.progress.get(fps) != t:

@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from engine.config import FULL_LATENCY_S
 from engine.errors import ConfigError, InputError
 
 from .clock import Clock
 from .dance_cli import add_engine_args, engine_config
-from .worker import FULL_LATENCY_S
 
 log = logging.getLogger(__name__)
 BUNDLED_MUSIC = Path(__file__).parent / "assets" / "music"

@@ -7,8 +7,9 @@ import json
 import logging
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from http import HTTPStatus
+from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import parse_qs, urlsplit
 
@@ -20,6 +21,7 @@ from websockets.http11 import Request, Response
 
 from engine.choreographer import EngineConfig
 from engine.errors import ConfigError
+from engine.retarget import Rig, build_rig, has_rig
 from engine.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
@@ -28,6 +30,7 @@ from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, Subscriber
 from .loader import Loaded
 from .pipeline import Pipeline
 from .sources import AudioSink, IngestGate
+from .web import AUDIO_PATH, WEB_DIST, StaticFiles, audio_response
 from .worker import EngineThread, warm_up
 
 log = logging.getLogger(__name__)
@@ -49,6 +52,7 @@ class ServerConfig:
     max_subscribers: int = 5000
     sndbuf: int | None = None  # kernel send buffer per subscriber (smaller: stalls show sooner); None: the OS's
     warm_up: bool = True
+    web_root: Path | None = field(default_factory=lambda: WEB_DIST)  # the built viewer served at GET /; None: none
 
     def __post_init__(self) -> None:
         if self.latency_s < 0:
@@ -58,12 +62,22 @@ class ServerConfig:
 
 
 class Source(Protocol):
-    """What ``ChoreoServer.play`` accepts (ReplaySource, MicSource)."""
+    """What ``ChoreoServer.play`` accepts (ReplaySource, MicSource); a source with a ``path`` (a replayed
+    file) has that file served at GET /audio."""
 
     kind: str
     overflows: int
 
     async def run(self, sink: AudioSink) -> None: ...
+
+
+def library_rig(loaded: Loaded, stride: int = 10) -> Rig | None:
+    """The bone rig of the library's skeleton (rest pose from its frames), or None when it cannot be mapped."""
+    sk = loaded.library.skeleton
+    if not has_rig(sk):
+        log.warning("skeleton %s has no Dance with Melody joint names: poses go out without bone rotations", sk.name)
+        return None
+    return build_rig(sk, np.concatenate([j[::stride] for j in loaded.library.joints]))
 
 
 def rest_offsets(loaded: Loaded, stride: int = 10) -> np.ndarray:
@@ -89,11 +103,14 @@ class ChoreoServer:
         self.rates = loaded.library.rates
         self.skeleton: Skeleton = loaded.library.skeleton
         self.offsets = rest_offsets(loaded)
+        self.rig = library_rig(loaded)
         self.engine = EngineThread()
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
         self.pipeline = Pipeline(loaded.engine(engine_cfg), self.engine, self.clock, cfg.latency_s, self.groups,
-                                 self.rates, cfg.hop_queue)
+                                 self.rates, cfg.hop_queue, self.rig)
+        self.static = StaticFiles(cfg.web_root)
+        self.audio_file: Path | None = None
         self.gate = IngestGate(self.pipeline) if cfg.ingest else None
         self.source: Source | None = None
         self.state = "starting"
@@ -112,7 +129,7 @@ class ChoreoServer:
         """Warm up the engine (in its thread), then accept connections."""
         if self.cfg.warm_up:
             chor = self.pipeline.dancer.chor
-            self.warm_up_s = await self.engine.run(warm_up, chor, self.rates)
+            self.warm_up_s = await self.engine.run(warm_up, chor, self.rates, 6, self.rig)
             log.info("warmed up in %.2f s", self.warm_up_s)
         self.pipeline.start()
         self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
@@ -139,6 +156,8 @@ class ChoreoServer:
         if self._source_task is not None and not self._source_task.done():
             raise ConfigError("a source is already playing")
         self.source = source
+        path = getattr(source, "path", None)
+        self.audio_file = Path(path) if path is not None else None
         self._source_task = asyncio.get_running_loop().create_task(source.run(self.pipeline), name="source")
         return self._source_task
 
@@ -162,6 +181,10 @@ class ChoreoServer:
     # ------------------------------------------------------------------ HTTP
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
+        if url.path == AUDIO_PATH:
+            if self.audio_file is None:
+                return _response(HTTPStatus.NOT_FOUND, "no audio: the server is not replaying a file\n")
+            return audio_response(self.audio_file, request.headers.get("Range"))
         if url.path == "/healthz":
             return _response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
@@ -179,7 +202,10 @@ class ChoreoServer:
             if self.gate is None:
                 return _response(HTTPStatus.FORBIDDEN, "this server does not take audio (start it with --ingest)\n")
             return None
-        return _response(HTTPStatus.NOT_FOUND, "try /poses?fps=20|30|60, /ingest, /healthz or /metrics\n")
+        page = self.static.response(url.path)
+        if page is not None:
+            return page
+        return _response(HTTPStatus.NOT_FOUND, "try /, /poses?fps=20|30|60, /ingest, /healthz or /metrics\n")
 
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
@@ -192,11 +218,15 @@ class ChoreoServer:
     async def _subscribe(self, ws: ServerConnection, fps: int) -> None:
         p = self.pipeline
         s = p.playing or p.current
+        rig = self.rig
         hello = Hello(fps=fps, joint_names=self.skeleton.joint_names, parents=self.skeleton.parents,
                       rest_offsets=self.offsets, latency_s=self.cfg.latency_s, state=p.state,
                       skeleton=self.skeleton.name, source=self.source.kind if self.source else
                       ("ingest" if self.gate else ""), stream=s.id if s else 0,
-                      epoch_t0=s.music.epoch_t0 if s else 0.0)
+                      epoch_t0=s.music.epoch_t0 if s else 0.0,
+                      bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
+                      bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
+                      floor_y=rig.floor_y if rig else 0.0, audio=AUDIO_PATH if self.audio_file else "")
         if self.cfg.sndbuf is not None:
             sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
             if sock is not None:
@@ -251,6 +281,9 @@ class ChoreoServer:
                 "subscribers_closed_stalled": self.stats.closed_stalled, "audio_overflows": self.overflows(),
                 "predicted_mel_frames": p.predicted_frames, "streams": p.streams_started,
                 "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
+                "audio": None if self.audio_file is None else {
+                    "path": AUDIO_PATH, "name": self.audio_file.name, "speed": self.clock.rate,
+                    "loop": bool(getattr(self.source, "loop", False))},
                 "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:

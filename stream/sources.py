@@ -44,8 +44,10 @@ class ReplaySource:
 
     def __init__(self, audio: np.ndarray | str | Path, clock: Clock, loop: bool = False, block_s: float = 0.1,
                  rates: Rates = RATES, name: str = "") -> None:
+        self.path: Path | None = None  # the file replayed, if any (the server shares it at GET /audio)
         if isinstance(audio, (str, Path)):
             name = name or Path(audio).name
+            self.path = Path(audio)
             audio = load_audio(audio, rates.sample_rate)
         self.audio = np.asarray(audio, np.float32).reshape(-1)
         if self.audio.shape[0] == 0:

@@ -9,24 +9,22 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TypeVar
 
 import numpy as np
 
 from engine.choreographer import Choreographer
-from engine.config import RATES, Rates
+from engine.config import FULL_LATENCY_S, RATES, Rates
 from engine.dance import n_output_frames
-from engine.music import MelWindows, StreamingMel, window_with_prediction
+from engine.music import MelWindows, StreamingMel, node_music_beats, window_with_prediction
+from engine.retarget import Retargeter, Rig
 
 from .hops import Hop
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-FULL_LATENCY_S = float(RATES.window_seconds + RATES.hop_seconds)
-"""Latency at which every window is complete when its node is chosen: the 4-s window plus one hop
-(the last mel frames of a window need n_fft/2 samples past it). The stream then equals `choreograph dance`."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +35,8 @@ class NodeFrames:
     world: np.ndarray  # (20, J, 3) float32 metres, y up
     beats: np.ndarray  # motion-beat frames within the node (0..19)
     predicted: int  # mel frames of its window that were predicted rather than heard
+    rotations: np.ndarray | None = None  # (20, B, 4) float32 local bone rotations (x, y, z, w), or None: no rig
+    music_beats: np.ndarray = field(default_factory=lambda: np.zeros(0))  # music beat times in [0, 1) s
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class LiveDancer:
     """
 
     def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
-                 keep_s: int = 16) -> None:
+                 keep_s: int = 16, rig: Rig | None = None) -> None:
         if latency_s < 0 or not math.isfinite(latency_s):
             raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency_s}")
         if keep_s < rates.window_seconds + 8:
@@ -67,12 +67,16 @@ class LiveDancer:
         self.rates = rates
         self.rebase_after = rebase_after_s * rates.mel_fps
         self.keep = keep_s * rates.mel_fps
+        self.retarget = Retargeter(rig) if rig is not None else None
+        self.music_beat_context = 8 * rates.mel_fps  # seconds of heard music the beat tracker looks back on
         self.begin()
 
     def begin(self) -> HopResult:
         """Start a new stream at music time 0; returns the nodes already due (node 0 at latency 0)."""
         t0 = time.perf_counter()
         self.chor.reset()
+        if self.retarget is not None:
+            self.retarget.reset()
         self.mel = StreamingMel(self.rates)
         self.wins = MelWindows(self.rates)
         self.next_t = 0
@@ -111,7 +115,12 @@ class LiveDancer:
         while self.next_t < n_nodes:
             win, predicted = window_with_prediction(self.wins, self.next_t - self.base)
             node = self.chor.step(win)
-            out.append(NodeFrames(node.t, node.world.astype(np.float32), np.asarray(node.beats, np.int64), predicted))
+            world = node.world.astype(np.float32)
+            start = (self.next_t - self.base) * self.rates.hop_seconds * self.rates.mel_fps
+            history = self.wins.mel[max(0, start - self.music_beat_context):start]
+            beats = node_music_beats(history, win[: self.rates.hop_seconds * self.rates.mel_fps], self.rates)
+            rot = self.retarget(world) if self.retarget is not None else None
+            out.append(NodeFrames(node.t, world, np.asarray(node.beats, np.int64), predicted, rot, beats))
             self.next_t += 1
         self._rebase()
         return tuple(out)
@@ -160,7 +169,7 @@ class EngineThread:
         self._pool.shutdown(wait=wait, cancel_futures=True)
 
 
-def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6) -> float:
+def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Rig | None = None) -> float:
     """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate).
 
     Runs in the engine thread before the server accepts connections; returns the seconds it took."""
@@ -171,7 +180,7 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6) -> floa
     clicks[:: rates.sample_rate // 2] = 1.0  # 120 bpm clicks
     audio = (clicks + 0.01 * rng.standard_normal(clicks.shape[0])).astype(np.float32)
     for latency in (0.0, FULL_LATENCY_S):
-        d = LiveDancer(chor, latency, rates)
+        d = LiveDancer(chor, latency, rates, rig=rig)
         for i in range(seconds):
             d.hop(Hop(i, i * n, audio[i * n:(i + 1) * n], rates.sample_rate))
         d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))

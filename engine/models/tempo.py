@@ -61,7 +61,7 @@ class MotionTempo(nn.Module):
     def __init__(self, cfg: TempoConfig, n_joints: int, frames: int = 160) -> None:
         super().__init__()
         self.frames = frames
-        self.inp = nn.Linear(3 * n_joints, cfg.d_model)
+        self.inp = nn.Linear(2 * 3 * n_joints, cfg.d_model)  # positions and their frame-to-frame velocity
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
         self.tf = nn.TransformerEncoder(
             _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False
@@ -75,7 +75,9 @@ class MotionTempo(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, j, t = x.shape
-        h = self.inp(x.permute(0, 3, 1, 2).reshape(b, t, c * j)) + self.pos[:, :t]
+        v = torch.cat([x[..., 1:2] - x[..., :1], x[..., 1:] - x[..., :-1]], dim=3)  # speed minima are beats
+        f = torch.cat([x, v], dim=1).permute(0, 3, 1, 2).reshape(b, t, 2 * c * j)
+        h = self.inp(f) + self.pos[:, :t]
         h = self.tf(h).transpose(1, 2)  # (B, d, T)
         bottom, top = self.unet(h)
         hidden = F.gelu(self.to_hidden(bottom.flatten(1)))
@@ -138,7 +140,7 @@ class MusicTempo(nn.Module):
 
     def __init__(self, cfg: TempoConfig, n_mels: int = 96, frames: int = 80, mel_per_frame: int = 3) -> None:
         super().__init__()
-        self.inp = nn.Conv1d(n_mels, cfg.d_model, mel_per_frame, mel_per_frame)
+        self.inp = nn.Conv1d(2 * n_mels, cfg.d_model, mel_per_frame, mel_per_frame)  # mel and its rise (flux)
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
         self.tf = nn.TransformerEncoder(
             _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), cfg.music_layers, enable_nested_tensor=False
@@ -147,7 +149,8 @@ class MusicTempo(nn.Module):
         self.density = nn.Conv1d(cfg.conv_channels, 1, 1)
 
     def forward(self, mel: torch.Tensor) -> torch.Tensor:
-        h = self.inp(mel).transpose(1, 2)  # (B, 80, d)
+        flux = F.relu(torch.cat([mel[..., :1] * 0, mel[..., 1:] - mel[..., :-1]], dim=2))
+        h = self.inp(torch.cat([mel, flux], dim=1)).transpose(1, 2)  # (B, 80, d)
         h = self.tf(h + self.pos[:, : h.shape[1]]).transpose(1, 2)
         _, top = self.unet(h)
         return F.softplus(self.density(top)).squeeze(1)

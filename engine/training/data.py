@@ -109,6 +109,7 @@ class WindowSampler:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
         """(joints (B, frames, J, 3) metres, mel (B, frames*3, 96) dB, n_beats (B,), beats per window)."""
         joints, mels, nb, beats = [], [], [], []
+        self.last_music_beats: list[np.ndarray] = []  # the music beats (fractional frames) of each window
         for _ in range(batch):
             p = self.perfs[int(rng.choice(len(self.perfs), p=self.weights))]
             t = self.lib.joints[p].shape[0]
@@ -124,4 +125,7 @@ class WindowSampler:
             b = b[(b >= s) & (b < s + frames)] - s
             beats.append(b)
             nb.append(len(b))
+            fps = self.lib.rates.motion_fps
+            mb = self.lib.music_beats[p] * fps - s  # music beats in frames of this window
+            self.last_music_beats.append(mb[(mb >= -3) & (mb < frames + 3)])
         return np.stack(joints), np.stack(mels), np.array(nb, np.float32), beats

@@ -28,7 +28,7 @@ STAGES = ("style", "motion_tempo", "music_tempo")
 class TrainConfig:
     """Schedule and loss weights. ``quick()`` is the tiny configuration the tests use."""
 
-    epochs: dict[str, int] = field(default_factory=lambda: {"style": 15, "motion_tempo": 15, "music_tempo": 15})
+    epochs: dict[str, int] = field(default_factory=lambda: {"style": 12, "motion_tempo": 15, "music_tempo": 25})
     steps_per_epoch: int = 40
     val_batches: int = 4
     batch: int = 32
@@ -40,7 +40,8 @@ class TrainConfig:
     lambda_var: float = 1.0  # variance hinge per dimension (against collapse)
     nce_temperature: float = 8.0  # on squared Euclidean distances
     lambda_cm: float = 0.1  # eq. (2) content-consistency weight
-    lambda_beat: float = 1.0  # anchors T_d's density to the motion beats (a curve of bumps at each beat)
+    lambda_beat: float = 4.0  # anchors T_d's density to the motion beats (a curve of bumps at each beat)
+    lambda_music_beat: float = 2.0  # anchors T_m's density to the music's beats (see MODEL_CARD.md)
     seed: int = 0
     threads: int = 2
     style: StyleConfig = StyleConfig()
@@ -132,13 +133,16 @@ def tempo_losses(
 
 
 def music_tempo_loss(
-    models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice
+    models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice,
+    music_curve: torch.Tensor, cfg: TrainConfig,
 ) -> dict[str, torch.Tensor]:
+    """Eq. (3) against the frozen T_d, plus the music-beat anchor (the music's beat curve, (B, 80))."""
     with torch.no_grad():
         target = models["motion_tempo"](x)[0][:, frames_mid]
     pred = models["music_tempo"](mel_mid)
-    loss = F.mse_loss(pred, target)
-    return {"loss": loss}
+    eq3 = F.mse_loss(pred, target)
+    anchor = F.mse_loss(pred, music_curve)
+    return {"loss": eq3 + cfg.lambda_music_beat * anchor, "eq3": eq3, "music_beat_anchor": anchor}
 
 
 class Trainer:
@@ -190,7 +194,9 @@ class Trainer:
             }
         q = r.window_frames // 2
         mid = mel[:, q * r.mel_per_motion : (q + r.window_frames) * r.mel_per_motion]
-        return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid))}
+        curves = np.stack([beat_curve(mb - q, r.window_frames) for mb in sampler.last_music_beats])
+        return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid)),
+                "music_curve": torch.from_numpy(curves.astype(np.float32))}
 
     def _losses(self, stage: str, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         if stage == "style":
@@ -198,7 +204,8 @@ class Trainer:
         if stage == "motion_tempo":
             return tempo_losses(self.models, b["x"], b["xw"], b["beats"], b["beats_w"], self.cfg)
         q = self.lib.rates.window_frames // 2
-        return music_tempo_loss(self.models, b["mel"], b["x"], slice(q, q + self.lib.rates.window_frames))
+        return music_tempo_loss(self.models, b["mel"], b["x"], slice(q, q + self.lib.rates.window_frames),
+                                b["music_curve"], self.cfg)
 
     def run_epoch(self, stage: str, epoch: int, progress: Callable[[int, int], None] | None = None) -> dict[str, float]:
         """One epoch of ``stage``: steps_per_epoch optimiser steps, then validation on held-out windows."""

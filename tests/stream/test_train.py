@@ -38,7 +38,8 @@ def test_losses_fall(trained: Path):
 
 
 def test_training_is_deterministic_under_a_seed(trained: Path, small_library_path: Path, tmp_path: Path):
-    assert main(["train", "--quick", "--library", str(small_library_path), "--out", str(tmp_path), "--epochs", "4"]) == 0
+    args = ["train", "--quick", "--library", str(small_library_path), "--out", str(tmp_path), "--epochs", "4"]
+    assert main(args) == 0
     a = load_checkpoint(trained / TEMPO_FILE)["state"]["music_tempo"]
     b = load_checkpoint(tmp_path / TEMPO_FILE)["state"]["music_tempo"]
     for k in a:
@@ -46,7 +47,8 @@ def test_training_is_deterministic_under_a_seed(trained: Path, small_library_pat
 
 
 def test_rerun_resumes_and_finishes_at_once(trained: Path, small_library_path: Path, capsys):
-    assert main(["train", "--quick", "--library", str(small_library_path), "--out", str(trained), "--epochs", "4"]) == 0
+    args = ["train", "--quick", "--library", str(small_library_path), "--out", str(trained), "--epochs", "4"]
+    assert main(args) == 0
     assert "resuming" in capsys.readouterr().out
 
 

@@ -70,9 +70,9 @@ def test_from_wire_class_method_checks_the_type():
     (msgpack.packb([1, 2]), "map with a 'type'"),
     (msgpack.packb({"type": "nope", "v": 1}), "unknown message type"),
     (msgpack.packb({"type": "status", "v": 99, "state": "ended"}), "protocol version 99"),
-    (msgpack.packb({"type": "pose", "v": 1, "seq": 1}), "without 't'"),
-    (msgpack.packb({"type": "status", "v": 1, "state": "dancing"}), "unknown status state"),
-    (msgpack.packb({"type": "pose", "v": 1, "seq": 0, "t": 0.0, "sent": 0.0,
+    (msgpack.packb({"type": "pose", "v": PROTOCOL_VERSION, "seq": 1}), "without 't'"),
+    (msgpack.packb({"type": "status", "v": PROTOCOL_VERSION, "state": "dancing"}), "unknown status state"),
+    (msgpack.packb({"type": "pose", "v": PROTOCOL_VERSION, "seq": 0, "t": 0.0, "sent": 0.0,
                     "positions": {"shape": [2, 3], "data": b"\x00" * 4}}), "bad array"),
 ])
 def test_bad_messages_are_refused(data, match):

@@ -1,0 +1,124 @@
+"""`choreograph vmc` and `choreograph record`: the avatar-side commands (registered by stream/cli.py)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+from typing import Any
+
+from engine.errors import ConfigError
+
+from .subscribe import subscribe
+from .vmc import VMC_PORT
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """HOST:PORT or HOST (the VMC port); [v6]:PORT for IPv6."""
+    host, sep, port = text.rpartition(":")
+    if not sep or host.endswith("]") is False and ":" in host:
+        host, port = text, str(VMC_PORT)
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        p = int(port)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"bad port in {text!r}") from exc
+    if not 0 < p < 65536:
+        raise argparse.ArgumentTypeError(f"port {p} is out of range")
+    return host, p
+
+
+def add_parser(sub: Any) -> None:
+    v = sub.add_parser("vmc", help="drive a VTuber app: send the stream as VMC over OSC/UDP",
+                       description="Subscribe to a pose stream and send each frame to a VMC receiver (VSeeFace, "
+                                   "VMC, VNyan, Unity EVMC4U) as one OSC bundle: /VMC/Ext/OK, /VMC/Ext/T, "
+                                   "/VMC/Ext/Root/Pos and /VMC/Ext/Bone/Pos per bone (Unity HumanBodyBones names, "
+                                   "Unity's left-handed axes). Reconnects when the server goes away.")
+    v.add_argument("url", nargs="+", metavar="URL", help="server address(es), e.g. ws://127.0.0.1:8765/poses "
+                                                         "(several: tried in turn)")
+    v.add_argument("--to", type=host_port, default=("127.0.0.1", VMC_PORT), metavar="HOST:PORT",
+                   help=f"where the VMC receiver listens (default 127.0.0.1:{VMC_PORT})")
+    v.add_argument("--fps", type=int, default=60, choices=(20, 30, 60), help="frames per second (default 60)")
+    v.set_defaults(func=run_vmc)
+
+    r = sub.add_parser("record", help="record a pose stream to BVH or NPZ",
+                       description="Subscribe and write the frames of one stream to OUT.bvh (joint positions "
+                                   "as a BVH file in metres, y up) or OUT.npz (positions, rotations, times). Stops "
+                                   "after --seconds of music, at the end of the stream, or on Ctrl-C; missed "
+                                   "frames are filled in.")
+    r.add_argument("url", nargs="+", metavar="URL", help="server address(es), e.g. ws://127.0.0.1:8765/poses")
+    r.add_argument("-o", "--output", required=True, metavar="OUT", help="file to write: .bvh or .npz")
+    r.add_argument("--seconds", type=float, metavar="N", help="seconds of music to record (default: the stream)")
+    r.add_argument("--fps", type=int, default=20, choices=(20, 30, 60), help="frames per second (default 20)")
+    r.set_defaults(func=run_record)
+
+
+def _on_signals(stop: asyncio.Event) -> list[signal.Signals]:
+    loop = asyncio.get_running_loop()
+    done = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+            done.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):
+            pass
+    return done
+
+
+def _off_signals(sigs: list[signal.Signals]) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in sigs:
+        loop.remove_signal_handler(sig)
+
+
+def run_vmc(args: argparse.Namespace) -> int:
+    return asyncio.run(_vmc(args))
+
+
+async def _vmc(args: argparse.Namespace) -> int:
+    from .vmc import run_bridge
+
+    host, port = args.to
+    sub = subscribe(args.url, args.fps)
+    stop = asyncio.Event()
+    sigs = _on_signals(stop)
+    stopper = asyncio.create_task(stop.wait())
+    stopper.add_done_callback(lambda _: sub.close())
+    print(f"choreograph vmc: {', '.join(sub.urls)} -> udp://{host}:{port} at {args.fps} fps (Ctrl-C stops)",
+          flush=True)
+    try:
+        sent = await run_bridge(sub, host, port)
+    finally:
+        stopper.cancel()
+        _off_signals(sigs)
+    print(f"choreograph vmc: sent {sent} frames ({sub.missed} missed, {sub.reconnects} reconnects)", flush=True)
+    return 0
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from .record import FORMATS
+
+    if not args.output.lower().endswith(FORMATS):
+        raise ConfigError(f"{args.output}: give a .bvh or .npz file")
+    if args.seconds is not None and not args.seconds > 0:
+        raise ConfigError("--seconds must be positive")
+    return asyncio.run(_record(args))
+
+
+async def _record(args: argparse.Namespace) -> int:
+    from .record import record, save
+
+    sub = subscribe(args.url, args.fps)
+    stop = asyncio.Event()
+    sigs = _on_signals(stop)
+    print(f"choreograph record: {', '.join(sub.urls)} -> {args.output}"
+          f"{f' ({args.seconds:g} s)' if args.seconds else ''} (Ctrl-C stops and writes)", file=sys.stderr, flush=True)
+    try:
+        rec = await record(sub, args.seconds, stop)
+    finally:
+        _off_signals(sigs)
+    out = save(rec, args.output)
+    print(f"wrote {out}: {rec.n_frames} frames at {rec.hello.fps} fps ({rec.n_frames / rec.hello.fps:.1f} s, "
+          f"{rec.missed} missed and filled in)", flush=True)
+    return 0

@@ -1,0 +1,139 @@
+"""VMC over OSC/UDP: each pose frame as one bundle of /VMC/Ext/OK, /T, /Root/Pos and /Bone/Pos in Unity axes.
+
+The Virtual Motion Capture protocol (as VSeeFace, VMC, VNyan and Unity's EVMC4U receive it): per frame
+``/VMC/Ext/OK 1``, ``/VMC/Ext/T <time>``, ``/VMC/Ext/Root/Pos "root" px py pz qx qy qz qw`` and one
+``/VMC/Ext/Bone/Pos <HumanBodyBones name> px py pz qx qy qz qw`` per bone: the bone's local position (its
+rest offset from the parent bone) and local rotation. Axes are Unity's: left-handed, y up, z forward. The
+stream is right-handed with the dancer facing +z in the rest pose (VRM 1.0), so the conversion mirrors x,
+as UniVRM does for VRM 1.0: position (x, y, z) -> (-x, y, z), quaternion (x, y, z, w) -> (x, -y, -z, w).
+The root carries the dance's translation: the hips' world position, less its rest height above the floor.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import struct
+from collections.abc import Sequence
+
+import numpy as np
+
+from engine.errors import ConfigError
+from engine.wire import Hello
+
+from .subscribe import Frame, Subscription
+
+log = logging.getLogger(__name__)
+
+VMC_PORT = 39539
+"""The port VMC receivers (VSeeFace, VMC, VNyan) listen on by default."""
+
+
+# ---------------------------------------------------------------------------------------------- OSC
+def _pad(b: bytes) -> bytes:
+    return b + b"\0" * (4 - len(b) % 4)
+
+
+def _osc_string(s: str) -> bytes:
+    return _pad(s.encode("utf-8"))  # at least one NUL, padded to 4 bytes
+
+
+def osc_message(address: str, *args: str | float | int) -> bytes:
+    """An OSC 1.0 message: address, type tags, then big-endian int32 / float32 / padded strings."""
+    tags = ","
+    data = b""
+    for a in args:
+        if isinstance(a, str):
+            tags += "s"
+            data += _osc_string(a)
+        elif isinstance(a, bool) or isinstance(a, (int, np.integer)):
+            tags += "i"
+            data += struct.pack(">i", int(a))
+        elif isinstance(a, (float, np.floating)):
+            tags += "f"
+            data += struct.pack(">f", float(a))
+        else:
+            raise ConfigError(f"cannot send a {type(a).__name__} over OSC")
+    return _osc_string(address) + _osc_string(tags) + data
+
+
+def osc_bundle(messages: Sequence[bytes], timetag: int = 1) -> bytes:
+    """An OSC bundle of ``messages`` (timetag 1: immediately)."""
+    out = [b"#bundle\0", struct.pack(">Q", timetag)]
+    for m in messages:
+        out += [struct.pack(">i", len(m)), m]
+    return b"".join(out)
+
+
+# ---------------------------------------------------------------------------------------------- axes and names
+def unity_bone_name(vrm_name: str) -> str:
+    """VRM 1.0 humanoid bone name -> Unity HumanBodyBones name (leftUpperArm -> LeftUpperArm)."""
+    return vrm_name[:1].upper() + vrm_name[1:]
+
+
+def to_unity_position(p: np.ndarray) -> np.ndarray:
+    """Right-handed y-up (facing +z) -> Unity's left-handed y-up: mirror x."""
+    return np.asarray(p, np.float64) * np.array([-1.0, 1.0, 1.0])
+
+
+def to_unity_rotation(q: np.ndarray) -> np.ndarray:
+    """The same mirror on (x, y, z, w) quaternions: (x, -y, -z, w)."""
+    return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, 1.0])
+
+
+class VmcEncoder:
+    """Frames -> one OSC bundle each, for the bones and rest pose a hello announced."""
+
+    def __init__(self, hello: Hello) -> None:
+        if not hello.bone_names:
+            raise ConfigError("the server sends no bone rotations (its skeleton has no rig): nothing to send over VMC")
+        self.hello = hello
+        self.names = [unity_bone_name(n) for n in hello.bone_names]
+        rest = np.asarray(hello.bone_rest, np.float64)
+        local = rest.copy()
+        for b, p in enumerate(hello.bone_parents):
+            if p >= 0:
+                local[b] = rest[b] - rest[p]
+        self.hips = hello.bone_parents.index(-1)
+        self.rest_hips = rest[self.hips].copy()
+        self.local = to_unity_position(local)
+        self.root_joint = hello.parents.index(-1)
+
+    def bundle(self, frame: Frame, time_s: float) -> bytes:
+        """The bundle for one frame; ``time_s`` goes out as /VMC/Ext/T."""
+        root = np.asarray(frame.positions[self.root_joint], np.float64) - self.rest_hips
+        root[1] -= self.hello.floor_y
+        rp = to_unity_position(root)
+        msgs = [osc_message("/VMC/Ext/OK", 1), osc_message("/VMC/Ext/T", float(time_s)),
+                osc_message("/VMC/Ext/Root/Pos", "root", *rp.tolist(), 0.0, 0.0, 0.0, 1.0)]
+        rot = to_unity_rotation(frame.rotations)
+        for name, p, q in zip(self.names, self.local.tolist(), rot.tolist(), strict=True):
+            msgs.append(osc_message("/VMC/Ext/Bone/Pos", name, *p, *q))
+        return osc_bundle(msgs)
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def error_received(self, exc: Exception) -> None:  # e.g. nothing listens on the port (ICMP refused)
+        log.debug("VMC send: %s", exc)
+
+
+async def run_bridge(sub: Subscription, host: str, port: int = VMC_PORT) -> int:
+    """Send every frame of ``sub`` to host:port until the subscription ends; returns the bundles sent."""
+    loop = asyncio.get_running_loop()
+    try:
+        transport, _ = await loop.create_datagram_endpoint(_Udp, remote_addr=(host, port))
+    except OSError as exc:
+        raise ConfigError(f"cannot send to {host}:{port}: {exc}") from exc
+    sent = 0
+    encoder: VmcEncoder | None = None
+    t0 = loop.time()
+    try:
+        async for frame in sub:
+            if encoder is None or encoder.hello is not frame.hello:
+                encoder = VmcEncoder(frame.hello)
+                log.info("VMC: %d bones to %s:%d", len(encoder.names), host, port)
+            transport.sendto(encoder.bundle(frame, loop.time() - t0))
+            sent += 1
+    finally:
+        transport.close()
+    return sent

@@ -1,0 +1,255 @@
+// ChoreoGraph Live viewer: the pose stream as a 3D figure (orbit camera, floor grid), a HUD, beat flashes,
+// the replayed song in sync, and a dropped .vrm avatar driven by the bone rotations.
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { PoseStream } from "./stream.js";
+import { loadVrm } from "./avatar.js";
+
+const params = new URLSearchParams(location.search);
+const fps = [20, 30, 60].includes(Number(params.get("fps"))) ? Number(params.get("fps")) : 60;
+const wsBase = params.get("server") || `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}`;
+const httpBase = wsBase.replace(/^ws/, "http").replace(/\/poses.*$/, "").replace(/\/$/, "");
+const poseUrl = /\/poses/.test(wsBase) ? wsBase : `${wsBase.replace(/\/$/, "")}/poses?fps=${fps}`;
+
+// ---------------------------------------------------------------- state (also read by the browser tests)
+const S = {
+  hello: null, last: null, lastAt: 0, frames: 0, missed: 0, beats: 0, motionBeats: 0, errors: [],
+  avatar: null, avatarBones: [], connection: "connecting", status: "", arrivals: [], latencyMs: null,
+};
+window.__choreo = {
+  get frames() { return S.frames; },
+  get missed() { return S.missed; },
+  get beats() { return S.beats; },
+  get hello() { return S.hello; },
+  get last() { return S.last ? { t: S.last.t, seq: S.last.seq, rotations: Array.from(S.last.rotations) } : null; },
+  get errors() { return S.errors.slice(); },
+  get vrm() { return S.avatar ? { bones: S.avatarBones.slice() } : null; },
+  boneQuaternion: (name) => (S.avatar ? S.avatar.quaternion(name) : null),
+  loadVrmBytes: async (bytes) => useVrm(bytes.buffer ? bytes.buffer : bytes),
+  applyLast: () => {
+    if (S.avatar && S.last && S.hello) S.avatar.apply(S.hello, S.last, S.hello.parents.indexOf(-1), 0);
+  },
+};
+
+// ---------------------------------------------------------------- scene
+const canvas = document.getElementById("view");
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(Math.min(2, window.devicePixelRatio || 1));
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x14161c);
+const camera = new THREE.PerspectiveCamera(45, 1, 0.05, 100);
+camera.position.set(2.6, 1.2, 3.4);
+const controls = new OrbitControls(camera, canvas);
+controls.target.set(0, 0.2, 0);
+controls.enableDamping = true;
+scene.add(new THREE.HemisphereLight(0xdde6ff, 0x30281e, 1.4));
+const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+sun.position.set(3, 6, 4);
+scene.add(sun);
+const grid = new THREE.GridHelper(12, 24, 0x5a6275, 0x2c313d);
+scene.add(grid);
+const gridColor = grid.material.color ? grid.material : null;
+
+const figure = new THREE.Group();
+scene.add(figure);
+const joints = [];
+const bones = [];
+const colors = { left: 0x4ea1ff, right: 0xff8a3d, centre: 0xe8e8ec };
+const cylinder = new THREE.CylinderGeometry(0.022, 0.022, 1, 10);
+cylinder.translate(0, 0.5, 0);
+const sphere = new THREE.SphereGeometry(0.04, 16, 12);
+
+function side(name) {
+  return name.startsWith("left") ? "left" : name.startsWith("right") ? "right" : "centre";
+}
+
+function buildFigure(hello) {
+  figure.clear();
+  joints.length = 0;
+  bones.length = 0;
+  hello.jointNames.forEach((n) => {
+    const m = new THREE.Mesh(sphere, new THREE.MeshStandardMaterial({ color: colors[side(n)], roughness: 0.5 }));
+    figure.add(m);
+    joints.push(m);
+  });
+  hello.parents.forEach((p, j) => {
+    if (p < 0) return;
+    const c = colors[side(hello.jointNames[j])];
+    const m = new THREE.Mesh(cylinder, new THREE.MeshStandardMaterial({ color: c, roughness: 0.6 }));
+    figure.add(m);
+    bones.push({ mesh: m, p, j });
+  });
+  grid.position.y = hello.floorY;
+}
+
+const up = new THREE.Vector3(0, 1, 0);
+const va = new THREE.Vector3();
+const vb = new THREE.Vector3();
+function poseFigure(pos) {
+  joints.forEach((m, j) => m.position.set(pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]));
+  for (const { mesh, p, j } of bones) {
+    va.set(pos[3 * p], pos[3 * p + 1], pos[3 * p + 2]);
+    vb.set(pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]).sub(va);
+    const len = vb.length();
+    mesh.position.copy(va);
+    mesh.scale.set(1, Math.max(len, 1e-4), 1);
+    if (len > 1e-6) mesh.quaternion.setFromUnitVectors(up, vb.divideScalar(len));
+  }
+}
+
+// ---------------------------------------------------------------- HUD
+const $ = (id) => document.getElementById(id);
+const flash = $("flash");
+const beatDot = $("beat");
+let flashTimer = 0;
+function beatFlash() {
+  flash.classList.add("on");
+  beatDot.classList.add("on");
+  if (gridColor) gridColor.color.setHex(0xffcc33);
+  clearTimeout(flashTimer);
+  flashTimer = setTimeout(() => {
+    flash.classList.remove("on");
+    beatDot.classList.remove("on");
+    if (gridColor) gridColor.color.setHex(0xffffff);
+  }, 110);
+}
+function message(text) { $("msg").textContent = text; }
+function updateHud() {
+  const now = performance.now();
+  while (S.arrivals.length && now - S.arrivals[0] > 1000) S.arrivals.shift();
+  $("state").textContent = S.connection === "connected" ? (S.status || (S.hello ? S.hello.state : "")) : S.connection;
+  $("time").textContent = S.last ? `${S.last.t.toFixed(2)} s` : "–";
+  $("fps").textContent = S.last ? `${S.arrivals.length}` : "–";
+  $("missed").textContent = `${S.missed}`;
+  $("latency").textContent = S.latencyMs === null ? "–" : `${S.latencyMs.toFixed(0)} ms`;
+  $("beats").textContent = `${S.beats}`;
+}
+
+// ---------------------------------------------------------------- audio in sync
+const audio = new Audio();
+audio.preload = "auto";
+const audioButton = $("audio");
+let audioOn = false;
+let audioInfo = { speed: 1, loop: false };
+audioButton.onclick = async () => {
+  if (audioOn) {
+    audio.pause();
+    audioOn = false;
+    audioButton.textContent = "play audio";
+    return;
+  }
+  try {
+    const h = await (await fetch(`${httpBase}/healthz`)).json();
+    if (h.audio) audioInfo = h.audio;
+  } catch (err) { /* keep the defaults */ }
+  audio.src = `${httpBase}${S.hello.audio}`;
+  audio.playbackRate = Math.min(4, Math.max(0.25, audioInfo.speed || 1));
+  audioOn = true;
+  audioButton.textContent = "stop audio";
+  syncAudio(true);
+  audio.play().catch((err) => message(`audio: ${err.message}`));
+};
+function musicNow() {
+  if (!S.last) return 0;
+  return S.last.t + ((performance.now() - S.lastAt) / 1000) * (audioInfo.speed || 1);
+}
+function syncAudio(force) {
+  if (!audioOn || !S.last) return;
+  let target = musicNow();
+  if (audioInfo.loop && audio.duration > 0) target %= audio.duration;
+  if (force || Math.abs(audio.currentTime - target) > 0.25) audio.currentTime = Math.max(0, target);
+}
+
+// ---------------------------------------------------------------- VRM avatar
+async function useVrm(buffer) {
+  try {
+    const av = await loadVrm(buffer);
+    if (S.avatar) scene.remove(S.avatar.vrm.scene);
+    S.avatar = av;
+    S.avatarBones = S.hello ? av.bones(S.hello.boneNames) : [];
+    scene.add(av.vrm.scene);
+    figure.visible = false;
+    message(`avatar loaded: ${S.avatarBones.length} bones driven`);
+    return S.avatarBones.length;
+  } catch (err) {
+    S.errors.push(`vrm: ${err.message}`);
+    message(`cannot load the avatar: ${err.message}`);
+    throw err;
+  }
+}
+$("vrmfile").onchange = async (ev) => {
+  const f = ev.target.files[0];
+  if (f) await useVrm(await f.arrayBuffer()).catch(() => {});
+};
+$("skeleton").onclick = () => { figure.visible = !figure.visible; };
+window.addEventListener("dragover", (ev) => { ev.preventDefault(); document.body.classList.add("dragging"); });
+window.addEventListener("dragleave", () => document.body.classList.remove("dragging"));
+window.addEventListener("drop", async (ev) => {
+  ev.preventDefault();
+  document.body.classList.remove("dragging");
+  const f = ev.dataTransfer && ev.dataTransfer.files[0];
+  if (f) await useVrm(await f.arrayBuffer()).catch(() => {});
+});
+
+// ---------------------------------------------------------------- the stream
+let lastSeq = null;
+function onMessage(m) {
+  if (m.type === "hello") {
+    S.hello = m;
+    lastSeq = null;
+    buildFigure(m);
+    if (S.avatar) S.avatarBones = S.avatar.bones(m.boneNames);
+    audioButton.disabled = !m.audio;
+    message(`${m.jointNames.length} joints, ${m.boneNames.length} bones, ${m.fps} fps, source ${m.source || "none"}`);
+  } else if (m.type === "pose") {
+    if (lastSeq !== null && m.seq > lastSeq + 1) S.missed += m.seq - lastSeq - 1;
+    lastSeq = m.seq;
+    S.last = m;
+    S.lastAt = performance.now();
+    S.frames += 1;
+    S.arrivals.push(S.lastAt);
+    const lat = Date.now() - m.sent * 1000;
+    S.latencyMs = S.latencyMs === null ? lat : 0.9 * S.latencyMs + 0.1 * lat;
+    if (m.musicBeat) { S.beats += 1; beatFlash(); }
+    if (m.beat) S.motionBeats += 1;
+  } else if (m.type === "status") {
+    S.status = m.state === "ended" || m.state === "lost" ? `${m.state}` : m.state === "started" ? "streaming" : m.state;
+  }
+}
+new PoseStream(poseUrl, {
+  onMessage,
+  onState: (s) => { S.connection = s; },
+  onError: (err) => { S.errors.push(String(err.message || err)); message(String(err.message || err)); },
+});
+
+// ---------------------------------------------------------------- render loop
+const clock = new THREE.Clock();
+const follow = new THREE.Vector3();
+function resize() {
+  const w = window.innerWidth;
+  const h = window.innerHeight;
+  renderer.setSize(w, h, false);
+  camera.aspect = w / Math.max(1, h);
+  camera.updateProjectionMatrix();
+}
+window.addEventListener("resize", resize);
+resize();
+function frame() {
+  const dt = clock.getDelta();
+  if (S.last && S.hello) {
+    const pos = S.last.positions;
+    poseFigure(pos);
+    const root = 3 * S.hello.parents.indexOf(-1);
+    follow.set(pos[root], pos[root + 1] - 0.2, pos[root + 2]);
+    const shift = follow.clone().sub(controls.target).multiplyScalar(Math.min(1, dt * 2));
+    controls.target.add(shift);
+    camera.position.add(shift);
+    if (S.avatar) S.avatar.apply(S.hello, S.last, root / 3, dt);
+    syncAudio(false);
+  }
+  controls.update();
+  renderer.render(scene, camera);
+  updateHud();
+  requestAnimationFrame(frame);
+}
+requestAnimationFrame(frame);
