@@ -15,18 +15,21 @@ from .vmc import VMC_PORT
 
 
 def host_port(text: str) -> tuple[str, int]:
-    """HOST:PORT or HOST (the VMC port); [v6]:PORT for IPv6."""
-    host, sep, port = text.rpartition(":")
-    if not sep or host.endswith("]") is False and ":" in host:
-        host, port = text, str(VMC_PORT)
-    host = host.strip("[]") or "127.0.0.1"
+    """HOST:PORT, HOST (the VMC port), [IPv6]:PORT or [IPv6]; an empty host is 127.0.0.1."""
+    if text.startswith("["):
+        host, _, rest = text[1:].partition("]")
+        port = rest[1:] if rest.startswith(":") else ""
+    elif text.count(":") == 1:
+        host, port = text.split(":")
+    else:
+        host, port = text, ""
     try:
-        p = int(port)
+        p = int(port) if port else VMC_PORT
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"bad port in {text!r}") from exc
     if not 0 < p < 65536:
         raise argparse.ArgumentTypeError(f"port {p} is out of range")
-    return host, p
+    return host or "127.0.0.1", p
 
 
 def add_parser(sub: Any) -> None:

@@ -43,7 +43,8 @@ class ClipIndex:
         r = lib.rates
         joints = lib.all_clip_motion()
         q = r.window_frames // 2
-        return models.motion_style_of(joints[:, q : q + r.window_frames]), models.motion_density(joints)
+        style = models.motion_style_of(joints[:, q : q + r.window_frames])
+        return style, models.motion_density(joints, lib.all_clip_root())
 
     @staticmethod
     def build(lib: Library, models: ModelBundle, learned: tuple[np.ndarray, np.ndarray] | None = None) -> ClipIndex:

@@ -108,7 +108,7 @@ def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> di
     targets = bundle.music_density(mels)
     joints = np.stack([lib.clip_motion(c)[0] for c in clips])
     roots = np.stack([lib.clip_motion(c)[1] for c in clips])
-    dens = bundle.motion_density(joints)
+    dens = bundle.motion_density(joints, roots)
     for i, c in enumerate(clips):
         mb = lib.clip_music_beats(int(c))
         mb = mb[(mb >= q / r.motion_fps) & (mb < (q + r.window_frames) / r.motion_fps)] - q / r.motion_fps
@@ -143,7 +143,7 @@ def evaluate_models(lib: Library, bundle: ModelBundle, split: Split, seed: int =
     all_motion = lib.all_clip_motion()
     style_all = bundle.motion_style_of(all_motion[:, q : q + r.window_frames])
     train_mean = float(lib.clip_mid_beats[train_clips].mean())
-    dens_all = bundle.motion_density(all_motion)
+    dens_all = bundle.motion_density(all_motion, lib.all_clip_root())
     lib_mels = np.stack([lib.clip_mel(c)[q * 3 : (q + r.window_frames) * 3] for c in train_clips[::4]])
     s_m_lib, _ = bundle.music_style_and_beats(lib_mels)
     return {

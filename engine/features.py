@@ -77,19 +77,21 @@ def onset_strength(mel_db: np.ndarray, rates: Rates = RATES) -> np.ndarray:
     return env.astype(np.float32)[: mel_db.shape[0]]
 
 
-def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0) -> tuple[float, np.ndarray]:
+def music_beats(onset: np.ndarray, rates: Rates = RATES, start_bpm: float = 120.0,
+                bpm: float | None = None) -> tuple[float, np.ndarray]:
     """librosa beat tracking on an onset envelope at mel rate.
 
     Returns (tempo in BPM, beat times in seconds). Silence gives (0.0, empty). librosa's own edge
     trimming (``trim=True``) dropped the last 20 s of beats of some loud songs here, so beats are
     tracked untrimmed and only leading/trailing beats with little onset under them (below a quarter
     of the median beat's onset strength, e.g. in silence before the music starts) are removed.
+    ``bpm``: a tempo known already (librosa then skips its tempo estimate, most of the cost).
     """
     if onset.shape[0] < 2 or not np.any(onset > 0):
         return 0.0, np.zeros(0)
     tempo, frames = librosa.beat.beat_track(onset_envelope=onset, sr=rates.sample_rate,
                                             hop_length=rates.mel_hop, start_bpm=start_bpm, units="frames",
-                                            trim=False)
+                                            trim=False, bpm=bpm)
     frames = np.asarray(frames, dtype=np.int64)
     if frames.size:
         lo, hi = np.maximum(frames - 2, 0), np.minimum(frames + 3, onset.shape[0])
@@ -117,6 +119,12 @@ def joint_speed(world: np.ndarray, fps: float) -> np.ndarray:
     if world.shape[0] < 2:
         return np.zeros(world.shape[0])
     return np.linalg.norm(np.gradient(np.asarray(world, dtype=np.float64), axis=0), axis=2).mean(axis=1) * fps
+
+
+def batch_speed(world: np.ndarray, fps: float) -> np.ndarray:
+    """``joint_speed`` of many windows at once: (N, T, J, 3) metres -> (N, T) m/s (float32)."""
+    w = np.asarray(world, dtype=np.float32)
+    return (np.linalg.norm(np.gradient(w, axis=1), axis=3).mean(axis=2) * fps).astype(np.float32)
 
 
 def motion_beats(world: np.ndarray, fps: float, cfg: MotionBeatConfig = MotionBeatConfig()) -> np.ndarray:

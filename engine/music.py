@@ -170,18 +170,21 @@ def window_with_prediction(wins: MelWindows, t: int, period: float | None = None
     return win[: r.window_mel], end - max(mel.shape[0], start)
 
 
-def node_music_beats(history: np.ndarray, ahead: np.ndarray, rates: Rates = RATES) -> np.ndarray:
+def node_music_beats(history: np.ndarray, ahead: np.ndarray, rates: Rates = RATES,
+                     period: float | None = None) -> np.ndarray:
     """Music beat times (seconds from the start of ``ahead``, within its span) for one node's second.
 
     history: the mel frames heard before the node (a few seconds give the tracker its tempo);
     ahead: the node's own frames (heard, or predicted by ``window_with_prediction`` at low latency).
-    librosa's beat tracker runs on the onset strength of both; beats before ``ahead`` are dropped."""
+    librosa's beat tracker runs on the onset strength of both; beats before ``ahead`` are dropped.
+    ``period``: the beat period in mel frames when known (``beat_period_frames``), else estimated."""
     from .features import music_beats, onset_strength
 
     mel = np.concatenate([history, ahead]) if history.shape[0] else ahead
     if ahead.shape[0] == 0 or mel.shape[0] < 2 * rates.mel_fps:
         return np.zeros(0)
-    _, times = music_beats(onset_strength(mel, rates), rates)
+    bpm = None if period is None else 60.0 * rates.mel_fps / period
+    _, times = music_beats(onset_strength(mel, rates), rates, bpm=bpm)
     times = times - history.shape[0] / rates.mel_fps
     span = ahead.shape[0] / rates.mel_fps
     return times[(times >= 0.0) & (times < span)]

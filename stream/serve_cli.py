@@ -125,13 +125,17 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
     sigs = _install_signals(stop)
     print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
           f"({loaded.index.n_clips} clips, k={args.k}, latency {args.latency:g} s)", flush=True)
+    built = server.static.built
+    print(f"  viewer   {server.url('/')}" + ("" if built else "   (not built: cd web && npm ci && npm run build)"),
+          flush=True)
     print(f"  poses    {server.url('/poses?fps=20')}   (fps=20, 30 or 60)", flush=True)
     if args.ingest:
         print(f"  ingest   {server.url('/ingest')}   (choreograph send-audio FILE {server.url('/ingest')})")
     print(f"  health   {server.url('/healthz')}", flush=True)
     print(f"  metrics  {server.url('/metrics')}", flush=True)
     if replay is not None:
-        print(f"  source   replay {replay} at {args.speed:g}x{' in a loop' if loop_replay else ''}", flush=True)
+        print(f"  source   replay {replay} at {args.speed:g}x{' in a loop' if loop_replay else ''} "
+              f"(audio at {server.url('/audio')})", flush=True)
     elif args.mic is not None:
         print(f"  source   microphone {args.mic or '(default input)'}", flush=True)
     print("Ctrl-C stops.", flush=True)

@@ -17,7 +17,7 @@ import numpy as np
 from engine.choreographer import Choreographer
 from engine.config import FULL_LATENCY_S, RATES, Rates
 from engine.dance import n_output_frames
-from engine.music import MelWindows, StreamingMel, node_music_beats, window_with_prediction
+from engine.music import MelWindows, StreamingMel, beat_period_frames, node_music_beats, window_with_prediction
 from engine.retarget import Retargeter, Rig
 
 from .hops import Hop
@@ -113,12 +113,13 @@ class LiveDancer:
     def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
         out = []
         while self.next_t < n_nodes:
-            win, predicted = window_with_prediction(self.wins, self.next_t - self.base)
+            period = beat_period_frames(self.wins.mel, self.rates)  # once: for the prediction and the beats
+            win, predicted = window_with_prediction(self.wins, self.next_t - self.base, period)
             node = self.chor.step(win)
             world = node.world.astype(np.float32)
             start = (self.next_t - self.base) * self.rates.hop_seconds * self.rates.mel_fps
             history = self.wins.mel[max(0, start - self.music_beat_context):start]
-            beats = node_music_beats(history, win[: self.rates.hop_seconds * self.rates.mel_fps], self.rates)
+            beats = node_music_beats(history, win[: self.rates.hop_seconds * self.rates.mel_fps], self.rates, period)
             rot = self.retarget(world) if self.retarget is not None else None
             out.append(NodeFrames(node.t, world, np.asarray(node.beats, np.int64), predicted, rot, beats))
             self.next_t += 1

@@ -100,12 +100,16 @@ class ModelBundle:
                 out.append(self.motion_style(self._motion(joints[i : i + batch])).numpy())
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.style_cfg.style_dim), np.float32)
 
-    def motion_density(self, joints: np.ndarray, batch: int = 256) -> np.ndarray:
-        """8-s clips (N, 160, J, 3) metres root-relative -> T_d tempo-density (N, 160)."""
+    def motion_density(self, joints: np.ndarray, root: np.ndarray, batch: int = 256) -> np.ndarray:
+        """8-s clips (N, 160, J, 3) metres root-relative, root (N, 160, 3) metres -> T_d density (N, 160)."""
+        from ..features import batch_speed
+
         out = []
         with torch.inference_mode():
             for i in range(0, joints.shape[0], batch):
-                out.append(self.motion_tempo(self._motion(joints[i : i + batch]))[0].numpy())
+                j = joints[i : i + batch]
+                speed = torch.from_numpy(batch_speed(j + root[i : i + batch][:, :, None], self.rates.motion_fps))
+                out.append(self.motion_tempo(self._motion(j), speed)[0].numpy())
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.rates.clip_frames), np.float32)
 
     def music_density(self, mel: np.ndarray) -> np.ndarray:

@@ -19,6 +19,12 @@ def _deconv(c_in: int, c_out: int, stride: int) -> nn.Module:
     return nn.Sequential(nn.ConvTranspose1d(c_in, c_out, 4, stride, 1), nn.GroupNorm(8, c_out), nn.GELU())
 
 
+def _local_head(c_in: int, width: int = 16) -> nn.Module:
+    """A short conv stack on a per-frame cue (speed, onset): beats are local patterns of it."""
+    return nn.Sequential(nn.Conv1d(c_in, width, 9, 1, 4), nn.GELU(), nn.Conv1d(width, width, 9, 1, 4), nn.GELU(),
+                         nn.Conv1d(width, 1, 1))
+
+
 class _UNet1d(nn.Module):
     """5 conv blocks down, 5 deconv blocks up with skip connections. x: (B, C, T) -> (bottom, top)."""
 
@@ -52,7 +58,8 @@ def _encoder_layer(d: int, heads: int, dropout: float) -> nn.TransformerEncoderL
 
 
 class MotionTempo(nn.Module):
-    """T_d: 8 s of normalised joints (B, 3, J, 160) -> (density (B, 160) >= 0, content (B, content_dim)).
+    """T_d: 8 s of normalised joints (B, 3, J, 160) and the clip's world mean joint speed (B, 160) m/s
+    (root motion included: motion beats are its minima) -> (density (B, 160) >= 0, content (B, content_dim)).
 
     1 transformer layer, 5 conv blocks to a hidden vector (channels x 5 steps, flattened to
     ``hidden``), 5 deconv blocks (with skips) to the density, 2 linear layers to the content.
@@ -61,7 +68,7 @@ class MotionTempo(nn.Module):
     def __init__(self, cfg: TempoConfig, n_joints: int, frames: int = 160) -> None:
         super().__init__()
         self.frames = frames
-        self.inp = nn.Linear(2 * 3 * n_joints, cfg.d_model)  # positions and their frame-to-frame velocity
+        self.inp = nn.Linear(2 * 3 * n_joints + 1, cfg.d_model)  # positions, their velocity, world speed
         self.pos = nn.Parameter(torch.zeros(1, frames, cfg.d_model))
         self.tf = nn.TransformerEncoder(
             _encoder_layer(cfg.d_model, cfg.n_heads, cfg.dropout), 1, enable_nested_tensor=False
@@ -72,16 +79,17 @@ class MotionTempo(nn.Module):
             nn.Linear(cfg.hidden, cfg.hidden // 2), nn.GELU(), nn.Linear(cfg.hidden // 2, cfg.content_dim)
         )
         self.density = nn.Conv1d(cfg.conv_channels, 1, 1)
+        self.speed_head = _local_head(1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, j, t = x.shape
-        v = torch.cat([x[..., 1:2] - x[..., :1], x[..., 1:] - x[..., :-1]], dim=3)  # speed minima are beats
-        f = torch.cat([x, v], dim=1).permute(0, 3, 1, 2).reshape(b, t, 2 * c * j)
+        v = torch.cat([x[..., 1:2] - x[..., :1], x[..., 1:] - x[..., :-1]], dim=3)
+        f = torch.cat([torch.cat([x, v], dim=1).permute(0, 3, 1, 2).reshape(b, t, 2 * c * j), speed[..., None]], dim=2)
         h = self.inp(f) + self.pos[:, :t]
         h = self.tf(h).transpose(1, 2)  # (B, d, T)
         bottom, top = self.unet(h)
         hidden = F.gelu(self.to_hidden(bottom.flatten(1)))
-        return F.softplus(self.density(top)).squeeze(1), self.content(hidden)
+        return F.softplus(self.density(top) + self.speed_head(speed[:, None])).squeeze(1), self.content(hidden)
 
 
 class MotionTempoDecoder(nn.Module):
@@ -147,10 +155,14 @@ class MusicTempo(nn.Module):
         )
         self.unet = _UNet1d(cfg.d_model, cfg.conv_channels, (2, 2, 2, 2, 1))
         self.density = nn.Conv1d(cfg.conv_channels, 1, 1)
+        self.onset_head = _local_head(mel_per_frame)
+        self.mel_per_frame = mel_per_frame
 
     def forward(self, mel: torch.Tensor) -> torch.Tensor:
         flux = F.relu(torch.cat([mel[..., :1] * 0, mel[..., 1:] - mel[..., :-1]], dim=2))
         h = self.inp(torch.cat([mel, flux], dim=1)).transpose(1, 2)  # (B, 80, d)
         h = self.tf(h + self.pos[:, : h.shape[1]]).transpose(1, 2)
         _, top = self.unet(h)
-        return F.softplus(self.density(top)).squeeze(1)
+        b, _, n = flux.shape
+        onset = flux.mean(dim=1).reshape(b, n // self.mel_per_frame, self.mel_per_frame).transpose(1, 2)
+        return F.softplus(self.density(top) + self.onset_head(onset)).squeeze(1)

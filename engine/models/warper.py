@@ -58,7 +58,7 @@ def random_time_warp(x: np.ndarray, beats: np.ndarray, rng: np.random.Generator,
     return sample_frames(x, t), src, dst
 
 
-def beat_curve(beats: np.ndarray, n: int, sigma: float = 1.5) -> np.ndarray:
+def beat_curve(beats: np.ndarray, n: int, sigma: float = 3.0) -> np.ndarray:
     """(n,) sum of unit Gaussian bumps (sigma frames) at the given (fractional) beat frames."""
     f = np.arange(n, dtype=np.float64)[:, None]
     b = np.asarray(beats, np.float64)[None, :]

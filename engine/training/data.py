@@ -110,13 +110,17 @@ class WindowSampler:
         """(joints (B, frames, J, 3) metres, mel (B, frames*3, 96) dB, n_beats (B,), beats per window)."""
         joints, mels, nb, beats = [], [], [], []
         self.last_music_beats: list[np.ndarray] = []  # the music beats (fractional frames) of each window
+        self.last_root: list[np.ndarray] = []  # the root trajectory (frames, 3) of each window, same yaw
         for _ in range(batch):
             p = self.perfs[int(rng.choice(len(self.perfs), p=self.weights))]
             t = self.lib.joints[p].shape[0]
             s = int(rng.integers(0, t - frames + 1))
             j = self.lib.joints[p][s : s + frames]
+            root = self.lib.root[p][s : s + frames]
             if augment:
-                j = yaw_rotate(j, float(rng.uniform(0, 2 * np.pi)))
+                yaw = float(rng.uniform(0, 2 * np.pi))
+                j, root = yaw_rotate(j, yaw), yaw_rotate(root, yaw)
+            self.last_root.append(root)
             mel = self.lib.mel[p]
             assert mel is not None
             joints.append(j)

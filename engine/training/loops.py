@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..features import batch_speed
 from ..library import Library
 from ..models.config import StyleConfig, TempoConfig
 from ..models.style import BeatHead, MotionStyle, MusicStyle
@@ -114,11 +115,13 @@ def tempo_losses(
     beats: torch.Tensor,
     beats_w: torch.Tensor,
     cfg: TrainConfig,
+    speed: torch.Tensor,
+    speed_w: torch.Tensor,
 ) -> dict[str, torch.Tensor]:
     """Eq. (2) (as mean squared errors) plus the beat anchor: density vs. the beat curves (B, 160)."""
     td, dec = models["motion_tempo"], models["motion_decoder"]
-    d, c = td(x)
-    dw, cw = td(xw)
+    d, c = td(x, speed)
+    dw, cw = td(xw, speed_w)
     rec = F.mse_loss(dec(d, c), x) + F.mse_loss(dec(dw, cw), xw)
     swap = F.mse_loss(dec(d, cw), x) + F.mse_loss(dec(dw, c), xw)
     cm = F.mse_loss(c, cw)
@@ -134,11 +137,11 @@ def tempo_losses(
 
 def music_tempo_loss(
     models: dict[str, nn.Module], mel_mid: torch.Tensor, x: torch.Tensor, frames_mid: slice,
-    music_curve: torch.Tensor, cfg: TrainConfig,
+    music_curve: torch.Tensor, cfg: TrainConfig, speed: torch.Tensor,
 ) -> dict[str, torch.Tensor]:
     """Eq. (3) against the frozen T_d, plus the music-beat anchor (the music's beat curve, (B, 80))."""
     with torch.no_grad():
-        target = models["motion_tempo"](x)[0][:, frames_mid]
+        target = models["motion_tempo"](x, speed)[0][:, frames_mid]
     pred = models["music_tempo"](mel_mid)
     eq3 = F.mse_loss(pred, target)
     anchor = F.mse_loss(pred, music_curve)
@@ -180,10 +183,13 @@ class Trainer:
                 "n_beats": torch.from_numpy(nb),
             }
         j, mel, _, beats = sampler.sample(rng, self.cfg.batch, r.clip_frames, augment)
+        root = np.stack(sampler.last_root)
+        speed = torch.from_numpy(batch_speed(j + root[:, :, None], r.motion_fps))
         if stage == "motion_tempo":
             n = r.clip_frames
             maps = [random_time_map(n, beats[i], rng)[0] for i in range(len(j))]
             jw = np.stack([sample_frames(j[i], maps[i]) for i in range(len(j))])
+            rw = np.stack([sample_frames(root[i], maps[i]) for i in range(len(j))])
             curves = np.stack([beat_curve(beats[i], n) for i in range(len(j))])
             curves_w = np.stack([np.interp(maps[i], np.arange(n), curves[i]) for i in range(len(j))])
             return {
@@ -191,21 +197,25 @@ class Trainer:
                 "xw": torch.from_numpy(sampler.motion_tensor(jw)),
                 "beats": torch.from_numpy(curves.astype(np.float32)),
                 "beats_w": torch.from_numpy(curves_w.astype(np.float32)),
+                "speed": speed,
+                "speed_w": torch.from_numpy(batch_speed(jw + rw[:, :, None], r.motion_fps)),
             }
         q = r.window_frames // 2
         mid = mel[:, q * r.mel_per_motion : (q + r.window_frames) * r.mel_per_motion]
         curves = np.stack([beat_curve(mb - q, r.window_frames) for mb in sampler.last_music_beats])
         return {"x": torch.from_numpy(sampler.motion_tensor(j)), "mel": torch.from_numpy(sampler.mel_tensor(mid)),
-                "music_curve": torch.from_numpy(curves.astype(np.float32))}
+                "music_curve": torch.from_numpy(curves.astype(np.float32)), "speed": speed}
 
     def _losses(self, stage: str, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         if stage == "style":
             return style_losses(self.models, b["mel"], b["motion"], b["n_beats"], self.cfg)
         if stage == "motion_tempo":
-            return tempo_losses(self.models, b["x"], b["xw"], b["beats"], b["beats_w"], self.cfg)
+            return tempo_losses(
+                self.models, b["x"], b["xw"], b["beats"], b["beats_w"], self.cfg, b["speed"], b["speed_w"]
+            )
         q = self.lib.rates.window_frames // 2
         return music_tempo_loss(self.models, b["mel"], b["x"], slice(q, q + self.lib.rates.window_frames),
-                                b["music_curve"], self.cfg)
+                                b["music_curve"], self.cfg, b["speed"])
 
     def run_epoch(self, stage: str, epoch: int, progress: Callable[[int, int], None] | None = None) -> dict[str, float]:
         """One epoch of ``stage``: steps_per_epoch optimiser steps, then validation on held-out windows."""

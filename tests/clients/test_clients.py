@@ -268,6 +268,15 @@ def test_recorder_fills_missed_frames():
     assert isinstance(Subscription("ws://x:1", 20), Subscription)
 
 
+def test_vmc_target_addresses():
+    from clients.cli import host_port
+
+    assert host_port("192.0.2.1:39540") == ("192.0.2.1", 39540)
+    assert host_port("localhost") == ("localhost", 39539)
+    assert host_port("[::1]:9000") == ("::1", 9000) and host_port("::1") == ("::1", 39539)
+    assert host_port(":5000") == ("127.0.0.1", 5000)
+
+
 def test_record_command_refuses_unknown_formats(capsys):
     from stream.cli import main
 

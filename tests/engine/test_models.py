@@ -27,7 +27,7 @@ def test_shapes_match_the_paper():
     s_d = MotionStyle(SMALL_STYLE, adj)(torch.randn(2, 3, J, RATES.window_frames))
     assert s_m.shape == s_d.shape == (2, 32)
     assert BeatHead(SMALL_STYLE)(s_m).shape == (2,)
-    dens, content = MotionTempo(SMALL_TEMPO, J)(torch.randn(2, 3, J, RATES.clip_frames))
+    dens, content = MotionTempo(SMALL_TEMPO, J)(torch.randn(2, 3, J, RATES.clip_frames), torch.rand(2, 160))
     assert dens.shape == (2, 160) and content.shape == (2, SMALL_TEMPO.content_dim)
     assert (dens >= 0).all()
     assert MotionTempoDecoder(SMALL_TEMPO, J)(dens, content).shape == (2, 3, J, 160)

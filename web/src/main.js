@@ -213,6 +213,11 @@ function onMessage(m) {
     if (m.musicBeat) { S.beats += 1; beatFlash(); }
     if (m.beat) S.motionBeats += 1;
   } else if (m.type === "status") {
+    if (m.state === "started" && S.hello && !S.hello.audio) {  // a replay that began after we connected
+      fetch(`${httpBase}/healthz`).then((r) => r.json()).then((h) => {
+        if (h.audio && S.hello) { S.hello.audio = h.audio.path; audioButton.disabled = false; }
+      }).catch(() => {});
+    }
     S.status = m.state === "ended" || m.state === "lost" ? `${m.state}` : m.state === "started" ? "streaming" : m.state;
   }
 }
@@ -223,7 +228,7 @@ new PoseStream(poseUrl, {
 });
 
 // ---------------------------------------------------------------- render loop
-const clock = new THREE.Clock();
+let lastTick = performance.now();
 const follow = new THREE.Vector3();
 function resize() {
   const w = window.innerWidth;
@@ -235,7 +240,9 @@ function resize() {
 window.addEventListener("resize", resize);
 resize();
 function frame() {
-  const dt = clock.getDelta();
+  const now = performance.now();
+  const dt = Math.min(0.1, (now - lastTick) / 1000);
+  lastTick = now;
   if (S.last && S.hello) {
     const pos = S.last.positions;
     poseFigure(pos);
