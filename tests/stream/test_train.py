@@ -60,7 +60,12 @@ def test_corrupt_and_truncated_checkpoints_give_a_clear_error(trained: Path, tmp
         (d / TEMPO_FILE).write_bytes((trained / TEMPO_FILE).read_bytes())
         with pytest.raises(CheckpointError, match="corrupt or unreadable"):
             load_models(d)
-    assert main(["dance", "x.wav", "-o", str(tmp_path / "o.npz"), "--models", str(tmp_path / "garbage")]) == 2
+    import numpy as np
+    import soundfile as sf
+
+    wav = tmp_path / "x.wav"
+    sf.write(wav, np.zeros(24000, np.float32), 24000)
+    assert main(["dance", str(wav), "-o", str(tmp_path / "o.npz"), "--models", str(tmp_path / "garbage")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "corrupt" in err
 
