@@ -118,7 +118,8 @@ class Subscription:
             url = self.urls[attempt % len(self.urls)]
             attempt += 1
             try:
-                async with connect(url, compression=None, max_size=2 ** 24, open_timeout=self.open_timeout_s) as ws:
+                async with connect(url, compression=None, max_size=2 ** 24, open_timeout=self.open_timeout_s,
+                               close_timeout=1.0) as ws:
                     first = from_wire(await ws.recv())
                     if not isinstance(first, Hello):
                         raise WireError(f"expected a hello message first, got {first.TYPE}")

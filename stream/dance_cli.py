@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from engine.config import VARIANTS, EngineConfig
 from engine.errors import InputError
+
+from .fileio import atomic_write_bytes
 
 if TYPE_CHECKING:  # the heavy imports (torch, librosa, numba) wait until a command runs
     import numpy as np
@@ -95,19 +95,6 @@ def choreograph_audio(
     return res
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
     """Write by extension: .npz (positions, root, fps, joint names, nodes), .json, .bvh."""
     import numpy as np
@@ -129,7 +116,7 @@ def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
             parents=np.array(lib.skeleton.parents),
             nodes=np.array(json.dumps(table)),
         )
-        _atomic_write(out, buf.getvalue())
+        atomic_write_bytes(out, buf.getvalue())
     elif ext == ".json":
         doc = {
             "fps": res.fps,
@@ -143,11 +130,11 @@ def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
             "nodes": table,
             "credits": sorted(set(lib.credits)),
         }
-        _atomic_write(out, json.dumps(doc).encode())
+        atomic_write_bytes(out, json.dumps(doc).encode())
     elif ext == ".bvh":
         from engine.bvh import positions_to_bvh
 
-        _atomic_write(out, positions_to_bvh(res.world, lib.skeleton, res.fps).encode())
+        atomic_write_bytes(out, positions_to_bvh(res.world, lib.skeleton, res.fps).encode())
     else:
         raise InputError(f"{out}: unknown output type {ext or '(none)'}; use one of {', '.join(OUTPUT_KINDS)}")
 

@@ -5,8 +5,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-import os
-import tempfile
 import zipfile
 import zlib
 from dataclasses import asdict
@@ -20,6 +18,8 @@ from engine.errors import ChoreoError, ConfigError, LibraryFormatError
 from engine.features import DB_MAX, DB_MIN, MotionBeatConfig
 from engine.library import FORMAT_VERSION, Library
 from engine.skeleton import Skeleton
+
+from .fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -82,29 +82,9 @@ def library_to_bytes(lib: Library) -> bytes:
     return buf.getvalue()
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def save_library(lib: Library, path: str | Path) -> Path:
     """Write atomically: a temporary file in the same folder, then rename over ``path``."""
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    data = library_to_bytes(lib)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644 & ~_umask())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    return atomic_write_bytes(path, library_to_bytes(lib))
 
 
 def read_header(path: str | Path) -> dict[str, Any]:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from engine.clipindex import ClipIndex
 from engine.library import Library
 from engine.models.bundle import ModelBundle
 
+from .fileio import atomic_path
 from .libfile import DEFAULT_LIBRARY, load_library
 from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_models
 
@@ -84,11 +84,8 @@ def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path) -> t
             log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
     style, density = ClipIndex.learned_features(lib, bundle)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".clipfeatures.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as f:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
             np.savez(f, style=style, density=density)
-        os.replace(tmp, path)
     except OSError as exc:
         log.warning("could not write the feature cache %s (%s)", path, exc)
     return style, density

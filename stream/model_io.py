@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import pickle
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,8 @@ import torch
 from engine.errors import CheckpointError
 from engine.models.bundle import ModelBundle
 
+from .fileio import atomic_path
+
 DEFAULT_MODELS = Path(__file__).parent / "assets" / "models"
 STYLE_FILE = "style.pt"
 TEMPO_FILE = "tempo.pt"
@@ -21,18 +21,9 @@ TEMPO_FILE = "tempo.pt"
 
 def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
     """torch.save atomically (temporary file, then rename)."""
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    return Path(path)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

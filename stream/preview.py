@@ -15,10 +15,8 @@ are piped raw to ffmpeg, with the music as the sound track.
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 import subprocess
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -31,6 +29,8 @@ from engine.dance import DanceResult
 from engine.errors import InputError
 from engine.skeleton import Skeleton
 
+from .fileio import atomic_path
+
 log = logging.getLogger(__name__)
 
 PREVIEW_KINDS = (".gif", ".mp4")
@@ -38,8 +38,17 @@ PREVIEW_KINDS = (".gif", ".mp4")
 # palette indices (the frames are drawn directly in "P" mode with this fixed palette)
 BG, GRID, SHADOW, BONE, LEFT, RIGHT, MUSIC_ON, MUSIC_OFF, MOTION_ON, MOTION_OFF, TEXT = range(11)
 PALETTE = [
-    (22, 22, 28), (62, 64, 76), (44, 44, 54), (232, 232, 232), (80, 160, 255), (255, 150, 60),
-    (255, 60, 60), (90, 36, 36), (60, 225, 120), (34, 80, 52), (200, 200, 205),
+    (22, 22, 28),
+    (62, 64, 76),
+    (44, 44, 54),
+    (232, 232, 232),
+    (80, 160, 255),
+    (255, 150, 60),
+    (255, 60, 60),
+    (90, 36, 36),
+    (60, 225, 120),
+    (34, 80, 52),
+    (200, 200, 205),
 ]
 FLASH_S = 0.1  # a marker stays lit this long after its beat
 VIEW_YAW_DEG = 35.0  # 3/4 view
@@ -56,8 +65,7 @@ def check_preview_path(out: str | Path) -> Path:
     if ext not in PREVIEW_KINDS:
         raise InputError(f"{p}: unknown preview type {ext or '(none)'}; use .gif or .mp4")
     if ext == ".mp4" and shutil.which("ffmpeg") is None:
-        raise InputError(f"{p}: an .mp4 preview needs the ffmpeg program on PATH; use a .gif preview "
-                         "or install ffmpeg")
+        raise InputError(f"{p}: an .mp4 preview needs the ffmpeg program on PATH; use a .gif preview or install ffmpeg")
     return p
 
 
@@ -117,8 +125,9 @@ def _head_joint(world: np.ndarray, skeleton: Skeleton) -> int | None:
     return leaves[k] if rel[k] > 0 else None
 
 
-def render_frames(res: DanceResult, skeleton: Skeleton, music_beats_s: np.ndarray, size: int = 320,
-                  fps: int = 20) -> Iterator[Image.Image]:
+def render_frames(
+    res: DanceResult, skeleton: Skeleton, music_beats_s: np.ndarray, size: int = 320, fps: int = 20
+) -> Iterator[Image.Image]:
     """The preview's frames ("P" mode, ``PALETTE``), one per 1/fps s of the dance."""
     world = np.asarray(res.world, np.float64)
     if world.ndim != 3 or world.shape[0] == 0 or world.shape[1] != skeleton.n_joints:
@@ -134,8 +143,10 @@ def render_frames(res: DanceResult, skeleton: Skeleton, music_beats_s: np.ndarra
     t = np.arange(n_out) / fps
     music_on = _recently(np.asarray(music_beats_s, np.float64), t)
     motion_on = _recently(res.motion_beats_s(), t)
-    colour = [LEFT if n.lower().startswith(("left", "l_")) else RIGHT if n.lower().startswith(("right", "r_"))
-              else BONE for n in skeleton.joint_names]
+    colour = [
+        LEFT if n.lower().startswith(("left", "l_")) else RIGHT if n.lower().startswith(("right", "r_")) else BONE
+        for n in skeleton.joint_names
+    ]
     edges = skeleton.edges()
     head = _head_joint(world, skeleton)
     head_r = max(3, int(round(0.09 * proj.scale)))
@@ -181,32 +192,20 @@ def render_frames(res: DanceResult, skeleton: Skeleton, music_beats_s: np.ndarra
         yield im
 
 
-def _atomic_stream(out: Path) -> tuple[int, str]:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-
-
 def _write_gif(frames: Iterator[Image.Image], out: Path, fps: int) -> int:
     """Encode frames one by one into an endlessly looping GIF; returns the frame count."""
     duration = int(round(1000 / fps))
-    fd, tmp = _atomic_stream(out)
     n = 0
-    try:
-        with os.fdopen(fd, "wb") as fp:
-            for im in frames:
-                if n == 0:
-                    header, _ = GifImagePlugin.getheader(im, None, {"loop": 0, "duration": duration})
-                    for block in header:
-                        fp.write(block)
-                for block in GifImagePlugin.getdata(im, duration=duration):
+    with atomic_path(out) as tmp, open(tmp, "wb") as fp:
+        for im in frames:
+            if n == 0:
+                header, _ = GifImagePlugin.getheader(im, None, {"loop": 0, "duration": duration})
+                for block in header:
                     fp.write(block)
-                n += 1
-            fp.write(b";")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+            for block in GifImagePlugin.getdata(im, duration=duration):
+                fp.write(block)
+            n += 1
+        fp.write(b";")
     return n
 
 
@@ -214,17 +213,30 @@ def _write_mp4(frames: Iterator[Image.Image], out: Path, fps: int, size: int, mu
     """Pipe RGB frames to ffmpeg (H.264 or ffmpeg's default MP4 codec, yuv420p), with the music as sound."""
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg is None:
-        raise InputError(f"{out}: an .mp4 preview needs the ffmpeg program on PATH; use a .gif preview "
-                         "or install ffmpeg")
-    fd, tmp = _atomic_stream(out)
-    os.close(fd)
-    cmd = [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{size}x{size}",
-           "-r", str(fps), "-i", "-"]
+        raise InputError(
+            f"{out}: an .mp4 preview needs the ffmpeg program on PATH; use a .gif preview or install ffmpeg"
+        )
+    cmd = [
+        ffmpeg,
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{size}x{size}",
+        "-r",
+        str(fps),
+        "-i",
+        "-",
+    ]
     if music_path is not None:
         cmd += ["-i", str(music_path), "-map", "0:v", "-map", "1:a?", "-c:a", "aac", "-shortest"]
-    cmd += ["-pix_fmt", "yuv420p", "-f", "mp4", tmp]
     n = 0
-    try:
+    with atomic_path(out) as tmp:
+        cmd += ["-pix_fmt", "yuv420p", "-f", "mp4", str(tmp)]
         with subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
             assert proc.stdin is not None and proc.stderr is not None
             try:
@@ -239,16 +251,19 @@ def _write_mp4(frames: Iterator[Image.Image], out: Path, fps: int, size: int, mu
             rc = proc.wait()
         if rc != 0:
             raise InputError(f"{out}: ffmpeg failed (exit {rc}): {err.splitlines()[-1] if err else 'no message'}")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return n
 
 
-def render_preview(res: DanceResult, skeleton: Skeleton, out: Path, music_path: str | Path | None, *,
-                   rates: Rates = RATES, size: int = 320, fps: int = 20) -> None:
+def render_preview(
+    res: DanceResult,
+    skeleton: Skeleton,
+    out: Path,
+    music_path: str | Path | None,
+    *,
+    rates: Rates = RATES,
+    size: int = 320,
+    fps: int = 20,
+) -> None:
     """Write a stick-figure animation of ``res`` to ``out`` (.gif, or .mp4 with ffmpeg on PATH), the
     beats of ``music_path`` (None: no music markers) marked. InputError for a bad path or missing ffmpeg."""
     out = check_preview_path(out)

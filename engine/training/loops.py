@@ -42,7 +42,7 @@ class TrainConfig:
     nce_temperature: float = 8.0  # on squared Euclidean distances
     lambda_cm: float = 0.1  # eq. (2) content-consistency weight
     lambda_beat: float = 4.0  # anchors T_d's density to the motion beats (a curve of bumps at each beat)
-    lambda_music_beat: float = 2.0  # anchors T_m's density to the music's beats (see MODEL_CARD.md)
+    lambda_music_beat: float = 8.0  # anchors T_m's density to the music's beats (see MODEL_CARD.md)
     seed: int = 0
     threads: int = 2
     style: StyleConfig = StyleConfig()

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import stream.fileio as fileio
 import stream.libfile as libfile
 from engine.config import RATES
 from engine.errors import LibraryFormatError
@@ -165,9 +166,9 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_tmp(tiny_library: Library
                 self.f.write(data[: len(data) // 2])
                 raise OSError(28, "No space left on device")
 
-        monkeypatch.setattr(libfile.os, "fdopen", lambda fd, mode: Half(real_fdopen(fd, mode)))
+        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, mode: Half(real_fdopen(fd, mode)))
     else:
-        monkeypatch.setattr(libfile.os, failing, boom)
+        monkeypatch.setattr(fileio.os, failing, boom)
     with pytest.raises(OSError, match="No space"):
         save_library(small_library, out)
     assert out.read_bytes() == before

@@ -1,0 +1,43 @@
+"""Atomic file output: write beside the target, then rename over it; nothing half-written is left."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def atomic_path(out: str | Path) -> Iterator[Path]:
+    """Yield a temporary path in ``out``'s folder; on success it is renamed over ``out`` (mode 0644
+    less the umask), on any failure it is removed and the error propagates."""
+    target = Path(out)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o644 & ~_umask())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_bytes(out: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``out`` atomically (flushed and fsynced before the rename)."""
+    target = Path(out)
+    with atomic_path(target) as tmp:
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_TRUNC), "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    return target
