@@ -51,9 +51,16 @@ def bench_steps(args: argparse.Namespace) -> None:
         chor.step(wins.window(t))
         times.append(time.perf_counter() - t0)
     ms = np.array(times) * 1000
-    emit(bench="engine_step", k=chor.k, steps=len(ms), median_ms=round(float(np.median(ms)), 2),
-         p99_ms=round(float(np.percentile(ms, 99)), 2), max_ms=round(float(ms.max()), 2),
-         target_median_ms=40, target_p99_ms=120)
+    emit(
+        bench="engine_step",
+        k=chor.k,
+        steps=len(ms),
+        median_ms=round(float(np.median(ms)), 2),
+        p99_ms=round(float(np.percentile(ms, 99)), 2),
+        max_ms=round(float(ms.max()), 2),
+        target_median_ms=40,
+        target_p99_ms=120,
+    )
     # DTW: the batched kernel against looping librosa over the same K candidates
     rng = np.random.default_rng(0)
     q = chor.models.music_density(wins.window(5)[None])[0].astype(np.float64)
@@ -71,9 +78,14 @@ def bench_steps(args: argparse.Namespace) -> None:
         for k in range(src.shape[0]):
             librosa.sequence.dtw(C=np.abs(q[:, None] - src[k][None, :]), subseq=True, step_sizes_sigma=STEPS)
         lt.append(time.perf_counter() - t0)
-    emit(bench="dtw_batch_vs_librosa", k=int(src.shape[0]), batched_median_ms=round(1000 * float(np.median(bt)), 2),
-         librosa_loop_median_ms=round(1000 * float(np.median(lt)), 1), speedup=round(float(np.median(lt) / np.median(bt)), 1),
-         target_speedup=20)
+    emit(
+        bench="dtw_batch_vs_librosa",
+        k=int(src.shape[0]),
+        batched_median_ms=round(1000 * float(np.median(bt)), 2),
+        librosa_loop_median_ms=round(1000 * float(np.median(lt)), 1),
+        speedup=round(float(np.median(lt) / np.median(bt)), 1),
+        target_speedup=20,
+    )
 
 
 def bench_dance(args: argparse.Namespace) -> None:
@@ -83,7 +95,17 @@ def bench_dance(args: argparse.Namespace) -> None:
     with tempfile.TemporaryDirectory() as d:
         wav = Path(d) / "three_minutes.wav"
         sf.write(wav, song, rate)
-        cmd = [sys.executable, "-m", "stream.cli", "dance", str(wav), "-o", str(Path(d) / "out.npz"), "--k", str(args.k)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "stream.cli",
+            "dance",
+            str(wav),
+            "-o",
+            str(Path(d) / "out.npz"),
+            "--k",
+            str(args.k),
+        ]
         if args.library:
             cmd += ["--library", args.library]
         if args.models:

@@ -23,9 +23,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from engine.dance_eval import Piece  # noqa: E402
-from engine.features import LogMel, motion_beats, music_beats, onset_strength  # noqa: E402
-from engine.metrics import beat_align_score, beat_alignment  # noqa: E402
+from engine.dance_eval import Piece, beat_scores  # noqa: E402
+from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
 from stream.audio_io import load_audio  # noqa: E402
 from stream.dance_cli import engine_config  # noqa: E402
 from stream.loader import load_all  # noqa: E402
@@ -35,13 +34,7 @@ MUSIC = REPO.parent / "shared" / "data" / "music"
 
 
 def beats_row(pieces: list[Piece], fps: int, beat_cfg) -> dict[str, float]:
-    m2a, a2m, bas = [], [], []
-    for p in pieces:
-        db = motion_beats(p.world, fps, beat_cfg) / fps
-        x, y = beat_alignment(db, p.music_beats_s)
-        m2a.append(x)
-        a2m.append(y)
-        bas.append(beat_align_score(db, p.music_beats_s))
+    m2a, a2m, bas = beat_scores(pieces, fps, beat_cfg)
     return {"motion2audio": round(float(np.nanmean(m2a)), 3), "audio2motion": round(float(np.nanmean(a2m)), 3),
             "beat_align_score": round(float(np.nanmean(bas)), 4), "pieces": len(pieces)}
 

@@ -37,6 +37,21 @@ def windows(world: np.ndarray, frames: int) -> list[np.ndarray]:
     return [world[i : i + frames] for i in range(0, world.shape[0] - frames + 1, frames)]
 
 
+def beat_scores(pieces: list[Piece], fps: int, beat_cfg: MotionBeatConfig | None = None
+                ) -> tuple[list[float], list[float], list[float]]:
+    """Per piece: motion2audio, audio2motion (squared 60-fps frames) and the Beat Align Score of the
+    motion's own beats (speed minima) against the piece's music beats."""
+    beat_cfg = beat_cfg or MotionBeatConfig()
+    m2a, a2m, bas = [], [], []
+    for p in pieces:
+        db = motion_beats(p.world, fps, beat_cfg) / fps
+        x, y = beat_alignment(db, p.music_beats_s)
+        m2a.append(x)
+        a2m.append(y)
+        bas.append(beat_align_score(db, p.music_beats_s))
+    return m2a, a2m, bas
+
+
 def variant_row(
     pieces: list[Piece],
     real: list[np.ndarray],
@@ -49,14 +64,7 @@ def variant_row(
     of all pieces pooled against the real motion; FID_k and diversity over 10-s windows (kinetic
     features, normalised by the real windows); the largest joint jump at node boundaries (metres)."""
     fps = rates.motion_fps
-    beat_cfg = beat_cfg or MotionBeatConfig()
-    m2a, a2m, bas = [], [], []
-    for p in pieces:
-        db = motion_beats(p.world, fps, beat_cfg) / fps
-        x, y = beat_alignment(db, p.music_beats_s)
-        m2a.append(x)
-        a2m.append(y)
-        bas.append(beat_align_score(db, p.music_beats_s))
+    m2a, a2m, bas = beat_scores(pieces, fps, beat_cfg)
     gen_w = [w for p in pieces for w in windows(p.world, int(kinetic_window_s * fps))]
     real_w = [w for r in real for w in windows(r, int(kinetic_window_s * fps))]
     jumps = [max_boundary_jump(p.world, p.boundaries) for p in pieces if p.boundaries.size]
