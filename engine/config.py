@@ -80,13 +80,6 @@ class Rates:
         except TypeError as exc:
             raise ConfigError(f"unknown rate settings: {exc}") from exc
 
-    def check_same(self, other: Rates, what: str) -> None:
-        """Raise ConfigError naming every setting where ``other`` (from ``what``) differs."""
-        diffs = [f"{k}={v!r} (expected {getattr(self, k)!r})" for k, v in other.to_dict().items()
-                 if getattr(self, k) != v]
-        if diffs:
-            raise ConfigError(f"{what} was made with other rates: " + ", ".join(diffs))
-
 
 RATES = Rates()
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from .clipindex import ClipIndex
 from .dtw import subsequence_dtw_batch
 from .features import motion_beats
 from .library import Library
@@ -130,8 +131,12 @@ def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> di
     }
 
 
-def evaluate_models(lib: Library, bundle: ModelBundle, split: Split, seed: int = 0, top_k: int = 32) -> dict[str, Any]:
-    """The whole report: retrieval, genre precision, beat-count MAE, tempo-density alignment, collapse checks."""
+def evaluate_models(lib: Library, bundle: ModelBundle, split: Split, seed: int = 0, top_k: int = 32,
+                    index: ClipIndex | None = None) -> dict[str, Any]:
+    """The whole report: retrieval, genre precision, beat-count MAE, tempo-density alignment, collapse checks.
+
+    ``index`` (the clip index of this library and these models) supplies S_d and T_d of every clip,
+    which are otherwise computed here."""
     rng = np.random.default_rng(seed)
     ho = held_out_windows(lib, split)
     s_m, beat_pred = bundle.music_style_and_beats(ho.mel_mid)
@@ -140,10 +145,8 @@ def evaluate_models(lib: Library, bundle: ModelBundle, split: Split, seed: int =
     train_clips = np.array([c for c in range(lib.n_clips) if int(lib.clip_perf[c]) not in held])
     r = lib.rates
     q = r.window_frames // 2
-    all_motion = lib.all_clip_motion()
-    style_all = bundle.motion_style_of(all_motion[:, q : q + r.window_frames])
+    style_all, dens_all = (index.style, index.density) if index is not None else ClipIndex.learned_features(lib, bundle)
     train_mean = float(lib.clip_mid_beats[train_clips].mean())
-    dens_all = bundle.motion_density(all_motion, lib.all_clip_root())
     lib_mels = np.stack([lib.clip_mel(c)[q * 3 : (q + r.window_frames) * 3] for c in train_clips[::4]])
     s_m_lib, _ = bundle.music_style_and_beats(lib_mels)
     return {
