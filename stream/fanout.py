@@ -6,6 +6,7 @@ import asyncio
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from websockets.asyncio.server import ServerConnection, broadcast
@@ -130,18 +131,34 @@ class Subscriber:
             await asyncio.gather(self._close_task, return_exceptions=True)
 
 
+Tap = Callable[[bytes, bool], None]
+"""Something besides subscribers that takes every encoded message of a group (data, is_frame), e.g. a
+broker publisher; it must not block (it runs on the event loop, inside the pacer)."""
+
+
 class Group:
-    """The subscribers at one frame rate, and that rate's frame counter (``seq``, from server start)."""
+    """The subscribers at one frame rate, that rate's frame counter (``seq``, from server start) and its taps."""
 
     def __init__(self, fps: int) -> None:
         self.fps = fps
         self.subs: set[Subscriber] = set()
+        self.taps: list[Tap] = []
         self.seq = 0
 
+    @property
+    def active(self) -> bool:
+        """Someone takes this group's messages (a subscriber or a tap): frames are worth encoding."""
+        return bool(self.subs or self.taps)
+
     def publish(self, msg: Message, is_frame: bool = True) -> None:
-        """Encode once and offer to every subscriber."""
-        if not self.subs:
+        """Encode once and offer to every subscriber and tap."""
+        if not self.active:
             return
-        data = to_wire(msg)
+        self.publish_bytes(to_wire(msg), is_frame)
+
+    def publish_bytes(self, data: bytes, is_frame: bool = True) -> None:
+        """Offer an already encoded message (a relay forwards the engine's bytes unchanged)."""
         for s in list(self.subs):
             s.offer(data, is_frame)
+        for tap in list(self.taps):
+            tap(data, is_frame)

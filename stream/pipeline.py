@@ -321,7 +321,7 @@ class Pipeline:
             total = s.timeline.n_frames(fps)
             if total is not None and i >= total:  # the audio ended while this frame waited
                 break
-            if group.subs:
+            if group.active:
                 pos, beat, rot, music_beat = s.timeline.frame(i, fps)
                 group.publish(Pose(seq=group.seq, t=tau, sent=time.time(), positions=pos, frame=i, stream=s.id,
                                    beat=beat, music_beat=music_beat, rotations=_NO_ROTATIONS if rot is None else rot))

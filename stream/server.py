@@ -7,10 +7,11 @@ import json
 import logging
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -26,49 +27,62 @@ from engine.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
 from .clock import Clock
-from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, Subscriber
+from .fanout import CLOSE_GOING_AWAY, Group, Subscriber
 from .loader import Loaded
 from .pipeline import Pipeline
-from .sources import AudioSink, IngestGate
+from .room import DEFAULT_ROOM, Avatar, Room, Source, check_room_name
+from .security import TOKEN_ENV, OriginPolicy, check_token, install_redaction, is_loopback, token_ok
+from .sources import CLOSE_BUSY as CLOSE_TRY_LATER
+from .sources import IngestGate
 from .web import AUDIO_PATH, WEB_DIST, StaticFiles, audio_response
-from .worker import EngineThread, warm_up
+from .worker import EngineThread
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class ServerConfig:
-    """Where to listen and how the stream behaves."""
+    """Where to listen, who may connect, and how the stream behaves."""
 
     host: str = "127.0.0.1"
     port: int = 8765  # 0: any free port
     latency_s: float = 0.0  # 0: live; >= FULL_LATENCY_S: identical to `choreograph dance`
-    ingest: bool = False  # accept publishers on /ingest
+    ingest: bool = False  # the default room accepts publishers on /ingest
     queue_frames: int = 32  # per-subscriber queue (latest frame wins)
     stall_s: float = 2.0  # a subscriber that makes no progress this long while frames wait is closed
     write_limit: int = 2 ** 15  # bytes buffered per connection before frames queue up
     close_timeout_s: float = 2.0
     hop_queue: int = 8  # hops waiting for the engine before sources must wait
-    max_subscribers: int = 5000
+    max_subscribers: int = 5000  # over all rooms
     sndbuf: int | None = None  # kernel send buffer per subscriber (smaller: stalls show sooner); None: the OS's
     warm_up: bool = True
     web_root: Path | None = field(default_factory=lambda: WEB_DIST)  # the built viewer served at GET /; None: none
+    token: str | None = None  # publishers (/ingest) must present it; required when binding beyond loopback
+    subscriber_token: str | None = None  # when set, subscribers (/poses) must present it too
+    allowed_origins: tuple[str, ...] | None = None  # browser pages allowed to connect (None: see OriginPolicy)
+    max_ingest_message: int = 2 ** 20  # bytes per /ingest message (bigger: closed with 1009)
+    max_subscriber_message: int = 4096  # bytes per message a subscriber may send (they need none)
+    open_timeout_s: float = 10.0  # the whole HTTP/WebSocket handshake must arrive within this (slow clients)
+    rooms_on_demand: bool = False  # a publisher on /ingest/NAME creates room NAME when it does not exist
+    max_rooms: int = 16
 
     def __post_init__(self) -> None:
         if self.latency_s < 0:
             raise ConfigError(f"latency must be >= 0 seconds, got {self.latency_s}")
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"port {self.port} is out of range")
-
-
-class Source(Protocol):
-    """What ``ChoreoServer.play`` accepts (ReplaySource, MicSource); a source with a ``path`` (a replayed
-    file) has that file served at GET /audio."""
-
-    kind: str
-    overflows: int
-
-    async def run(self, sink: AudioSink) -> None: ...
+        check_token(self.token, "the publisher token")
+        check_token(self.subscriber_token, "the subscriber token")
+        if self.token is None and not is_loopback(self.host):
+            raise ConfigError(f"binding {self.host or 'every address'} (beyond loopback) needs a publisher token: "
+                              f"give --token T or set {TOKEN_ENV}=T (publishers then send "
+                              f"'Authorization: Bearer T' to /ingest); or bind 127.0.0.1")
+        for name, v in (("max_ingest_message", self.max_ingest_message),
+                        ("max_subscriber_message", self.max_subscriber_message), ("max_rooms", self.max_rooms)):
+            if v < 1:
+                raise ConfigError(f"{name} must be positive, got {v}")
+        if not self.open_timeout_s > 0:
+            raise ConfigError(f"the open timeout must be positive, got {self.open_timeout_s}")
 
 
 def library_rig(loaded: Loaded, stride: int = 10) -> Rig | None:
@@ -90,12 +104,19 @@ def rest_offsets(loaded: Loaded, stride: int = 10) -> np.ndarray:
     return off
 
 
+RoomListener = Callable[[Room, bool], None]
+"""Called with (room, True) once a room has started and (room, False) when it is being removed."""
+
+
 class ChoreoServer:
-    """Loads nothing itself: give it a Loaded library+models; ``start`` warms up, then listens."""
+    """Loads nothing itself: give it a Loaded library+models; ``start`` warms up, then listens.
+
+    Hosts rooms: the default one (paths without a name: /poses, /ingest, /audio) exists from the start;
+    ``add_room`` / ``remove_room`` start and stop others while the rest run (/poses/NAME, /ingest/NAME)."""
 
     def __init__(self, loaded: Loaded, engine_cfg: EngineConfig | None = None, cfg: ServerConfig | None = None,
                  clock: Clock | None = None) -> None:
-        engine_cfg = engine_cfg or EngineConfig()
+        self.engine_cfg = engine_cfg or EngineConfig()
         cfg = cfg or ServerConfig()
         self.loaded = loaded
         self.cfg = cfg
@@ -104,40 +125,75 @@ class ChoreoServer:
         self.skeleton: Skeleton = loaded.library.skeleton
         self.offsets = rest_offsets(loaded)
         self.rig = library_rig(loaded)
-        self.engine = EngineThread()
-        self.groups = {f: Group(f) for f in POSE_FPS}
-        self.stats = FanoutStats()
-        self.pipeline = Pipeline(loaded.engine(engine_cfg), self.engine, self.clock, cfg.latency_s, self.groups,
-                                 self.rates, cfg.hop_queue, self.rig)
+        self.avatar = Avatar(self.skeleton, self.offsets, self.rig)
+        self.origins = OriginPolicy(cfg.allowed_origins)
+        self.rooms: dict[str, Room] = {}
+        self.default = self._make_room(DEFAULT_ROOM, cfg.ingest)
+        self.rooms[DEFAULT_ROOM] = self.default
+        self.room_listeners: list[RoomListener] = []
         self.static = StaticFiles(cfg.web_root)
-        self.audio_file: Path | None = None
-        self.gate = IngestGate(self.pipeline) if cfg.ingest else None
-        self.source: Source | None = None
         self.state = "starting"
         self.started_at = time.monotonic()
         self.ready_s: float | None = None
-        self.warm_up_s = 0.0
+        self.refused = {"unauthorized": 0, "origin": 0, "busy": 0}
         self._server: Server | None = None
         self._port: int | None = None
-        self._source_task: asyncio.Task[None] | None = None
+        self._room_tasks: set[asyncio.Task[Any]] = set()
+        self._adding: dict[str, asyncio.Future[Room]] = {}
         self.ready = asyncio.Event()
         self.stopped = asyncio.Event()
         self._subs_changed = asyncio.Condition()
 
+    def _make_room(self, name: str, ingest: bool, latency_s: float | None = None, on_demand: bool = False) -> Room:
+        return Room(name, self.loaded.engine(self.engine_cfg), self.avatar, self.clock,
+                    self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
+                    on_demand)
+
+    # the default room's parts, by their old names
+    @property
+    def pipeline(self) -> Pipeline:
+        return self.default.pipeline
+
+    @property
+    def groups(self) -> dict[int, Group]:
+        return self.default.groups
+
+    @property
+    def gate(self) -> IngestGate | None:
+        return self.default.gate
+
+    @property
+    def source(self) -> Source | None:
+        return self.default.source
+
+    @property
+    def audio_file(self) -> Path | None:
+        return self.default.audio_file
+
+    @property
+    def engine(self) -> EngineThread:
+        return self.default.engine
+
+    @property
+    def warm_up_s(self) -> float:
+        return self.default.warm_up_s
+
+    def hello(self, fps: int, room: str = DEFAULT_ROOM) -> Hello:
+        return self.rooms[room].hello(fps)
+
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         """Warm up the engine (in its thread), then accept connections."""
-        if self.cfg.warm_up:
-            chor = self.pipeline.dancer.chor
-            self.warm_up_s = await self.engine.run(warm_up, chor, self.rates, 6, self.rig)
-            log.info("warmed up in %.2f s", self.warm_up_s)
-        self.pipeline.start()
+        install_redaction()
+        await self.default.start(self.cfg.warm_up)
         self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                    compression=None, write_limit=self.cfg.write_limit,
-                                   close_timeout=self.cfg.close_timeout_s, max_size=2 ** 22)
+                                   close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_ingest_message,
+                                   open_timeout=self.cfg.open_timeout_s)
         self._port = int(self._server.sockets[0].getsockname()[1])
         self.state = "waiting"
         self.ready_s = time.monotonic() - self.started_at
+        self._announce(self.default, True)
         self.ready.set()
 
     @property
@@ -148,85 +204,169 @@ class ChoreoServer:
 
     def url(self, path: str = "/poses") -> str:
         host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
-        scheme = "ws" if path in ("/poses", "/ingest") or path.startswith("/poses?") else "http"
+        scheme = "ws" if path.split("?")[0].split("/")[1] in ("poses", "ingest") else "http"
         return f"{scheme}://{host}:{self.port}{path}"
 
-    def play(self, source: Source) -> asyncio.Task[None]:
-        """Start feeding ``source`` (one at a time); the task ends when the source does."""
-        if self._source_task is not None and not self._source_task.done():
-            raise ConfigError("a source is already playing")
-        self.source = source
-        path = getattr(source, "path", None)
-        self.audio_file = Path(path) if path is not None else None
-        self._source_task = asyncio.get_running_loop().create_task(source.run(self.pipeline), name="source")
-        return self._source_task
+    def play(self, source: Source, room: str = DEFAULT_ROOM) -> asyncio.Task[None]:
+        """Start feeding ``source`` into ``room`` (one at a time per room); the task ends when the source does."""
+        return self.rooms[room].play(source)
+
+    async def add_room(self, name: str, source: Source | None = None, ingest: bool = False,
+                       latency_s: float | None = None, on_demand: bool = False) -> Room:
+        """Start room ``name`` (warmed up before anyone can join it) while the others run; plays ``source``."""
+        check_room_name(name)
+        if name in self.rooms:
+            raise ConfigError(f"room {name} already exists")
+        if name in self._adding:
+            return await asyncio.shield(self._adding[name])
+        if len(self.rooms) + len(self._adding) >= self.cfg.max_rooms:
+            raise ConfigError(f"this server hosts at most {self.cfg.max_rooms} rooms")
+        fut: asyncio.Future[Room] = asyncio.get_running_loop().create_future()
+        self._adding[name] = fut
+        try:
+            room = self._make_room(name, ingest, latency_s, on_demand)
+            await room.start(self.cfg.warm_up)
+            self.rooms[name] = room
+            if source is not None:
+                room.play(source)
+            log.info("room %s started (%s)", name, room.source_kind or "no source")
+            self._announce(room, True)
+            fut.set_result(room)
+            return room
+        except BaseException as exc:
+            fut.set_exception(exc)
+            fut.exception()  # retrieved: nobody else may be waiting
+            raise
+        finally:
+            del self._adding[name]
+
+    async def remove_room(self, name: str) -> None:
+        """Stop room ``name``: its source and engine stop, its subscribers are closed with 1001."""
+        if name == DEFAULT_ROOM:
+            raise ConfigError("the default room lives as long as the server")
+        room = self.rooms.pop(name, None)
+        if room is None:
+            raise ConfigError(f"no room {name}")
+        self._announce(room, False)
+        await room.stop(CLOSE_GOING_AWAY, "room closed")
+        await self._notify_subscribers()
+        log.info("room %s stopped", name)
+
+    def _announce(self, room: Room, added: bool) -> None:
+        for listener in list(self.room_listeners):
+            try:
+                listener(room, added)
+            except Exception:  # a listener's bug must not stop a room
+                log.exception("room listener failed for %s", room.name)
 
     async def stop(self) -> None:
-        """Close every connection with 1001, stop the source and the engine; idempotent."""
+        """Close every connection with 1001, stop every room's source and engine; idempotent."""
         if self.stopped.is_set() or self.state == "stopping":
             await self.stopped.wait()
             return
         self.state = "stopping"
         log.info("stopping: closing %d subscriber(s)", self.n_subscribers)
-        if self._source_task is not None:
-            self._source_task.cancel()
-            await asyncio.gather(self._source_task, return_exceptions=True)
-        await self.pipeline.stop()
+        for t in list(self._room_tasks):
+            t.cancel()
+        await asyncio.gather(*self._room_tasks, return_exceptions=True)
+        for room in list(self.rooms.values()):
+            self._announce(room, False)
+            await room.stop(CLOSE_GOING_AWAY, "server shutting down")
         if self._server is not None:
             self._server.close(close_connections=True, code=CLOSE_GOING_AWAY, reason="server shutting down")
             await self._server.wait_closed()
-        await asyncio.get_running_loop().run_in_executor(None, self.engine.shutdown)
         self.stopped.set()
 
     # ------------------------------------------------------------------ HTTP
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
-        if url.path == AUDIO_PATH:
-            if self.audio_file is None:
-                return _response(HTTPStatus.NOT_FOUND, "no audio: the server is not replaying a file\n")
-            return audio_response(self.audio_file, request.headers.get("Range"))
+        parts = url.path.split("/")
+        head = parts[1] if len(parts) > 1 else ""
+        name = parts[2] if len(parts) == 3 else (DEFAULT_ROOM if len(parts) == 2 else None)
+        if head in ("poses", "ingest", "audio") and name is None:
+            return _response(HTTPStatus.NOT_FOUND, f"use /{head} or /{head}/ROOM\n")
+        if head == "audio":
+            room = self.rooms.get(name or "")
+            if room is None or room.audio_file is None:
+                return _response(HTTPStatus.NOT_FOUND, "no audio: this room is not replaying a file\n")
+            return audio_response(room.audio_file, request.headers.get("Range"))
         if url.path == "/healthz":
             return _response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
             return _response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
-        if url.path == "/poses":
-            if self.state != "waiting" and self.state != "streaming":
-                return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
-            if self.n_subscribers >= self.cfg.max_subscribers:
-                return _response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n")
-            fps = _query_fps(url.query)
-            if fps is None:
-                return _response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
-            return None
-        if url.path == "/ingest":
-            if self.gate is None:
-                return _response(HTTPStatus.FORBIDDEN, "this server does not take audio (start it with --ingest)\n")
-            return None
+        if url.path == "/rooms":
+            return _response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
+                             "application/json")
+        if head in ("poses", "ingest"):
+            return self._check_ws(request, head, name or "", url.query)
         page = self.static.response(url.path)
         if page is not None:
             return page
-        return _response(HTTPStatus.NOT_FOUND, "try /, /poses?fps=20|30|60, /ingest, /healthz or /metrics\n")
+        return _response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
+                                               "/healthz or /metrics\n")
+
+    def _check_ws(self, request: Request, head: str, name: str, query: str) -> Response | None:
+        publishing = head == "ingest"
+        if not self.origins.allows(request.headers.get("Origin"), publishing):
+            self.refused["origin"] += 1
+            return _response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
+        expected = self.cfg.token if publishing else self.cfg.subscriber_token
+        if not token_ok(expected, request.headers, query):
+            self.refused["unauthorized"] += 1
+            log.warning("refused %s without a valid token", "a publisher" if publishing else "a subscriber")
+            return _response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
+                             extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+        if self.state != "waiting" and self.state != "streaming":
+            return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
+        room = self.rooms.get(name)
+        if publishing:
+            if room is None and self.cfg.rooms_on_demand and (name in self._adding or
+                                                              len(self.rooms) < self.cfg.max_rooms):
+                return None  # the handler creates it
+            if room is None:
+                return _response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+            if room.gate is None:
+                return _response(HTTPStatus.FORBIDDEN, "this room does not take audio (start it with --ingest)\n")
+            return None
+        if room is None:
+            return _response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+        if self.n_subscribers >= self.cfg.max_subscribers:
+            self.refused["busy"] += 1
+            return _response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n",
+                             extra=[("Retry-After", "5")])
+        if _query_fps(query) is None:
+            return _response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+        return None
 
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
         url = urlsplit(ws.request.path)
-        if url.path == "/ingest" and self.gate is not None:
-            await self.gate.handle(ws)
-        elif url.path == "/poses":
-            await self._subscribe(ws, _query_fps(url.query) or 20)
+        parts = url.path.split("/")
+        name = parts[2] if len(parts) == 3 else DEFAULT_ROOM
+        room = self.rooms.get(name)
+        if parts[1] == "ingest":
+            if room is None:
+                room = await self._room_on_demand(ws, name)
+                if room is None:
+                    return
+            if room.gate is not None:
+                await room.gate.handle(ws)
+        elif parts[1] == "poses" and room is not None:
+            ws.protocol.max_message_size = self.cfg.max_subscriber_message
+            await self._subscribe(ws, room, _query_fps(url.query) or 20)
 
-    async def _subscribe(self, ws: ServerConnection, fps: int) -> None:
-        p = self.pipeline
-        s = p.playing or p.current
-        rig = self.rig
-        hello = Hello(fps=fps, joint_names=self.skeleton.joint_names, parents=self.skeleton.parents,
-                      rest_offsets=self.offsets, latency_s=self.cfg.latency_s, state=p.state,
-                      skeleton=self.skeleton.name, source=self.source.kind if self.source else
-                      ("ingest" if self.gate else ""), stream=s.id if s else 0,
-                      epoch_t0=s.music.epoch_t0 if s else 0.0,
-                      bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
-                      bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
-                      floor_y=rig.floor_y if rig else 0.0, audio=AUDIO_PATH if self.audio_file else "")
+    async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:
+        task = asyncio.get_running_loop().create_task(self.add_room(name, ingest=True, on_demand=True))
+        self._room_tasks.add(task)
+        task.add_done_callback(self._room_tasks.discard)
+        try:
+            return await asyncio.shield(task)
+        except ConfigError as exc:
+            await ws.close(CLOSE_TRY_LATER, str(exc)[:120])
+            return None
+
+    async def _subscribe(self, ws: ServerConnection, room: Room, fps: int) -> None:
+        hello = room.hello(fps)
         if self.cfg.sndbuf is not None:
             sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
             if sock is not None:
@@ -235,14 +375,14 @@ class ChoreoServer:
             await ws.send(hello.to_wire())
         except ConnectionClosed:
             return
-        sub = Subscriber(ws, fps, self.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit)
+        sub = Subscriber(ws, fps, room.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit)
         sub.start()
-        group = self.groups[fps]
+        group = room.groups[fps]
         group.subs.add(sub)
-        self.stats.subscribers_total += 1
+        room.stats.subscribers_total += 1
         await self._notify_subscribers()
         try:
-            async for _ in ws:  # subscribers send nothing we need; reading notices the close
+            async for _ in ws:  # subscribers send nothing we need; reading notices the close (and size limits)
                 pass
         except ConnectionClosed:
             pass
@@ -256,34 +396,31 @@ class ChoreoServer:
             self._subs_changed.notify_all()
 
     async def wait_subscribers(self, n: int) -> None:
-        """Wait until at least ``n`` subscribers are connected (and past their hello)."""
+        """Wait until at least ``n`` subscribers are connected (and past their hello), over all rooms."""
         async with self._subs_changed:
             await self._subs_changed.wait_for(lambda: self.n_subscribers >= n)
 
     # ------------------------------------------------------------------ health and metrics
     @property
     def n_subscribers(self) -> int:
-        return sum(len(g.subs) for g in self.groups.values())
+        return sum(r.n_subscribers for r in self.rooms.values())
 
     def overflows(self) -> int:
         return int(getattr(self.source, "overflows", 0))
 
     def health(self) -> dict[str, Any]:
-        p = self.pipeline
-        s = p.playing or p.current
-        state = self.state if self.state in ("starting", "stopping") else p.state
-        return {"state": state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
-                "source": self.source.kind if self.source else ("ingest" if self.gate else None),
-                "latency_s": self.cfg.latency_s, "hop_compute_ms": self.engine.percentiles(),
-                "hops": self.engine.hops, "subscribers": self.n_subscribers,
-                "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},
-                "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
-                "subscribers_closed_stalled": self.stats.closed_stalled, "audio_overflows": self.overflows(),
-                "predicted_mel_frames": p.predicted_frames, "streams": p.streams_started,
-                "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
-                "audio": None if self.audio_file is None else {
-                    "path": AUDIO_PATH, "name": self.audio_file.name, "speed": self.clock.rate,
+        """The default room's state at the top level (as before rooms), totals over rooms, and each room."""
+        d = self.default.health()
+        rooms = {n: (d if r is self.default else r.health()) for n, r in self.rooms.items()}
+        state = self.state if self.state in ("starting", "stopping") else d["state"]
+        totals = {k: sum(r[k] for r in rooms.values())
+                  for k in ("subscribers", "frames_sent", "frames_dropped", "subscribers_closed_stalled")}
+        audio = self.audio_file
+        return {**d, **totals, "state": state, "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
+                "audio": None if audio is None else {
+                    "path": AUDIO_PATH, "name": audio.name, "speed": self.clock.rate,
                     "loop": bool(getattr(self.source, "loop", False))},
+                "refused": dict(self.refused), "rooms": rooms,
                 "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:
@@ -316,7 +453,19 @@ class ChoreoServer:
             lines += [f"# HELP choreograph_{name} {help_}", f"# TYPE choreograph_{name} counter",
                       f"choreograph_{name} {h[key]}"]
         lines += ["# HELP choreograph_subscribers Connected pose subscribers.", "# TYPE choreograph_subscribers gauge"]
-        lines += [f'choreograph_subscribers{{fps="{f}"}} {n}' for f, n in h["subscribers_by_fps"].items()]
+        by_fps = {str(f): sum(len(r.groups[f].subs) for r in self.rooms.values()) for f in POSE_FPS}
+        lines += [f'choreograph_subscribers{{fps="{f}"}} {n}' for f, n in by_fps.items()]
+        lines += ["# HELP choreograph_room_subscribers Connected pose subscribers of each room.",
+                  "# TYPE choreograph_room_subscribers gauge"]
+        lines += [f'choreograph_room_subscribers{{room="{r}",fps="{f}"}} {n}'
+                  for r, rh in h["rooms"].items() for f, n in rh["subscribers_by_fps"].items()]
+        lines += ["# HELP choreograph_room_music_time_seconds Music time of each room's stream.",
+                  "# TYPE choreograph_room_music_time_seconds gauge"]
+        lines += [f'choreograph_room_music_time_seconds{{room="{r}"}} {rh["music_time_s"]}'
+                  for r, rh in h["rooms"].items()]
+        lines += ["# HELP choreograph_refused_total Connections refused, by reason.",
+                  "# TYPE choreograph_refused_total counter"]
+        lines += [f'choreograph_refused_total{{reason="{k}"}} {v}' for k, v in h["refused"].items()]
         return "\n".join(lines) + "\n"
 
 
@@ -329,8 +478,9 @@ def _query_fps(query: str) -> int | None:
     return fps if fps in POSE_FPS else None
 
 
-def _response(status: HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8") -> Response:
+def _response(status: HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8",
+              extra: list[tuple[str, str]] | None = None) -> Response:
     data = body.encode()
     headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(data))),
-                       ("Cache-Control", "no-store"), ("Connection", "close")])
+                       ("Cache-Control", "no-store"), ("Connection", "close")] + (extra or []))
     return Response(status.value, status.phrase, headers, data)
