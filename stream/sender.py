@@ -23,8 +23,9 @@ class WebSocketSink:
     socket (TCP back-pressure), so a publisher can never run ahead of the server by more than its buffers.
     """
 
-    def __init__(self, url: str, open_timeout_s: float = 10.0) -> None:
+    def __init__(self, url: str, open_timeout_s: float = 10.0, token: str | None = None) -> None:
         self.url = url
+        self.token = token  # sent as 'Authorization: Bearer T' (never logged)
         self.open_timeout_s = open_timeout_s
         self.ws: ClientConnection | None = None
         self.fmt: AudioFormat | None = None
@@ -37,8 +38,14 @@ class WebSocketSink:
         if self.ws is not None:
             await self.end(detail="new stream")
         try:
-            self.ws = await connect(self.url, compression=None, open_timeout=self.open_timeout_s, max_size=2 ** 22)
-        except (OSError, InvalidStatus, TimeoutError) as exc:
+            headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+            self.ws = await connect(self.url, compression=None, open_timeout=self.open_timeout_s, max_size=2 ** 22,
+                                    additional_headers=headers)
+        except InvalidStatus as exc:
+            code = exc.response.status_code
+            hint = " (give the server's --token)" if code == 401 else ""
+            raise InputError(f"cannot publish to {self.url}: HTTP {code}{hint}") from exc
+        except (OSError, TimeoutError) as exc:
             raise InputError(f"cannot publish to {self.url}: {exc}") from exc
         self.fmt = AudioFormat(sample_rate=sample_rate, channels=channels, dtype="f32le", name=name or kind,
                                duration_s=expected_s)

@@ -17,6 +17,7 @@ from engine.errors import ConfigError, InputError
 
 from .clock import Clock
 from .dance_cli import add_engine_args, engine_config
+from .security import SUBSCRIBER_TOKEN_ENV, TOKEN_ENV
 
 log = logging.getLogger(__name__)
 BUNDLED_MUSIC = Path(__file__).parent / "assets" / "music"
@@ -38,6 +39,20 @@ def latency_arg(text: str) -> float:
 
 def _device(text: str) -> int | str:
     return int(text) if text.isdigit() else text
+
+
+def room_arg(text: str) -> tuple[str, str, str]:
+    """NAME=replay:FILE | NAME=mic[:DEVICE] | NAME=ingest -> (name, kind, argument)."""
+    from .room import DEFAULT_ROOM, ROOM_NAME
+
+    name, eq, spec = text.partition("=")
+    kind, _, arg = spec.partition(":")
+    if not eq or not ROOM_NAME.match(name) or name == DEFAULT_ROOM:
+        raise argparse.ArgumentTypeError(f"bad room {text!r}: NAME=SOURCE with NAME of 1-64 letters, digits, "
+                                         f"'-' or '_' (not {DEFAULT_ROOM!r})")
+    if kind not in ("replay", "mic", "ingest") or (kind == "replay" and not arg) or (kind == "ingest" and arg):
+        raise argparse.ArgumentTypeError(f"bad room source {spec!r}: replay:FILE, mic[:DEVICE] or ingest")
+    return name, kind, arg
 
 
 def bundled_song() -> Path | None:
@@ -68,6 +83,30 @@ def add_parser(sub: Any) -> None:
     s.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port)")
     s.add_argument("--stall", type=float, default=2.0, metavar="S",
                    help="close a subscriber that reads nothing for S seconds (default 2)")
+    rooms = s.add_argument_group("rooms", "several performances in one server: /poses/NAME, /ingest/NAME")
+    rooms.add_argument("--room", action="append", default=[], metavar="NAME=SOURCE", type=room_arg,
+                       help="another room and its source: NAME=replay:FILE (looped), NAME=mic[:DEVICE] or "
+                            "NAME=ingest (publishers send to /ingest/NAME); repeatable")
+    rooms.add_argument("--rooms-on-demand", action="store_true",
+                       help="a publisher on /ingest/NAME creates room NAME if it does not exist")
+    rooms.add_argument("--max-rooms", type=int, default=16, metavar="N", help="rooms at most (default 16)")
+    rooms.add_argument("--broker", metavar="URL",
+                       help="also publish every room's frames to this NATS broker (nats://HOST:4222) for "
+                            "`choreograph relay` edges")
+    sec = s.add_argument_group("access", "who may connect (tokens are read from the environment when not given)")
+    sec.add_argument("--token", metavar="T", default=os.environ.get(TOKEN_ENV),
+                     help=f"publishers must present 'Authorization: Bearer T' (or ?token=T) on /ingest; "
+                          f"required when --host is not loopback (default: ${TOKEN_ENV})")
+    sec.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
+                     help=f"subscribers must present this token too (browsers: ?token=T; default: "
+                          f"${SUBSCRIBER_TOKEN_ENV}, none: anyone may watch)")
+    sec.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                     help="browser pages (e.g. https://show.example) that may connect; repeatable (default: "
+                          "any page may watch, no page may publish)")
+    sec.add_argument("--max-subscribers", type=int, default=5000, metavar="N",
+                     help="subscribers over all rooms before new ones get HTTP 503 (default 5000)")
+    sec.add_argument("--open-timeout", type=float, default=10.0, metavar="S",
+                     help="a connection's handshake must arrive within S seconds (default 10; slow clients are cut)")
     add_engine_args(s)
     s.set_defaults(func=run_serve)
 
@@ -83,6 +122,8 @@ def add_parser(sub: Any) -> None:
     a.add_argument("url", metavar="URL", help="the server's ingest address, e.g. ws://127.0.0.1:8765/ingest")
     a.add_argument("--device", metavar="DEVICE", help="with --mic: input device index or name (default: system's)")
     a.add_argument("--speed", type=float, default=1.0, metavar="X", help="file pace (default 1: real time)")
+    a.add_argument("--token", metavar="T", default=os.environ.get(TOKEN_ENV),
+                   help=f"the server's publisher token, sent as 'Authorization: Bearer T' (default: ${TOKEN_ENV})")
     a.set_defaults(func=run_send_audio)
 
 
@@ -101,6 +142,12 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
     from .server import ChoreoServer, ServerConfig
     from .sources import MicSource, ReplaySource
 
+    cfg = ServerConfig(  # checked first: a bad address or a missing token fails before anything loads
+        host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall,
+        token=args.token, subscriber_token=args.subscriber_token,
+        allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
+        max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout,
+        rooms_on_demand=args.rooms_on_demand, max_rooms=args.max_rooms)
     replay = args.replay
     loop_replay = args.loop
     if replay is None and args.mic is None and not args.ingest:
@@ -114,13 +161,24 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         source = ReplaySource(replay, clock, loop=loop_replay)
     elif args.mic is not None:
         source = MicSource(_device(args.mic) if args.mic else None)
+    extra = [(name, _room_source(kind, arg, clock)) for name, kind, arg in args.room]
     loaded = await asyncio.to_thread(load_all, args.library, args.models)
-    cfg = ServerConfig(host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall)
     server = ChoreoServer(loaded, engine_config(args), cfg, clock)
     try:
         await server.start()
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    link: Any = None
+    try:
+        for name, room_source in extra:
+            await server.add_room(name, source=room_source, ingest=room_source is None)
+        if args.broker:
+            from .broker import attach_broker
+
+            link = await attach_broker(server, args.broker)
+    except BaseException:
+        await server.stop()
+        raise
     stop = asyncio.Event()
     sigs = _install_signals(stop)
     print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
@@ -138,6 +196,14 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
               f"(audio at {server.url('/audio')})", flush=True)
     elif args.mic is not None:
         print(f"  source   microphone {args.mic or '(default input)'}", flush=True)
+    for name, room_source in extra:
+        what = "ingest " + server.url(f"/ingest/{name}") if room_source is None else room_source.kind
+        print(f"  room     {name}: {server.url(f'/poses/{name}?fps=20')}   ({what})", flush=True)
+    if args.rooms_on_demand:
+        print(f"  rooms    on demand: publish to {server.url('/ingest/NAME')}, watch {server.url('/poses/NAME')}",
+              flush=True)
+    if link is not None:
+        print(f"  broker   {args.broker} (for `choreograph relay --broker {args.broker}`)", flush=True)
     print("Ctrl-C stops.", flush=True)
     waiters: list[asyncio.Task[Any]] = [asyncio.create_task(stop.wait())]
     if source is not None:
@@ -157,6 +223,8 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         for w in waiters:
             w.cancel()
         await server.stop()
+        if link is not None:
+            await link.close()
         _remove_signals(sigs)
     print("choreograph serve: stopped", flush=True)
     return 0
@@ -192,6 +260,17 @@ def _remove_signals(sigs: list[signal.Signals]) -> None:
         loop.remove_signal_handler(sig)
 
 
+def _room_source(kind: str, arg: str, clock: Clock) -> Any:
+    """The source of a --room (None: the room takes publishers)."""
+    from .sources import MicSource, ReplaySource
+
+    if kind == "replay":
+        return ReplaySource(arg, clock, loop=True)
+    if kind == "mic":
+        return MicSource(_device(arg) if arg else None)
+    return None
+
+
 # ---------------------------------------------------------------------------------------------- devices
 def run_devices(args: argparse.Namespace) -> int:
     from .sources import input_devices
@@ -217,7 +296,7 @@ async def _send(args: argparse.Namespace) -> int:
     from .sender import WebSocketSink
     from .sources import MicSource, ReplaySource
 
-    sink = WebSocketSink(args.url)
+    sink = WebSocketSink(args.url, token=args.token)
     source: Any = (ReplaySource(args.file, Clock(args.speed)) if args.file
                    else MicSource(_device(args.device) if args.device else None))
     stop = asyncio.Event()
