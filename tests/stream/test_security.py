@@ -8,6 +8,7 @@ import logging
 import secrets
 
 import pytest
+from test_server import RATE, _http_get, running
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
@@ -18,8 +19,6 @@ from stream.clock import Clock
 from stream.security import OriginPolicy, is_loopback, redact
 from stream.sender import WebSocketSink
 from stream.server import ServerConfig
-
-from test_server import RATE, _http_get, running
 
 TOKEN = secrets.token_urlsafe(24)
 SUB_TOKEN = secrets.token_urlsafe(24)
