@@ -122,6 +122,11 @@ class Choreographer:
         self.t += 1
         return node
 
+    @property
+    def n_graph_nodes(self) -> int:
+        """Candidate nodes the Dynamic Graph holds: K per segment kept (at most 4K: segments expire after t-3)."""
+        return int(sum(seg.clips.shape[0] for seg in self.segments))
+
     def active_segments(self) -> list[Segment]:
         """Segments whose node for the current second is a candidate (inserted t-3..t)."""
         ages = (0,) if self.cfg.variant == "motion-graph" else (0, 1, 2, 3)

@@ -274,6 +274,7 @@ def test_graph_expiry(variant: str, ages: set[int]) -> None:
         chosen_ages.add(t - node.segment_t)
         assert node.candidates == 4 * len([a for a in ages if a <= t])
         assert all(t - 3 <= s.t <= t for s in chor.segments)
+        assert chor.n_graph_nodes == 4 * min(t + 1, 4) <= 4 * chor.k  # never more than 4K nodes
     for t, kept, active in seen:
         assert kept == list(range(max(0, t - 3), t + 1))
         assert set(active) == {t - a for a in ages if a <= t}
