@@ -264,8 +264,13 @@ class Pipeline:
                 await self._do(job)
             except Exception:  # an engine bug must not stop the server: log it, keep serving
                 log.exception("engine failed on %s", type(job).__name__)
-                if isinstance(job, tuple) and job[1].last:
-                    job[0].timeline.finish()  # let the stream end with the nodes it has
+                if isinstance(job, tuple):  # held nodes stand in for the hop's seconds: no pacer waits forever
+                    try:
+                        self._take(job[0], await self.engine.run(self.dancer.recover, job[1]))
+                    except Exception:
+                        log.exception("could not hold the pose for the failed hop")
+                    if job[1].last and not job[0].timeline.complete:
+                        job[0].timeline.finish()  # let the stream end with the nodes it has
 
     async def _do(self, job: _Job) -> None:
         if isinstance(job, _Begin):

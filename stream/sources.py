@@ -5,7 +5,8 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Generator
+from contextlib import closing
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -17,8 +18,9 @@ from engine.config import RATES, Rates
 from engine.errors import InputError
 from engine.wire import AudioBlock, AudioEnd, AudioFormat, Status, WireError, from_wire
 
-from .audio_io import load_audio
+from .audio_io import AudioFileInfo, decode_blocks, probe_audio
 from .clock import Clock
+from .hops import check_format
 
 log = logging.getLogger(__name__)
 
@@ -38,43 +40,82 @@ class AudioSink(Protocol):
 
 
 class ReplaySource:
-    """A decoded file fed in blocks at real-time pace on ``clock`` (a faster clock replays faster)."""
+    """A file (decoded block by block as it plays: constant memory) or an in-memory array, fed in blocks at
+    real-time pace on ``clock`` (a faster clock replays faster). ``loop`` replays it over and over as one
+    stream, re-opening the file for each pass.
+
+    A file is checked when the source is made (``probe_audio``: InputError naming the file); its length,
+    announced to the sink, comes from the header. A file that stops decoding part-way plays what decoded.
+    """
 
     kind = "replay"
 
     def __init__(self, audio: np.ndarray | str | Path, clock: Clock, loop: bool = False, block_s: float = 0.1,
                  rates: Rates = RATES, name: str = "") -> None:
         self.path: Path | None = None  # the file replayed, if any (the server shares it at GET /audio)
+        self.audio: np.ndarray | None = None  # the samples, when given in memory
+        sr = rates.sample_rate
         if isinstance(audio, (str, Path)):
-            name = name or Path(audio).name
             self.path = Path(audio)
-            audio = load_audio(audio, rates.sample_rate)
-        self.audio = np.asarray(audio, np.float32).reshape(-1)
-        if self.audio.shape[0] == 0:
-            raise InputError(f"{name or 'replay'}: no samples to replay")
+            name = name or self.path.name
+            self.info: AudioFileInfo | None = probe_audio(self.path)
+            self.duration_s = self.info.out_samples(sr) / sr
+        else:
+            self.info = None
+            self.audio = np.asarray(audio, np.float32).reshape(-1)
+            if self.audio.shape[0] == 0:
+                raise InputError(f"{name or 'replay'}: no samples to replay")
+            self.duration_s = self.audio.shape[0] / sr
         self.clock = clock
         self.loop = loop
         self.rates = rates
-        self.block = max(1, int(round(block_s * rates.sample_rate)))
+        self.block = max(1, int(round(block_s * sr)))
         self.name = name
         self.overflows = 0
+        self.passes = 0  # passes over the music begun (more than one only with ``loop``)
+
+    def blocks(self) -> Generator[np.ndarray, None, None]:
+        """One pass over the music in blocks of ``block_s`` (the last may be shorter)."""
+        self.passes += 1
+        if self.audio is not None:
+            for s0 in range(0, self.audio.shape[0], self.block):
+                yield self.audio[s0: s0 + self.block]
+            return
+        assert self.path is not None
+        decoded = decode_blocks(self.path, self.rates.sample_rate)
+        try:
+            buf = np.zeros(0, np.float32)
+            for out in decoded:
+                buf = np.concatenate([buf, out]) if buf.shape[0] else out
+                whole = buf.shape[0] - buf.shape[0] % self.block
+                for s0 in range(0, whole, self.block):
+                    yield buf[s0: s0 + self.block]
+                buf = buf[whole:]
+            if buf.shape[0]:
+                yield buf
+        finally:
+            decoded.close()
 
     async def run(self, sink: AudioSink) -> None:
         sr = self.rates.sample_rate
-        await sink.begin(self.kind, sr, 1, self.name, None if self.loop else self.audio.shape[0] / sr)
+        await sink.begin(self.kind, sr, 1, self.name, None if self.loop else self.duration_s)
         c0 = self.clock.now()
         sent = 0
         try:
             while True:
-                for s0 in range(0, self.audio.shape[0], self.block):
-                    b = self.audio[s0: s0 + self.block]
-                    await self.clock.sleep_until(c0 + (sent + b.shape[0]) / sr)
-                    await sink.feed(b)
-                    sent += b.shape[0]
+                with closing(self.blocks()) as blocks:
+                    for b in blocks:
+                        await self.clock.sleep_until(c0 + (sent + b.shape[0]) / sr)
+                        await sink.feed(b)
+                        sent += b.shape[0]
                 if not self.loop:
                     break
         except asyncio.CancelledError:
             await asyncio.shield(sink.end(detail="replay stopped"))
+            raise
+        except InputError as exc:  # the file vanished or broke between passes of a loop
+            log.error("%s", exc)
+            await asyncio.shield(sink.end(lost=True, detail=str(exc)))
             raise
         await sink.end(detail="end of file")
 
@@ -106,8 +147,13 @@ def input_devices() -> list[dict[str, Any]]:
 class MicSource:
     """A sounddevice InputStream. Its callback (a PortAudio thread) only copies each block into a bounded
     queue through ``loop.call_soon_threadsafe``; a full queue drops the block and counts an overflow, as
-    does PortAudio's own input-overflow flag. No block for ``lost_after_s`` ends the stream as lost; the
-    next block begins a new one.
+    does PortAudio's own input-overflow flag.
+
+    A device that fails ends the stream as lost and is re-opened until it works again: no block for
+    ``lost_after_s`` (the callback stopped: device unplugged), or the stream factory or ``start`` raising
+    (PortAudio errors). The device is closed, then re-opened after ``retry_s``, doubling on each failure up
+    to ``retry_max_s`` (back to ``retry_s`` once blocks flow); its first block begins a new stream. Only the
+    first open must succeed: a wrong device or an unusable format fails at once with InputError.
 
     ``stream_factory`` replaces ``sounddevice.InputStream`` (tests pass a fake with the same interface).
     """
@@ -116,7 +162,8 @@ class MicSource:
 
     def __init__(self, device: int | str | None = None, sample_rate: int | None = None, channels: int = 1,
                  block_s: float = 0.05, queue_blocks: int = 64, lost_after_s: float = 2.0,
-                 stream_factory: Callable[..., Any] | None = None) -> None:
+                 stream_factory: Callable[..., Any] | None = None, retry_s: float = 0.5,
+                 retry_max_s: float = 8.0) -> None:
         self.device = device
         self.sample_rate = sample_rate
         self.channels = channels
@@ -124,13 +171,25 @@ class MicSource:
         self.queue_blocks = queue_blocks
         self.lost_after_s = lost_after_s
         self.stream_factory = stream_factory
+        self.retry_s = retry_s
+        self.retry_max_s = max(retry_s, retry_max_s)
         self.overflows = 0
         self.blocks = 0
+        self.opens = 0  # device streams opened and started
+        self.failures = 0  # opens or starts that raised, and streams that went quiet
+        self.retry_delays: list[float] = []  # every back-off waited before a re-open, in order
+        self._delay = retry_s
+        self._stopping = False
         self._q: deque[np.ndarray | None] = deque()
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
 
+    @property
+    def _what(self) -> str:
+        return f"input device {self.device!r}" if self.device is not None else "the default input device"
+
     def _open(self) -> tuple[Any, int]:
+        """Open and start the device's stream; InputError (the stream closed again) when either fails."""
         factory = self.stream_factory
         rate = self.sample_rate
         if factory is None:
@@ -142,14 +201,32 @@ class MicSource:
                 except Exception as exc:
                     raise InputError(f"no usable input device {self.device!r}: {exc}") from exc
         rate = rate or 48_000
+        check_format(rate, self.channels, self._what)
         try:
             stream = factory(device=self.device, channels=self.channels, samplerate=rate,
                              blocksize=max(1, int(rate * self.block_s)), dtype="float32", callback=self.callback)
         except InputError:
             raise
         except Exception as exc:
-            raise InputError(f"cannot open input device {self.device!r}: {exc}") from exc
+            raise InputError(f"cannot open {self._what}: {exc}") from exc
+        try:
+            stream.start()
+        except Exception as exc:
+            self._close(stream)
+            raise InputError(f"cannot start {self._what}: {exc}") from exc
+        self.opens += 1
         return stream, rate
+
+    def _close(self, stream: Any) -> None:
+        """Stop and close a stream; a dead device's errors are logged, not raised."""
+        try:
+            stream.stop()
+        except Exception as exc:
+            log.debug("stopping %s: %s", self._what, exc)
+        try:
+            stream.close()
+        except Exception as exc:
+            log.debug("closing %s: %s", self._what, exc)
 
     def callback(self, indata: np.ndarray, frames: int, time_info: Any, status: Any) -> None:
         """The PortAudio callback: copy, hand to the event loop, nothing else."""
@@ -173,6 +250,7 @@ class MicSource:
 
     def stop(self) -> None:
         """Finish after the blocks already delivered (call on the event loop)."""
+        self._stopping = True
         self._q.append(None)
         self._wake.set()
 
@@ -182,22 +260,63 @@ class MicSource:
             await asyncio.wait_for(self._wake.wait(), timeout)
         return self._q.popleft()
 
+    async def _sleep(self, seconds: float) -> bool:
+        """Wait ``seconds`` unless stopped first; True when stopped."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + seconds
+        while not self._stopping:
+            left = deadline - loop.time()
+            if left <= 0:
+                return False
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), left)
+            except TimeoutError:
+                return False
+        return True
+
+    async def _reopen(self) -> tuple[Any, int] | None:
+        """Back off, then open the device again, until it opens (None: stopped meanwhile)."""
+        while True:
+            delay = self._delay
+            self._delay = min(2.0 * delay, self.retry_max_s)
+            self.retry_delays.append(delay)
+            if await self._sleep(delay):
+                return None
+            self._q = deque(b for b in self._q if b is None)  # stale blocks of the closed stream
+            try:
+                opened = self._open()
+            except InputError as exc:
+                self.failures += 1
+                log.warning("%s (retrying in %.3g s)", exc, self._delay)
+                continue
+            log.info("%s is open again", self._what)
+            return opened
+
     async def run(self, sink: AudioSink) -> None:
         self._loop = asyncio.get_running_loop()
-        stream, rate = self._open()
-        stream.start()
+        self._stopping = False
+        opened: tuple[Any, int] | None = self._open()  # the first open fails at once: a wrong device
         streaming = False
         reported = 0
         try:
-            while True:
+            while opened is not None:
+                stream, rate = opened
                 try:
-                    block = await self._next(self.lost_after_s if streaming else None)
+                    block = await self._next(self.lost_after_s)
                 except TimeoutError:
-                    await sink.end(lost=True, detail=f"no audio from the device for {self.lost_after_s:g} s")
-                    streaming = False
+                    self.failures += 1
+                    if streaming:
+                        await sink.end(lost=True, detail=f"no audio from the device for {self.lost_after_s:g} s")
+                        streaming = False
+                    log.warning("no audio from %s for %g s: re-opening it", self._what, self.lost_after_s)
+                    opened = None
+                    self._close(stream)
+                    opened = await self._reopen()
                     continue
                 if block is None:
                     break
+                self._delay = self.retry_s
                 if not streaming:
                     await sink.begin(self.kind, rate, self.channels, str(self.device or "default input"))
                     streaming = True
@@ -208,8 +327,8 @@ class MicSource:
                     reported = self.overflows
         finally:
             try:
-                stream.stop()
-                stream.close()
+                if opened is not None:
+                    self._close(opened[0])
             finally:
                 if streaming:
                     await asyncio.shield(sink.end(detail="microphone stopped"))
@@ -255,6 +374,12 @@ class IngestGate:
         except (TimeoutError, WireError, ConnectionClosed) as exc:
             log.warning("publisher %s rejected: %s", ws.remote_address, exc or "no format header in time")
             await ws.close(CLOSE_PROTOCOL, str(exc)[:120] or "no format header")
+            return
+        try:
+            check_format(fmt.sample_rate, fmt.channels, f"publisher {fmt.name or ws.remote_address}")
+        except InputError as exc:
+            log.warning("publisher %s rejected: %s", ws.remote_address, exc)
+            await ws.close(CLOSE_PROTOCOL, str(exc)[:120])
             return
         sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name, fmt.duration_s)
         await ws.send(Status(state="started", stream=sid, detail="publishing").to_wire())

@@ -54,6 +54,13 @@ class LiveDancer:
     The node for second t is chosen once audio up to ``t + latency_s`` has arrived, from
     ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
     end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
+
+    No second is ever lost: when the engine fails on a second (an exception, or non-finite positions) the
+    failure is logged (the traceback once per stream, then one line each), the engine's state is put back
+    as it was before that second, and the second is a *held* node: the last pose streamed, still for one
+    second (a stream that fails on its first node stands in ``rest_pose``). The next second blends from that
+    pose as from any other. A failed music-beat or rotation solve loses only that part (no beats; held
+    rotations). ``recover`` does the same for a whole hop that failed outside the engine step.
     """
 
     def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
@@ -68,7 +75,12 @@ class LiveDancer:
         self.rebase_after = rebase_after_s * rates.mel_fps
         self.keep = keep_s * rates.mel_fps
         self.retarget = Retargeter(rig) if rig is not None else None
+        self.n_bones = len(rig.bone_names) if rig is not None else 0
         self.music_beat_context = 8 * rates.mel_fps  # seconds of heard music the beat tracker looks back on
+        self.failures = 0  # seconds (or parts of them) the engine failed on, over every stream
+        self.held = 0  # held nodes streamed in their place, over every stream
+        self._stream_failures = 0
+        self._last: NodeFrames | None = None
         self.begin()
 
     def begin(self) -> HopResult:
@@ -83,8 +95,45 @@ class LiveDancer:
         self.base = 0  # whole seconds of mel dropped from the front of ``wins`` (a long stream stays small)
         self.samples = 0
         self.ended = False
+        self._stream_failures = 0
+        self._last = None
         nodes = self._due(0.0)
         return HopResult(nodes, time.perf_counter() - t0)
+
+    def recover(self, hop: Hop) -> HopResult:
+        """After ``hop`` raised (outside the per-second guard): held nodes for every second now due (all the
+        remaining ones on the last hop), so the stream loses no second; the hop's audio counts as heard
+        (as silence, when the mel had not taken it), so later windows stay in time."""
+        t0 = time.perf_counter()
+        if self.mel.samples < hop.end:
+            try:
+                self.wins.extend(self.mel.feed(np.zeros(hop.end - self.mel.samples, np.float32)))
+            except Exception:
+                log.exception("the mel could not take the failed hop's place")
+        self.samples = max(self.samples, hop.end)
+        duration = None
+        if hop.last and not self.ended:
+            self.wins.close()
+            self.ended = True
+            duration = self.samples / self.rates.sample_rate
+            n = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
+        else:
+            n = int(math.floor((self.samples / self.rates.sample_rate - self.latency_s)
+                               / self.rates.hop_seconds + 1e-9)) + 1
+        nodes = []
+        while self.next_t < n:
+            nodes.append(self._hold(self.next_t, 0))
+            self.next_t += 1
+        self.chor.t = self.next_t  # the engine's next step is for the next second
+        return HopResult(tuple(nodes), time.perf_counter() - t0, duration)
+
+    def rest_pose(self) -> np.ndarray:
+        """(J, 3) float32: the pose a stream shows before its first node exists (the first frame of the
+        library's first clip, root above the origin)."""
+        ix = self.chor.index
+        pose = ix.joints[0, 0].astype(np.float64).copy()
+        pose[:, 1] += float(ix.root[0, 0, 1])
+        return pose.astype(np.float32)
 
     def hop(self, hop: Hop) -> HopResult:
         """Feed one hop; returns the nodes that became due (all remaining ones on the last hop)."""
@@ -113,18 +162,98 @@ class LiveDancer:
     def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
         out = []
         while self.next_t < n_nodes:
-            period = beat_period_frames(self.wins.mel, self.rates)  # once: for the prediction and the beats
-            win, predicted = window_with_prediction(self.wins, self.next_t - self.base, period)
-            node = self.chor.step(win)
-            world = node.world.astype(np.float32)
-            start = (self.next_t - self.base) * self.rates.hop_seconds * self.rates.mel_fps
-            history = self.wins.mel[max(0, start - self.music_beat_context):start]
-            beats = node_music_beats(history, win[: self.rates.hop_seconds * self.rates.mel_fps], self.rates, period)
-            rot = self.retarget(world) if self.retarget is not None else None
-            out.append(NodeFrames(node.t, world, np.asarray(node.beats, np.int64), predicted, rot, beats))
+            out.append(self._node(self.next_t))
             self.next_t += 1
         self._rebase()
         return tuple(out)
+
+    def _node(self, t: int) -> NodeFrames:
+        """The node for second t, or a held one when the engine fails on it."""
+        fps = self.rates.hop_seconds * self.rates.mel_fps
+        chor = self.chor
+        # what a failed step may have changed (Choreographer has no public snapshot; see _restore)
+        saved = (chor.t, list(chor.segments), chor._prev, chor._root_pos.copy())
+        predicted = 0
+        try:
+            period = beat_period_frames(self.wins.mel, self.rates)  # once: for the prediction and the beats
+            win, predicted = window_with_prediction(self.wins, t - self.base, period)
+            node = chor.step(win)
+            world = node.world.astype(np.float32)
+            if not np.isfinite(world).all():
+                raise FloatingPointError("the engine produced non-finite positions")
+        except Exception:
+            self._failed(t, "the engine step")
+            self._restore(saved, t + 1)
+            return self._hold(t, predicted)
+        try:
+            start = (t - self.base) * fps
+            history = self.wins.mel[max(0, start - self.music_beat_context):start]
+            beats = node_music_beats(history, win[:fps], self.rates, period)
+        except Exception:
+            self._failed(t, "the music-beat tracker")
+            beats = np.zeros(0)
+        rot = None
+        if self.retarget is not None:
+            try:
+                rot = self.retarget(world)
+                if not np.isfinite(rot).all():
+                    raise FloatingPointError("non-finite rotations")
+            except Exception:
+                self._failed(t, "the rotation solve")
+                rot = self._held_rotations(world)
+        out = NodeFrames(t, world, np.asarray(node.beats, np.int64), predicted, rot, beats)
+        self._last = out
+        return out
+
+    def _restore(self, saved: tuple, next_t: int) -> None:
+        """Put the Choreographer back as before a failed step, its next step being for second ``next_t``:
+        the next node then continues from the last good one, which is the pose that was held."""
+        chor = self.chor
+        _, segments, prev, root_pos = saved
+        chor.segments.clear()
+        chor.segments.extend(segments)
+        chor._prev = prev
+        chor._root_pos = root_pos
+        chor.t = next_t
+
+    def _failed(self, t: int, what: str) -> None:
+        self.failures += 1
+        self._stream_failures += 1
+        if self._stream_failures == 1:
+            log.exception("%s failed on second %d of the stream: holding the last pose for that second", what, t)
+        else:
+            log.error("%s failed on second %d of the stream (%d failures in this stream)", what, t,
+                      self._stream_failures)
+
+    def _hold(self, t: int, predicted: int) -> NodeFrames:
+        """A node that holds the last pose streamed (``rest_pose`` before any) still for one second."""
+        n = self.rates.motion_fps * self.rates.hop_seconds
+        last = self._last
+        pose = last.world[-1] if last is not None else self.rest_pose()
+        world = np.repeat(pose[None], n, axis=0).astype(np.float32)
+        rot = self._held_rotations(world)
+        self.held += 1
+        out = NodeFrames(t, world, np.zeros(0, np.int64), predicted, rot, np.zeros(0))
+        self._last = out
+        return out
+
+    def _held_rotations(self, world: np.ndarray) -> np.ndarray | None:
+        """(20, B, 4) rotations for a held node: the last streamed, else solved for ``world``, else identity."""
+        if self.retarget is None:
+            return None
+        n = world.shape[0]
+        last = self._last
+        if last is not None and last.rotations is not None:
+            return np.repeat(last.rotations[-1:], n, axis=0)
+        try:
+            rot = self.retarget(world)
+            if np.isfinite(rot).all():
+                return rot
+        except Exception:
+            log.exception("the rotation solve failed on the rest pose")
+        ident = np.zeros((n, self.n_bones, 4), np.float32)
+        ident[..., 3] = 1.0
+        return ident
 
     def _rebase(self) -> None:
         """Drop old mel once the stream is long: keep the next window and ``keep_s`` seconds of history

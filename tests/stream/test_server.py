@@ -291,7 +291,8 @@ async def test_send_audio_command_publishes_a_file_at_latency_zero(server_loaded
     async with running(server_loaded, Clock(RATE), latency_s=0.0, ingest=True, warm_up=False) as server:
         client = asyncio.create_task(collect(server.url("/poses?fps=60")))
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
-        args = argparse.Namespace(file=str(song), mic=False, device=None, url=server.url("/ingest"), speed=RATE)
+        args = argparse.Namespace(file=str(song), mic=False, device=None, url=server.url("/ingest"), speed=RATE,
+                                  token=None)
         assert await asyncio.wait_for(serve_cli._send(args), 3 * timeout) == 0
         msgs = await asyncio.wait_for(client, 3 * timeout)
     assert "sent 4.0 s of audio" in capsys.readouterr().out
