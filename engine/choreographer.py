@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -121,6 +122,18 @@ class Choreographer:
         node = self._choose(t, s_m[0])
         self.t += 1
         return node
+
+    def snapshot(self) -> tuple[Any, ...]:
+        """The state one ``step`` may change (graph, previous choice, root), for ``restore`` after a failed step."""
+        return (self.t, tuple(self.segments), self._prev, self._root_pos.copy())
+
+    def restore(self, snap: tuple[Any, ...], t: int | None = None) -> None:
+        """Put back a ``snapshot``; ``t``: the second the next step is for (default: the snapshot's)."""
+        t0, segments, prev, root = snap
+        self.segments = deque(segments)
+        self._prev = prev
+        self._root_pos = root.copy()
+        self.t = t0 if t is None else t
 
     @property
     def n_graph_nodes(self) -> int:

@@ -139,7 +139,8 @@ class Stream:
     def __init__(self, info: StreamInfo, clock: Clock, sample_rate: int, channels: int, rates: Rates) -> None:
         self.info = info
         self.rates = rates
-        self.converter = AudioConverter(sample_rate, channels, rates)
+        self.converter = AudioConverter(sample_rate, channels, rates,
+                                        name=f"stream {info.id} ({info.kind}{': ' + info.name if info.name else ''})")
         self.scheduler = HopScheduler(rates)
         self.music = MusicClock(clock)
         self.timeline = Timeline(rates)
@@ -189,6 +190,7 @@ class Pipeline:
         self.playing: Stream | None = None  # the stream being danced (may lag behind ``current``)
         self.streams_started = 0
         self.predicted_frames = 0
+        self.samples_repaired = 0  # NaN/Inf or overloaded input samples replaced, over every stream
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
         self._streams: dict[int, Stream] = {}
@@ -238,6 +240,7 @@ class Pipeline:
         if s is None or self.stopped:
             return
         self.current = None
+        self.samples_repaired += s.converter.nonfinite + s.converter.clamped
         hops = s.scheduler.feed(s.converter.flush())
         hops.append(s.scheduler.finish())
         duration = s.scheduler.samples / self.rates.sample_rate
@@ -348,6 +351,11 @@ class Pipeline:
     def state(self) -> str:
         """waiting (no stream) or streaming."""
         return "streaming" if self.playing is not None or self.current is not None else "waiting"
+
+    def repaired(self) -> int:
+        """Input samples replaced so far (NaN/Inf, or beyond the sample limit), over every stream."""
+        c = self.current
+        return self.samples_repaired + (c.converter.nonfinite + c.converter.clamped if c is not None else 0)
 
     def music_time(self) -> float:
         s = self.playing or self.current

@@ -138,6 +138,8 @@ class Room:
                 "subscribers_closed_stalled": self.stats.closed_stalled,
                 "audio_overflows": int(getattr(self.source or self.gate, "overflows", 0)),
                 "predicted_mel_frames": p.predicted_frames, "streams": p.streams_started,
+                "samples_repaired": p.repaired(), "engine_failures": p.dancer.failures, "held_nodes": p.dancer.held,
+                "device_failures": int(getattr(self.source, "failures", 0)),
                 "publishers": self.gate.publishers_total if self.gate else 0, "on_demand": self.on_demand}
 
     async def stop(self, code: int = CLOSE_GOING_AWAY, reason: str = "room closed") -> None:

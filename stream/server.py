@@ -448,7 +448,11 @@ class ChoreoServer:
                      "Subscribers closed for not reading."),
                     ("audio_overflows_total", "audio_overflows", "Audio blocks lost on input."),
                     ("streams_total", "streams", "Streams begun."),
-                    ("predicted_mel_frames_total", "predicted_mel_frames", "Mel frames predicted, not heard."))
+                    ("predicted_mel_frames_total", "predicted_mel_frames", "Mel frames predicted, not heard."),
+                    ("samples_repaired_total", "samples_repaired", "Input samples replaced (NaN/Inf, overload)."),
+                    ("engine_failures_total", "engine_failures", "Engine steps (or parts) that failed."),
+                    ("held_nodes_total", "held_nodes", "Seconds streamed as a held pose after a failure."),
+                    ("device_failures_total", "device_failures", "Audio device opens that failed or went quiet."))
         for name, key, help_ in counters:
             lines += [f"# HELP choreograph_{name} {help_}", f"# TYPE choreograph_{name} counter",
                       f"choreograph_{name} {h[key]}"]

@@ -171,8 +171,7 @@ class LiveDancer:
         """The node for second t, or a held one when the engine fails on it."""
         fps = self.rates.hop_seconds * self.rates.mel_fps
         chor = self.chor
-        # what a failed step may have changed (Choreographer has no public snapshot; see _restore)
-        saved = (chor.t, list(chor.segments), chor._prev, chor._root_pos.copy())
+        saved = chor.snapshot()  # what a failed step may have changed
         predicted = 0
         try:
             period = beat_period_frames(self.wins.mel, self.rates)  # once: for the prediction and the beats
@@ -183,7 +182,7 @@ class LiveDancer:
                 raise FloatingPointError("the engine produced non-finite positions")
         except Exception:
             self._failed(t, "the engine step")
-            self._restore(saved, t + 1)
+            chor.restore(saved, t + 1)  # the next node continues from the last good one: the pose held
             return self._hold(t, predicted)
         try:
             start = (t - self.base) * fps
@@ -204,17 +203,6 @@ class LiveDancer:
         out = NodeFrames(t, world, np.asarray(node.beats, np.int64), predicted, rot, beats)
         self._last = out
         return out
-
-    def _restore(self, saved: tuple, next_t: int) -> None:
-        """Put the Choreographer back as before a failed step, its next step being for second ``next_t``:
-        the next node then continues from the last good one, which is the pose that was held."""
-        chor = self.chor
-        _, segments, prev, root_pos = saved
-        chor.segments.clear()
-        chor.segments.extend(segments)
-        chor._prev = prev
-        chor._root_pos = root_pos
-        chor.t = next_t
 
     def _failed(self, t: int, what: str) -> None:
         self.failures += 1
