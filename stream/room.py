@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,25 +20,12 @@ from engine.wire import POSE_FPS, Hello
 from .clock import Clock
 from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group
 from .pipeline import Pipeline
+from .roomname import DEFAULT_ROOM, check_room_name
 from .sources import AudioSink, IngestGate
 from .web import AUDIO_PATH
 from .worker import EngineThread, warm_up
 
 log = logging.getLogger(__name__)
-
-DEFAULT_ROOM = "default"
-"""The room of the un-named paths (/poses, /ingest)."""
-
-ROOM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-"""Room names: letters, digits, '-' and '_', 1 to 64 characters (safe in URLs and broker subjects)."""
-
-
-def check_room_name(name: str) -> str:
-    """``name`` if it is a valid room name, else ConfigError saying what is allowed."""
-    if not ROOM_NAME.match(name):
-        raise ConfigError(f"bad room name {name!r}: use 1-64 letters, digits, '-' or '_'")
-    return name
-
 
 class Source(Protocol):
     """What ``Room.play`` accepts (ReplaySource, MicSource); a source with a ``path`` (a replayed file) has

@@ -43,7 +43,7 @@ def _device(text: str) -> int | str:
 
 def room_arg(text: str) -> tuple[str, str, str]:
     """NAME=replay:FILE | NAME=mic[:DEVICE] | NAME=ingest -> (name, kind, argument)."""
-    from .room import DEFAULT_ROOM, ROOM_NAME
+    from .roomname import DEFAULT_ROOM, ROOM_NAME
 
     name, eq, spec = text.partition("=")
     kind, _, arg = spec.partition(":")
@@ -176,6 +176,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
             from .broker import attach_broker
 
             link = await attach_broker(server, args.broker)
+            server.health_extras["broker"] = link.health
     except BaseException:
         await server.stop()
         raise

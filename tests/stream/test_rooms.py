@@ -16,7 +16,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from engine.errors import ConfigError
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.clock import Clock
-from stream.room import DEFAULT_ROOM, check_room_name
+from stream.roomname import DEFAULT_ROOM, check_room_name
 from stream.sender import WebSocketSink
 from stream.serve_cli import room_arg
 from stream.sources import ReplaySource

@@ -5,16 +5,27 @@ import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { PoseStream } from "./stream.js";
 import { loadVrm } from "./avatar.js";
 
+// ?fps=20|30|60, ?room=NAME, and ?servers=ws://a:8766,ws://b:8766 (or ?server=...): a list of servers or relays
+// to try in turn (each a base address, or a full .../poses[/ROOM]?fps=N URL); default: the page's own server.
 const params = new URLSearchParams(location.search);
 const fps = [20, 30, 60].includes(Number(params.get("fps"))) ? Number(params.get("fps")) : 60;
-const wsBase = params.get("server") || `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}`;
-const httpBase = wsBase.replace(/^ws/, "http").replace(/\/poses.*$/, "").replace(/\/$/, "");
-const poseUrl = /\/poses/.test(wsBase) ? wsBase : `${wsBase.replace(/\/$/, "")}/poses?fps=${fps}`;
+const room = /^[A-Za-z0-9_-]{1,64}$/.test(params.get("room") || "") ? params.get("room") : "";
+const here = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}`;
+const servers = (params.get("servers") || params.get("server") || here).split(",").map((s) => s.trim())
+  .filter(Boolean);
+function poseUrlOf(base) {
+  if (/\/poses/.test(base)) return /[?&]fps=/.test(base) ? base : `${base}${base.includes("?") ? "&" : "?"}fps=${fps}`;
+  return `${base.replace(/\/$/, "")}/poses${room ? `/${room}` : ""}?fps=${fps}`;
+}
+const poseUrls = servers.map(poseUrlOf);
+const httpOf = (url) => url.replace(/^ws/, "http").replace(/\/poses.*$/, "").replace(/\/$/, "");
+let httpBase = httpOf(poseUrls[0]);  // the server now connected (for /healthz and the audio)
 
 // ---------------------------------------------------------------- state (also read by the browser tests)
 const S = {
   hello: null, last: null, lastAt: 0, frames: 0, missed: 0, beats: 0, motionBeats: 0, errors: [],
   avatar: null, avatarBones: [], connection: "connecting", status: "", arrivals: [], latencyMs: null,
+  url: "", connections: 0,
 };
 window.__choreo = {
   get frames() { return S.frames; },
@@ -23,6 +34,9 @@ window.__choreo = {
   get hello() { return S.hello; },
   get last() { return S.last ? { t: S.last.t, seq: S.last.seq, rotations: Array.from(S.last.rotations) } : null; },
   get errors() { return S.errors.slice(); },
+  get url() { return S.url; },
+  get urls() { return poseUrls.slice(); },
+  get connections() { return S.connections; },
   get vrm() { return S.avatar ? { bones: S.avatarBones.slice() } : null; },
   boneQuaternion: (name) => (S.avatar ? S.avatar.quaternion(name) : null),
   loadVrmBytes: async (bytes) => useVrm(bytes.buffer ? bytes.buffer : bytes),
@@ -123,6 +137,7 @@ function updateHud() {
   $("missed").textContent = `${S.missed}`;
   $("latency").textContent = S.latencyMs === null ? "–" : `${S.latencyMs.toFixed(0)} ms`;
   $("beats").textContent = `${S.beats}`;
+  $("server").textContent = S.url ? new URL(S.url.replace(/^ws/, "http")).host : "–";
 }
 
 // ---------------------------------------------------------------- audio in sync
@@ -221,9 +236,10 @@ function onMessage(m) {
     S.status = m.state === "ended" || m.state === "lost" ? `${m.state}` : m.state === "started" ? "streaming" : m.state;
   }
 }
-new PoseStream(poseUrl, {
+new PoseStream(poseUrls, {
   onMessage,
   onState: (s) => { S.connection = s; },
+  onUrl: (url) => { S.url = url; S.connections += 1; httpBase = httpOf(url); },
   onError: (err) => { S.errors.push(String(err.message || err)); message(String(err.message || err)); },
 });
 

@@ -1,4 +1,5 @@
-// The pose stream: a WebSocket to /poses, msgpack decoding (protocol version 2), reconnects with back-off.
+// The pose stream: a WebSocket to /poses, msgpack decoding (protocol version 2), reconnects across a list of
+// servers with back-off.
 import { decode } from "@msgpack/msgpack";
 
 export const PROTOCOL_VERSION = 2;
@@ -34,22 +35,53 @@ export function decodeMessage(buffer) {
   return { type: m.type };
 }
 
-// Connects to url and calls onMessage(msg) for each message; reconnects with exponential back-off.
+// Connects to one of urls (a list: a server and its relays, or several relays) and calls onMessage(msg) for
+// each message. When a connection drops or cannot be made it tries the next URL in the list, waiting
+// 250 ms after a drop and backing off exponentially (to 8 s, with jitter) while every attempt fails, so the
+// viewers of a dead relay spread over the others and go on at the current music time.
 export class PoseStream {
-  constructor(url, { onMessage, onState, onError }) {
-    this.url = url;
+  constructor(urls, { onMessage, onState, onError, onUrl }) {
+    this.urls = (Array.isArray(urls) ? urls : [urls]).filter(Boolean);
+    if (!this.urls.length) throw new Error("no server address");
     this.onMessage = onMessage;
     this.onState = onState || (() => {});
     this.onError = onError || (() => {});
-    this.delay = 250;
+    this.onUrl = onUrl || (() => {});
+    this.index = 0;
+    this.failures = 0;  // attempts in a row that never opened
+    this.connections = 0;
     this.connect();
   }
 
+  get url() { return this.urls[this.index % this.urls.length]; }
+
+  delay() {
+    const base = Math.min(8000, 250 * 2 ** Math.max(0, this.failures - 1));
+    return base * (0.8 + 0.4 * Math.random());
+  }
+
   connect() {
+    const url = this.url;
     this.onState("connecting");
-    const ws = new WebSocket(this.url);
+    let opened = false;
+    let ws;
+    try {
+      ws = new WebSocket(url);
+    } catch (err) {  // a malformed address in the list: skip it
+      this.onError(err);
+      this.failures += 1;
+      this.index += 1;
+      setTimeout(() => this.connect(), this.delay());
+      return;
+    }
     ws.binaryType = "arraybuffer";
-    ws.onopen = () => { this.delay = 250; this.onState("connected"); };
+    ws.onopen = () => {
+      opened = true;
+      this.failures = 0;
+      this.connections += 1;
+      this.onUrl(url);
+      this.onState("connected");
+    };
     ws.onmessage = (ev) => {
       try {
         this.onMessage(decodeMessage(ev.data));
@@ -58,9 +90,10 @@ export class PoseStream {
       }
     };
     ws.onclose = () => {
+      if (!opened) this.failures += 1;
+      this.index += 1;  // the next server in the list first: the one that failed may be gone
       this.onState("reconnecting");
-      setTimeout(() => this.connect(), this.delay);
-      this.delay = Math.min(8000, this.delay * 2);
+      setTimeout(() => this.connect(), this.delay());
     };
     this.ws = ws;
   }
