@@ -33,6 +33,7 @@ from . import broker as brk
 from .broker import BrokerAddress, HelloRecord, connect_broker, frames_filter, hello_key, hello_store
 from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, Subscriber
 from .roomname import DEFAULT_ROOM, check_room_name
+from .security import OriginPolicy, check_token, install_redaction, token_ok
 from .web import WEB_DIST, StaticFiles, response
 
 log = logging.getLogger(__name__)
@@ -57,10 +58,15 @@ class RelayConfig:
     linger_s: float = 5.0  # a room's broker subscription outlives its last viewer this long (0: drop at once)
     behind_frames: int = 8  # messages waiting in a room's broker queue beyond which poses are skipped (latest wins)
     web_root: Path | None = field(default_factory=lambda: WEB_DIST)
+    subscriber_token: str | None = None  # when set, viewers must present it (as on the server)
+    allowed_origins: tuple[str, ...] | None = None  # browser pages allowed to connect (None: any page may watch)
+    max_viewer_message: int = 4096  # bytes per message a viewer may send (bigger: closed with 1009)
+    open_timeout_s: float = 10.0  # the handshake must arrive within this (slow clients are cut)
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"port {self.port} is out of range")
+        check_token(self.subscriber_token, "the subscriber token")
         if self.stall_s <= 0 or self.max_viewers < 1:
             raise ConfigError("--stall must be positive and --max-viewers at least 1")
 
@@ -119,12 +125,15 @@ class Relay:
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
+        """Connect to the broker, then listen (token values never reach the logs)."""
+        install_redaction()
         self.nc = await connect_broker(self.broker, f"choreograph-relay-{self.cfg.host}:{self.cfg.port}",
                                        on_reconnect=self._on_reconnect)
         try:
             self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                        compression=None, write_limit=self.cfg.write_limit,
-                                       close_timeout=self.cfg.close_timeout_s, max_size=2 ** 16)
+                                       close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_viewer_message,
+                                       open_timeout=self.cfg.open_timeout_s)
         except OSError:
             await self.nc.close()
             raise
@@ -179,6 +188,10 @@ class Relay:
             fps = _query_fps(url.query)
             if fps is None:
                 return _response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+            if not OriginPolicy(self.cfg.allowed_origins).allows(request.headers.get("Origin"), publishing=False):
+                return _response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
+            if not token_ok(self.cfg.subscriber_token, request.headers, url.query):
+                return _response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n")
             if self.state != "running":
                 return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
             if self.n_viewers >= self.cfg.max_viewers:

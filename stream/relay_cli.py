@@ -14,6 +14,7 @@ from typing import Any
 from engine.errors import ConfigError
 
 from .broker import DEFAULT_BROKER, DEFAULT_NAMESPACE
+from .security import SUBSCRIBER_TOKEN_ENV
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,13 @@ def add_parser(sub: Any) -> None:
                    help="close a viewer that reads nothing for S seconds while frames wait (default 2)")
     r.add_argument("--linger", type=float, default=5.0, metavar="S",
                    help="keep a room's broker subscription S seconds after its last viewer left (default 5)")
+    r.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
+                   help=f"viewers must present this token (browsers: ?token=T; default: ${SUBSCRIBER_TOKEN_ENV}, "
+                        f"none: anyone may watch)")
+    r.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                   help="browser pages that may connect; repeatable (default: any page may watch)")
+    r.add_argument("--open-timeout", type=float, default=10.0, metavar="S",
+                   help="a connection's handshake must arrive within S seconds (default 10)")
     r.set_defaults(func=run_relay)
 
 
@@ -59,7 +67,9 @@ async def _relay(args: argparse.Namespace, t0: float) -> int:
     addr = BrokerAddress.parse(args.broker, args.namespace)
     _raise_fd_limit(args.max_viewers + 256)
     cfg = RelayConfig(host=args.host, port=args.port, max_viewers=args.max_viewers, stall_s=args.stall,
-                      linger_s=max(0.0, args.linger))
+                      linger_s=max(0.0, args.linger), subscriber_token=args.subscriber_token,
+                      allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
+                      open_timeout_s=args.open_timeout)
     relay = Relay(addr, cfg)
     try:
         await relay.start()

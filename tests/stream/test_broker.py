@@ -601,6 +601,30 @@ async def test_relay_http_answers(broker: str, timeout: float):
         await _drop_bucket(url)
 
 
+async def test_a_relay_checks_viewer_tokens_and_origins_like_the_server(broker: str, timeout: float):
+    url = _broker_url(_namespace("access"), broker)
+    server = FakeServer("default")
+    link = await attach_broker(server, url)
+    token = "t" * 8 + "0123456789abcdef"
+    r = Relay(BrokerAddress.parse(url), RelayConfig(port=0, linger_s=0, web_root=None, subscriber_token=token,
+                                                    allowed_origins=("https://show.example",)))
+    await r.start()
+    try:
+        poses = r.url("/poses?fps=20").replace("http://", "ws://")
+        good = {"Authorization": f"Bearer {token}"}
+        for kw, code in (({}, 401), ({"additional_headers": {"Authorization": "Bearer " + "x" * 24}}, 401),
+                         ({"origin": "https://evil.example", "additional_headers": good}, 403)):
+            with pytest.raises(InvalidStatus) as refused:
+                await connect(poses, open_timeout=timeout, **kw)
+            assert refused.value.response.status_code == code, kw
+        async with connect(f"{poses}&token={token}", compression=None, origin="https://show.example") as ws:
+            assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)
+    finally:
+        await r.stop()
+        await link.close()
+        await _drop_bucket(url)
+
+
 async def test_the_browser_viewer_moves_to_the_next_relay_when_its_relay_dies(cluster: Cluster, tmp_path: Path,
                                                                             timeout: float):
     from stream.web import WEB_DIST
