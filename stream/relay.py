@@ -133,7 +133,7 @@ class Relay:
             self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                        compression=None, write_limit=self.cfg.write_limit,
                                        close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_viewer_message,
-                                       open_timeout=self.cfg.open_timeout_s)
+                                       open_timeout=self.cfg.open_timeout_s, backlog=1024)
         except OSError:
             await self.nc.close()
             raise

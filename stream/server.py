@@ -105,6 +105,9 @@ def rest_offsets(loaded: Loaded, stride: int = 10) -> np.ndarray:
     return off
 
 
+LISTEN_BACKLOG = 1024
+"""The listen queue (asyncio's default of 100 overflows on a burst of connects; each dropped SYN costs 1 s)."""
+
 RoomListener = Callable[[Room, bool], None]
 """Called with (room, True) once a room has started and (room, False) when it is being removed."""
 
@@ -190,8 +193,10 @@ class ChoreoServer:
         await self.default.start(self.cfg.warm_up)
         self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                    compression=None, write_limit=self.cfg.write_limit,
-                                   close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_ingest_message,
-                                   open_timeout=self.cfg.open_timeout_s)
+                                   close_timeout=self.cfg.close_timeout_s, open_timeout=self.cfg.open_timeout_s,
+                                   # default-deny: the subscribers' small limit from the first byte; /ingest
+                                   # raises it in _check_ws (frames pipelined with a request are held to it)
+                                   max_size=self.cfg.max_subscriber_message, backlog=LISTEN_BACKLOG)
         self._port = int(self._server.sockets[0].getsockname()[1])
         self.state = "waiting"
         self.ready_s = time.monotonic() - self.started_at
@@ -300,14 +305,15 @@ class ChoreoServer:
             return _response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
                              "application/json")
         if head in ("poses", "ingest"):
-            return self._check_ws(request, head, name or "", url.query)
+            return self._check_ws(connection, request, head, name or "", url.query)
         page = self.static.response(url.path)
         if page is not None:
             return page
         return _response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
                                                "/healthz or /metrics\n")
 
-    def _check_ws(self, request: Request, head: str, name: str, query: str) -> Response | None:
+    def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
+                  query: str) -> Response | None:
         publishing = head == "ingest"
         if not self.origins.allows(request.headers.get("Origin"), publishing):
             self.refused["origin"] += 1
@@ -322,6 +328,7 @@ class ChoreoServer:
             return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
         room = self.rooms.get(name)
         if publishing:
+            connection.protocol.max_message_size = self.cfg.max_ingest_message
             if room is None and self.cfg.rooms_on_demand and (name in self._adding or
                                                               len(self.rooms) < self.cfg.max_rooms):
                 return None  # the handler creates it
@@ -354,7 +361,6 @@ class ChoreoServer:
             if room.gate is not None:
                 await room.gate.handle(ws)
         elif parts[1] == "poses" and room is not None:
-            ws.protocol.max_message_size = self.cfg.max_subscriber_message
             await self._subscribe(ws, room, _query_fps(url.query) or 20)
 
     async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:

@@ -382,9 +382,9 @@ class IngestGate:
             await ws.close(CLOSE_PROTOCOL, str(exc)[:120])
             return
         sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name, fmt.duration_s)
-        await ws.send(Status(state="started", stream=sid, detail="publishing").to_wire())
         lost, detail = True, "publisher disconnected"
-        try:
+        try:  # from here on the stream ends whatever happens, even if the publisher is gone before 'started'
+            await ws.send(Status(state="started", stream=sid, detail="publishing").to_wire())
             async for data in ws:
                 msg = from_wire(data)
                 if isinstance(msg, AudioBlock):
