@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import reprlib
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -42,24 +44,92 @@ def _no_rows(cols: int) -> np.ndarray:
     return np.zeros((0, cols), np.float32)
 
 
-def unpack_array(d: Any, what: str) -> np.ndarray:
-    """The inverse of ``pack_array`` (a read-only float32 view on the message bytes)."""
-    try:
-        shape = tuple(int(s) for s in d["shape"])
-        data = d["data"]
-        a = np.frombuffer(data, dtype="<f4")
-        return a.reshape(shape)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise WireError(f"{what}: bad array ({exc})") from exc
+MAX_ARRAY_DIMS = 8
+"""Arrays on the wire have at most this many dimensions (ours have two)."""
 
 
-def _field(d: dict[str, Any], key: str, kind: type | tuple[type, ...], what: str) -> Any:
-    if key not in d:
-        raise WireError(f"{what} message without {key!r}")
-    v = d[key]
-    if not isinstance(v, kind) or isinstance(v, bool) and kind in (int, float, (int, float)):
-        raise WireError(f"{what} message: {key!r} has type {type(v).__name__}")
-    return v
+def unpack_array(d: Any, what: str, cols: int | None = None) -> np.ndarray:
+    """The inverse of ``pack_array`` (a read-only float32 view on the message bytes).
+
+    ``shape`` must be a list of non-negative ints whose product times 4 is the length of ``data``
+    (so nothing is allocated from a claimed shape); ``cols``: the array must be (n, cols)."""
+    if not isinstance(d, dict):
+        raise WireError(f"{what}: bad array (a map with 'shape' and 'data', not {type(d).__name__})")
+    shape, data = d.get("shape"), d.get("data")
+    if (not isinstance(shape, list) or len(shape) > MAX_ARRAY_DIMS
+            or not all(type(s) is int and s >= 0 for s in shape)):
+        raise WireError(f"{what}: bad array shape {reprlib.repr(shape)} (a list of at most {MAX_ARRAY_DIMS} "
+                        f"non-negative ints)")
+    if not isinstance(data, (bytes, bytearray)):
+        raise WireError(f"{what}: bad array data (bytes, not {type(data).__name__})")
+    if 4 * math.prod(shape) != len(data):
+        raise WireError(f"{what}: bad array: shape {shape} needs {4 * math.prod(shape)} bytes of float32, "
+                        f"got {len(data)}")
+    if cols is not None and (len(shape) != 2 or shape[1] != cols):
+        raise WireError(f"{what}: bad array shape {shape}, expected (n, {cols})")
+    return np.frombuffer(data, dtype="<f4").reshape(shape)
+
+
+_REQUIRED: Any = object()
+
+
+class _Map:
+    """Typed reads of one message's map: WireError naming the field for a missing key or a wrong type."""
+
+    def __init__(self, d: Any, what: str) -> None:
+        if not isinstance(d, dict):
+            raise WireError(f"{what} is not a map")
+        self.d = d
+        self.what = what
+
+    def get(self, key: str, kind: type | tuple[type, ...], default: Any = _REQUIRED) -> Any:
+        if key not in self.d:
+            if default is _REQUIRED:
+                raise WireError(f"{self.what} without {key!r}")
+            return default
+        v = self.d[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if not isinstance(v, kind) or isinstance(v, bool) and bool not in kinds:
+            raise WireError(f"{self.what}: {key!r} has type {type(v).__name__}")
+        return v
+
+    def integer(self, key: str, default: Any = _REQUIRED) -> int:
+        return int(self.get(key, int, default))
+
+    def real(self, key: str, default: Any = _REQUIRED) -> float:
+        return float(self.get(key, (int, float), default))
+
+    def opt_real(self, key: str) -> float | None:
+        v = self.get(key, (int, float, type(None)), None)
+        return None if v is None else float(v)
+
+    def text(self, key: str, default: Any = _REQUIRED) -> str:
+        return str(self.get(key, str, default))
+
+    def flag(self, key: str, default: Any = _REQUIRED) -> bool:
+        return bool(self.get(key, bool, default))
+
+    def texts(self, key: str, default: Any = _REQUIRED) -> tuple[str, ...]:
+        v = tuple(self.get(key, (list, tuple), default))
+        if not all(isinstance(x, str) for x in v):
+            raise WireError(f"{self.what}: {key!r} must be a list of strings")
+        return v
+
+    def indices(self, key: str, n: int, default: Any = _REQUIRED) -> tuple[int, ...]:
+        """A list of parent indices: ints in [-1, n)."""
+        v = tuple(self.get(key, (list, tuple), default))
+        if not all(type(x) is int and -1 <= x < n for x in v):
+            raise WireError(f"{self.what}: {key!r} must be a list of indices in [-1, {n})")
+        return v
+
+    def sub(self, key: str, default: Any = _REQUIRED) -> _Map:
+        v = self.get(key, (dict, type(None)), default)
+        return _Map({} if v is None else v, f"{self.what} {key}")
+
+    def array(self, key: str, cols: int, default: Any = _REQUIRED) -> np.ndarray:
+        if default is not _REQUIRED and self.d.get(key) is None:  # absent or nil: the default
+            return default
+        return unpack_array(self.get(key, dict), f"{self.what} {key}", cols)
 
 
 class _Wire:
@@ -121,32 +191,29 @@ class Hello(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Hello:
-        sk = _field(d, "skeleton", dict, "hello")
-        axes = _field(d, "axes", dict, "hello")
-        try:
-            names = tuple(str(n) for n in sk["joint_names"])
-            parents = tuple(int(p) for p in sk["parents"])
-            offsets = unpack_array(sk["rest_offsets"], "hello rest_offsets")
-            bones = d.get("bones") or {}
-            if not isinstance(bones, dict):
-                raise WireError("hello message: 'bones' is not a map")
-            bone_names = tuple(str(n) for n in bones.get("names", ()))
-            bone_parents = tuple(int(p) for p in bones.get("parents", ()))
-            rest = unpack_array(bones["rest_positions"], "hello bones") if "rest_positions" in bones else _no_rows(3)
-            if not len(bone_names) == len(bone_parents) == rest.shape[0]:
-                raise WireError(f"hello message: {len(bone_names)} bone names, {len(bone_parents)} parents, "
-                                f"{rest.shape[0]} rest positions")
-            return cls(fps=int(_field(d, "fps", int, "hello")), joint_names=names, parents=parents,
-                       rest_offsets=offsets, latency_s=float(_field(d, "latency_s", (int, float), "hello")),
-                       state=str(d.get("state", "")), skeleton=str(sk.get("name", "")),
-                       source=str(d.get("source", "")), stream=int(d.get("stream", 0)),
-                       epoch_t0=float(d.get("epoch_t0", 0.0)),
-                       units=str(_field(d, "units", str, "hello")), up=str(axes["up"]),
-                       handedness=str(axes["handedness"]), bone_names=bone_names, bone_parents=bone_parents,
-                       bone_rest=rest, floor_y=float(d.get("floor_y", 0.0)), audio=str(d.get("audio", "")),
-                       version=int(d["v"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise WireError(f"hello message: {exc}") from exc
+        m = _Map(d, "hello message")
+        fps = m.integer("fps")
+        if fps not in POSE_FPS:
+            raise WireError(f"hello message: fps {fps} is not one of {POSE_FPS}")
+        sk, axes, bones = m.sub("skeleton"), m.sub("axes"), m.sub("bones", None)
+        names = sk.texts("joint_names")
+        parents = sk.indices("parents", len(names))
+        offsets = sk.array("rest_offsets", 3)
+        if not len(names) == len(parents) == offsets.shape[0]:
+            raise WireError(f"hello message: {len(names)} joint names, {len(parents)} parents, "
+                            f"{offsets.shape[0]} rest offsets")
+        bone_names = bones.texts("names", ())
+        bone_parents = bones.indices("parents", len(bone_names), ())
+        rest = bones.array("rest_positions", 3, _no_rows(3))
+        if not len(bone_names) == len(bone_parents) == rest.shape[0]:
+            raise WireError(f"hello message: {len(bone_names)} bone names, {len(bone_parents)} parents, "
+                            f"{rest.shape[0]} rest positions")
+        return cls(fps=fps, joint_names=names, parents=parents, rest_offsets=offsets,
+                   latency_s=m.real("latency_s"), state=m.text("state", ""), skeleton=sk.text("name", ""),
+                   source=m.text("source", ""), stream=m.integer("stream", 0), epoch_t0=m.real("epoch_t0", 0.0),
+                   units=m.text("units"), up=axes.text("up"), handedness=axes.text("handedness"),
+                   bone_names=bone_names, bone_parents=bone_parents, bone_rest=rest,
+                   floor_y=m.real("floor_y", 0.0), audio=m.text("audio", ""), version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -172,15 +239,11 @@ class Pose(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Pose:
-        rot = d.get("rotations")
-        rotations = _no_rows(4) if rot is None else unpack_array(rot, "pose rotations")
-        if rotations.ndim != 2 or rotations.shape[1] != 4:
-            raise WireError(f"pose message: rotations have shape {rotations.shape}, expected (B, 4)")
-        return cls(seq=int(_field(d, "seq", int, "pose")), t=float(_field(d, "t", (int, float), "pose")),
-                   sent=float(_field(d, "sent", (int, float), "pose")),
-                   positions=unpack_array(_field(d, "positions", dict, "pose"), "pose positions"),
-                   frame=int(d.get("frame", 0)), stream=int(d.get("stream", 0)), beat=bool(d.get("beat", False)),
-                   rotations=rotations, music_beat=bool(d.get("music_beat", False)), version=int(d["v"]))
+        m = _Map(d, "pose message")
+        return cls(seq=m.integer("seq"), t=m.real("t"), sent=m.real("sent"), positions=m.array("positions", 3),
+                   frame=m.integer("frame", 0), stream=m.integer("stream", 0), beat=m.flag("beat", False),
+                   rotations=m.array("rotations", 4, _no_rows(4)), music_beat=m.flag("music_beat", False),
+                   version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -208,11 +271,10 @@ class Status(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Status:
-        dur = d.get("duration_s")
-        return cls(state=str(_field(d, "state", str, "status")), t=float(d.get("t", 0.0)),
-                   sent=float(d.get("sent", 0.0)), stream=int(d.get("stream", 0)),
-                   epoch_t0=float(d.get("epoch_t0", 0.0)), duration_s=None if dur is None else float(dur),
-                   detail=str(d.get("detail", "")), version=int(d["v"]))
+        m = _Map(d, "status message")
+        return cls(state=m.text("state"), t=m.real("t", 0.0), sent=m.real("sent", 0.0), stream=m.integer("stream", 0),
+                   epoch_t0=m.real("epoch_t0", 0.0), duration_s=m.opt_real("duration_s"),
+                   detail=m.text("detail", ""), version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -234,6 +296,8 @@ class AudioFormat(_Wire):
             raise WireError(f"sample rate {self.sample_rate} is out of range")
         if not 1 <= self.channels <= 64:
             raise WireError(f"channel count {self.channels} is out of range")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise WireError(f"stream length {self.duration_s} is not a finite number of seconds >= 0")
 
     @property
     def frame_bytes(self) -> int:
@@ -253,10 +317,9 @@ class AudioFormat(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AudioFormat:
-        return cls(sample_rate=int(_field(d, "sample_rate", int, "format")),
-                   channels=int(_field(d, "channels", int, "format")), dtype=str(_field(d, "dtype", str, "format")),
-                   name=str(d.get("name", "")),
-                   duration_s=None if d.get("duration_s") is None else float(d["duration_s"]), version=int(d["v"]))
+        m = _Map(d, "format message")
+        return cls(sample_rate=m.integer("sample_rate"), channels=m.integer("channels"), dtype=m.text("dtype"),
+                   name=m.text("name", ""), duration_s=m.opt_real("duration_s"), version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -273,8 +336,8 @@ class AudioBlock(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AudioBlock:
-        return cls(data=bytes(_field(d, "data", (bytes, bytearray), "audio")), seq=int(d.get("seq", 0)),
-                   version=int(d["v"]))
+        m = _Map(d, "audio message")
+        return cls(data=bytes(m.get("data", (bytes, bytearray))), seq=m.integer("seq", 0), version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -290,7 +353,8 @@ class AudioEnd(_Wire):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AudioEnd:
-        return cls(detail=str(d.get("detail", "")), version=int(d["v"]))
+        m = _Map(d, "end message")
+        return cls(detail=m.text("detail", ""), version=m.integer("v"))
 
 
 Message = Hello | Pose | Status | AudioFormat | AudioBlock | AudioEnd
@@ -309,19 +373,26 @@ class Codec:
     def decode(self, data: bytes | bytearray | memoryview | str) -> Message:
         if isinstance(data, str):
             raise WireError("text message: the protocol is binary msgpack")
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise WireError(f"a message is bytes, got {type(data).__name__}")
         try:
             d = msgpack.unpackb(data, raw=False)
         except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
             raise WireError(f"not a msgpack message ({exc})") from exc
-        if not isinstance(d, dict) or "type" not in d:
-            raise WireError("message is not a map with a 'type'")
-        cls = self.types.get(d["type"])
+        if not isinstance(d, dict) or not isinstance(d.get("type"), str):
+            raise WireError("message is not a map with a 'type' string")
+        kind: str = d["type"]
+        cls = self.types.get(kind)
         if cls is None:
-            raise WireError(f"unknown message type {d['type']!r}")
+            raise WireError(f"unknown message type {reprlib.repr(kind)}")
         v = d.get("v")
-        if v != PROTOCOL_VERSION:
-            raise WireError(f"{d['type']} message of protocol version {v!r}; this side speaks {PROTOCOL_VERSION}")
-        msg: Message = cls.from_dict(d)
+        if type(v) is not int or v != PROTOCOL_VERSION:
+            raise WireError(f"{kind} message of protocol version {reprlib.repr(v)}; "
+                            f"this side speaks {PROTOCOL_VERSION}")
+        try:
+            msg: Message = cls.from_dict(d)
+        except (KeyError, TypeError, ValueError, OverflowError, IndexError) as exc:  # a last line of defence
+            raise WireError(f"malformed {kind} message ({reprlib.repr(str(exc))})") from exc
         return msg
 
 

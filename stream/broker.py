@@ -136,7 +136,9 @@ class HelloRecord:
     def unpack(cls, data: bytes) -> HelloRecord:
         try:
             d = msgpack.unpackb(data, raw=False)
-            rec = cls(str(d["instance"]), bytes(d["hello"]), float(d.get("at", 0.0)))
+            if not isinstance(d, dict) or not isinstance(d.get("hello"), bytes):
+                raise TypeError("not a map with the hello's bytes")
+            rec = cls(str(d["instance"]), d["hello"], float(d.get("at", 0.0)))
         except (ValueError, KeyError, TypeError, msgpack.ExtraData, msgpack.FormatError) as exc:
             raise WireError(f"bad hello record in the broker's KV bucket: {exc}") from exc
         if message_kind(rec.hello) != "hello":

@@ -67,7 +67,8 @@ class Subscriber:
 
     def offer(self, data: bytes, is_frame: bool = True) -> None:
         """Hand over one encoded message (never blocks)."""
-        if self.closing:
+        transport = self.ws.transport
+        if self.closing or transport is None or transport.is_closing():  # gone: its handler unregisters it soon
             return
         now = time.monotonic()
         if not self.queue and not self._sending and self._buffered() <= self.write_limit:

@@ -115,6 +115,9 @@ class _BusyTransport:
     def get_write_buffer_size(self) -> int:
         return 1 << 30  # always above the write limit: every frame must queue
 
+    def is_closing(self) -> bool:
+        return False
+
 
 class _BusyConnection:
     transport = _BusyTransport()
