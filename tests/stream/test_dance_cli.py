@@ -197,7 +197,8 @@ def test_unreadable_audio(kind: str, engine_args: list[str], tmp_path: Path,
     assert rc != 0
     line = one_line_error(capsys)
     assert "song.wav" in line
-    expected = {"missing": "no such audio file", "zero-bytes": "empty audio file (0 bytes)", "garbage": "cannot decode audio"}
+    expected = {"missing": "no such audio file", "zero-bytes": "empty audio file (0 bytes)",
+                "garbage": "cannot decode audio"}
     assert expected[kind] in line
     assert not out.exists()
 
