@@ -9,8 +9,10 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from websockets.asyncio.server import ServerConnection, broadcast
+from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import Frame, Opcode
+from websockets.protocol import State
 
 from engine.wire import Message, to_wire
 
@@ -29,6 +31,12 @@ class FanoutStats:
     status_sent: int = 0
     closed_stalled: int = 0
     subscribers_total: int = 0
+
+
+def ws_frame(data: bytes) -> bytes:
+    """``data`` as one binary WebSocket frame as a server sends it (unmasked, no extensions: compression
+    is never negotiated), so the same bytes go to every connection."""
+    return Frame(Opcode.BINARY, data).serialize(mask=False)
 
 
 class Subscriber:
@@ -61,18 +69,17 @@ class Subscriber:
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._sender(), name=f"subscriber-{id(self):x}")
 
-    def _buffered(self) -> int:
-        transport = self.ws.transport
-        return int(transport.get_write_buffer_size()) if transport is not None else 0
-
-    def offer(self, data: bytes, is_frame: bool = True) -> None:
-        """Hand over one encoded message (never blocks)."""
+    def offer(self, data: bytes, is_frame: bool = True, wire: bytes | None = None) -> None:
+        """Hand over one encoded message (never blocks); ``wire``: the same message already framed by
+        ``ws_frame`` (a group frames each message once for all its subscribers)."""
         transport = self.ws.transport
         if self.closing or transport is None or transport.is_closing():  # gone: its handler unregisters it soon
             return
         now = time.monotonic()
-        if not self.queue and not self._sending and self._buffered() <= self.write_limit:
-            broadcast([self.ws], data)
+        if not self.queue and not self._sending and transport.get_write_buffer_size() <= self.write_limit:
+            # what websockets' broadcast() does, without framing the message again for every connection
+            if self.ws.protocol.state is State.OPEN and getattr(self.ws, "send_in_progress", None) is None:
+                transport.write(wire if wire is not None else ws_frame(data))
             self._progress_at = now
             self._count(is_frame)
             return
@@ -159,7 +166,9 @@ class Group:
 
     def publish_bytes(self, data: bytes, is_frame: bool = True) -> None:
         """Offer an already encoded message (a relay forwards the engine's bytes unchanged)."""
-        for s in list(self.subs):
-            s.offer(data, is_frame)
+        if self.subs:
+            wire = ws_frame(data)
+            for s in list(self.subs):
+                s.offer(data, is_frame, wire)
         for tap in list(self.taps):
             tap(data, is_frame)
