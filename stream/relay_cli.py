@@ -6,8 +6,6 @@ import argparse
 import asyncio
 import logging
 import os
-import signal
-import sys
 import time
 from typing import Any
 
@@ -15,6 +13,7 @@ from engine.errors import ConfigError
 
 from .broker import DEFAULT_BROKER, DEFAULT_NAMESPACE
 from .security import SUBSCRIBER_TOKEN_ENV
+from .signals import install_signals, remove_signals
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +75,7 @@ async def _relay(args: argparse.Namespace, t0: float) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
     stop = asyncio.Event()
-    sigs = _install_signals(stop)
+    sigs = install_signals(stop, "relay", "closing viewers")
     print(f"choreograph relay: ready in {time.monotonic() - t0:.1f} s (broker {addr.display})", flush=True)
     print(f"  viewer   {relay.url('/')}" + ("" if relay.static.built else "   (not built)"), flush=True)
     print(f"  poses    {relay.url('/poses?fps=20')}   (default room; /poses/ROOM for another; fps=20, 30 or 60)",
@@ -88,7 +87,7 @@ async def _relay(args: argparse.Namespace, t0: float) -> int:
         await stop.wait()
     finally:
         await relay.stop()
-        _remove_signals(sigs)
+        remove_signals(sigs)
     print("choreograph relay: stopped", flush=True)
     return 0
 
@@ -106,31 +105,3 @@ def _raise_fd_limit(want: int) -> None:
         log.debug("open-file limit unchanged: %s", exc)
 
 
-def _install_signals(stop: asyncio.Event) -> list[signal.Signals]:
-    """SIGINT/SIGTERM set ``stop``; a second one exits at once."""
-    loop = asyncio.get_running_loop()
-    count = {"n": 0}
-
-    def on_signal(signame: str) -> None:
-        count["n"] += 1
-        if count["n"] == 1:
-            print(f"choreograph relay: {signame}: closing viewers (again to force)", file=sys.stderr, flush=True)
-            stop.set()
-        else:
-            print(f"choreograph relay: {signame} again: exiting now", file=sys.stderr, flush=True)
-            os._exit(130)
-
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, on_signal, sig.name)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError, ValueError):
-            pass
-    return installed
-
-
-def _remove_signals(sigs: list[signal.Signals]) -> None:
-    loop = asyncio.get_running_loop()
-    for sig in sigs:
-        loop.remove_signal_handler(sig)

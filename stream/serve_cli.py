@@ -6,8 +6,6 @@ import argparse
 import asyncio
 import logging
 import os
-import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -18,6 +16,7 @@ from engine.errors import ConfigError, InputError
 from .clock import Clock
 from .dance_cli import add_engine_args, engine_config
 from .security import SUBSCRIBER_TOKEN_ENV, TOKEN_ENV
+from .signals import install_signals, remove_signals
 
 log = logging.getLogger(__name__)
 BUNDLED_MUSIC = Path(__file__).parent / "assets" / "music"
@@ -181,7 +180,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         await server.stop()
         raise
     stop = asyncio.Event()
-    sigs = _install_signals(stop)
+    sigs = install_signals(stop, "serve", "closing subscribers")
     print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
           f"({loaded.index.n_clips} clips, k={args.k}, latency {args.latency:g} s)", flush=True)
     built = server.static.built
@@ -226,39 +225,9 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         await server.stop()
         if link is not None:
             await link.close()
-        _remove_signals(sigs)
+        remove_signals(sigs)
     print("choreograph serve: stopped", flush=True)
     return 0
-
-
-def _install_signals(stop: asyncio.Event) -> list[signal.Signals]:
-    """SIGINT/SIGTERM set ``stop``; a second one exits at once. Returns the signals to remove later."""
-    loop = asyncio.get_running_loop()
-    count = {"n": 0}
-
-    def on_signal(signame: str) -> None:
-        count["n"] += 1
-        if count["n"] == 1:
-            print(f"choreograph serve: {signame}: closing subscribers (again to force)", file=sys.stderr, flush=True)
-            stop.set()
-        else:
-            print(f"choreograph serve: {signame} again: exiting now", file=sys.stderr, flush=True)
-            os._exit(130)
-
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, on_signal, sig.name)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or no such support
-            pass
-    return installed
-
-
-def _remove_signals(sigs: list[signal.Signals]) -> None:
-    loop = asyncio.get_running_loop()
-    for sig in sigs:
-        loop.remove_signal_handler(sig)
 
 
 def _room_source(kind: str, arg: str, clock: Clock) -> Any:
@@ -301,7 +270,7 @@ async def _send(args: argparse.Namespace) -> int:
     source: Any = (ReplaySource(args.file, Clock(args.speed)) if args.file
                    else MicSource(_device(args.device) if args.device else None))
     stop = asyncio.Event()
-    sigs = _install_signals(stop)
+    sigs = install_signals(stop, "send-audio", "ending the stream")
     task = asyncio.create_task(source.run(sink))
     stopper = asyncio.create_task(stop.wait())
     t0 = time.monotonic()
@@ -313,7 +282,7 @@ async def _send(args: argparse.Namespace) -> int:
             task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         await sink.end()
-        _remove_signals(sigs)
+        remove_signals(sigs)
     if task.done() and not task.cancelled() and task.exception() is not None:
         raise task.exception()  # type: ignore[misc]
     rate = sink.fmt.sample_rate if sink.fmt else 1
