@@ -361,6 +361,13 @@ class Pipeline:
         s = self.playing or self.current
         return round(s.music.position(), 3) if s is not None else 0.0
 
+    async def wait_idle(self) -> None:
+        """Wait until no stream is being fed or danced (the last one's frames and status went out)."""
+        while self.current is not None or self.playing is not None:
+            s = self.playing or self.current
+            assert s is not None
+            await s.done.wait()
+
     async def wait_done(self, stream_id: int) -> None:
         """Wait until stream ``stream_id`` has ended and its last frame and status were sent."""
         s = self._streams.get(stream_id)

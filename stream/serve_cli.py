@@ -89,6 +89,8 @@ def add_parser(sub: Any) -> None:
     rooms.add_argument("--rooms-on-demand", action="store_true",
                        help="a publisher on /ingest/NAME creates room NAME if it does not exist")
     rooms.add_argument("--max-rooms", type=int, default=16, metavar="N", help="rooms at most (default 16)")
+    rooms.add_argument("--room-idle", type=float, default=30.0, metavar="S",
+                       help="close a room made on demand S seconds after its publisher left (default 30)")
     rooms.add_argument("--broker", metavar="URL",
                        help="also publish every room's frames to this NATS broker (nats://HOST:4222) for "
                             "`choreograph relay` edges")
@@ -146,7 +148,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
         token=args.token, subscriber_token=args.subscriber_token,
         allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
         max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout,
-        rooms_on_demand=args.rooms_on_demand, max_rooms=args.max_rooms)
+        rooms_on_demand=args.rooms_on_demand, max_rooms=args.max_rooms, room_idle_s=args.room_idle)
     replay = args.replay
     loop_replay = args.loop
     if replay is None and args.mic is None and not args.ingest:

@@ -65,6 +65,7 @@ class ServerConfig:
     max_subscriber_message: int = 4096  # bytes per message a subscriber may send (they need none)
     open_timeout_s: float = 10.0  # the whole HTTP/WebSocket handshake must arrive within this (slow clients)
     rooms_on_demand: bool = False  # a publisher on /ingest/NAME creates room NAME when it does not exist
+    room_idle_s: float = 30.0  # an on-demand room closes this long after its publisher left (if none came back)
     max_rooms: int = 16
 
     def __post_init__(self) -> None:
@@ -82,6 +83,8 @@ class ServerConfig:
                         ("max_subscriber_message", self.max_subscriber_message), ("max_rooms", self.max_rooms)):
             if v < 1:
                 raise ConfigError(f"{name} must be positive, got {v}")
+        if not self.room_idle_s >= 0:
+            raise ConfigError(f"the room idle time must be >= 0 seconds, got {self.room_idle_s}")
         if not self.open_timeout_s > 0:
             raise ConfigError(f"the open timeout must be positive, got {self.open_timeout_s}")
 
@@ -360,13 +363,30 @@ class ChoreoServer:
                     return
             if room.gate is not None:
                 await room.gate.handle(ws)
+                if room.on_demand and not room.closed and room.gate.publisher is None:
+                    self._track(self._retire_when_idle(room))
         elif parts[1] == "poses" and room is not None:
             await self._subscribe(ws, room, _query_fps(url.query) or 20)
 
-    async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:
-        task = asyncio.get_running_loop().create_task(self.add_room(name, ingest=True, on_demand=True))
+    def _track(self, coro: Any) -> asyncio.Task[Any]:
+        """Run ``coro`` as a task the server keeps (and cancels on stop)."""
+        task = asyncio.get_running_loop().create_task(coro)
         self._room_tasks.add(task)
         task.add_done_callback(self._room_tasks.discard)
+        return task
+
+    async def _retire_when_idle(self, room: Room) -> None:
+        """Close an on-demand room once its stream has played out and no publisher came back for
+        ``room_idle_s`` (a publisher starts a room, and stopping publishing stops it)."""
+        await room.pipeline.wait_idle()
+        await asyncio.sleep(self.cfg.room_idle_s)  # a deadline for a returning publisher, not a poll
+        if (not room.closed and self.rooms.get(room.name) is room and room.gate is not None
+                and room.gate.publisher is None and room.pipeline.state == "waiting"):
+            log.info("room %s: no publisher for %g s, closing it", room.name, self.cfg.room_idle_s)
+            await self.remove_room(room.name)
+
+    async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:
+        task = self._track(self.add_room(name, ingest=True, on_demand=True))
         try:
             return await asyncio.shield(task)
         except ConfigError as exc:

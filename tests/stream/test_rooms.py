@@ -118,3 +118,23 @@ async def test_a_publisher_makes_its_room_on_demand_up_to_the_limit(server_loade
             async with connect(server.url("/ingest/stage-e")):
                 pass
         assert unauth.value.response.status_code == 401 and "stage-e" not in server.rooms
+
+
+async def test_a_room_made_on_demand_closes_when_its_publisher_has_gone(server_loaded, server_song, timeout):
+    async with running(server_loaded, Clock(RATE), rooms_on_demand=True, room_idle_s=0.05, warm_up=False) as server:
+        removed = asyncio.Event()
+        server.room_listeners.append(lambda room, added: removed.set() if not added else None)
+        sink = WebSocketSink(server.url("/ingest/pop-up"))
+        await sink.begin("test", 24_000, 1)
+        watcher = await connect(server.url("/poses/pop-up?fps=20"), compression=None)
+        await sink.feed(server_song[: 2 * 24_000])
+        await sink.end()
+        await asyncio.wait_for(removed.wait(), 3 * timeout)
+        assert "pop-up" not in server.rooms and DEFAULT_ROOM in server.rooms
+        msgs = []
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                msgs.append(from_wire(await asyncio.wait_for(watcher.recv(), timeout)))
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
+        assert [m.state for m in msgs if isinstance(m, Status)][-1] == "ended"  # it played out first
+        assert len([m for m in msgs if isinstance(m, Pose)]) == 40
