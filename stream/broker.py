@@ -1,20 +1,15 @@
-"""Broker mode over NATS: addresses, subjects, a reconnecting connection, hellos in JetStream KV, the engine's link."""
+"""Broker mode over NATS: a reconnecting connection, the hello bucket in JetStream KV, and the engine's link."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import re
-import secrets
-import struct
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
-from urllib.parse import parse_qs
 
-import msgpack
 import nats
 from nats.aio.client import Client as NATS
 from nats.errors import Error as NatsError
@@ -25,15 +20,14 @@ from nats.js.errors import KeyNotFoundError
 from nats.js.kv import KeyValue
 
 from engine.errors import ConfigError
-from engine.wire import Hello, WireError, from_wire
+from engine.wire import Hello
 
 from .fanout import Group, Tap
-from .roomname import DEFAULT_ROOM, check_room_name
+from .roomname import DEFAULT_ROOM
+from .subjects import BrokerAddress, HelloRecord, frames_subject, hello_bucket, hello_key, new_instance
 
 log = logging.getLogger(__name__)
 
-DEFAULT_BROKER = "nats://127.0.0.1:4222"
-DEFAULT_NAMESPACE = "choreo"
 HELLO_TTL_S = 30.0
 """A hello record not refreshed this long vanishes from the KV bucket (its engine is gone)."""
 HELLO_REFRESH_S = 5.0
@@ -46,119 +40,22 @@ JS_TIMEOUT_S = 2.0
 publish path, so nothing here cancels a task that talks to the broker: loops stop on flags, waits have deadlines."""
 START_HINT = ("is nats-server running with JetStream? e.g. `nats-server -a 127.0.0.1 -p 4222 -js -sd DIR` "
               "(Debian: apt-get install nats-server)")
-_NAMESPACE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
-_SENT = b"\xa4sent\xcb"  # msgpack: the key "sent", then a float64
-_DOUBLE = struct.Struct(">d")
 
 
 class RoomLike(Protocol):
-    """What the link needs of a room (``stream.room.Room``, or a one-room ``ChoreoServer``)."""
+    """What the link needs of a room (``stream.room.Room``)."""
 
+    name: str
     groups: dict[int, Group]
 
     def hello(self, fps: int) -> Hello: ...
 
 
-@dataclass(frozen=True)
-class BrokerAddress:
-    """Broker servers, the namespace that prefixes every subject and bucket, and (engine side) a room rename.
+class ServerLike(Protocol):
+    """What the link needs of a server (``stream.server.ChoreoServer``): its rooms, and word of new ones."""
 
-    Written ``nats://HOST:PORT[,nats://HOST2:PORT][?namespace=NS][&room=NAME]``; ``room`` publishes a
-    one-room server's default room under NAME (one engine process per room)."""
-
-    servers: tuple[str, ...]
-    namespace: str = DEFAULT_NAMESPACE
-    room: str | None = None
-
-    @classmethod
-    def parse(cls, url: str, namespace: str | None = None) -> BrokerAddress:
-        base, _, query = url.strip().partition("?")
-        q = parse_qs(query)
-        ns = namespace or q.get("namespace", [DEFAULT_NAMESPACE])[-1]
-        if not _NAMESPACE.match(ns):
-            raise ConfigError(f"bad broker namespace {ns!r}: use 1-32 letters, digits, '-' or '_'")
-        room = q.get("room", [None])[-1]
-        servers = []
-        for s in base.split(","):
-            s = s.strip()
-            if not s:
-                continue
-            if "://" not in s:
-                s = f"nats://{s}"
-            if s.split("://", 1)[0] not in ("nats", "tls", "ws", "wss"):
-                raise ConfigError(f"not a NATS address: {s} (use nats://HOST:PORT)")
-            servers.append(s)
-        if not servers:
-            raise ConfigError(f"no broker address in {url!r} (use nats://HOST:PORT)")
-        return cls(tuple(servers), ns, check_room_name(room) if room else None)
-
-    @property
-    def display(self) -> str:
-        return f"{','.join(self.servers)} (namespace {self.namespace})"
-
-
-# ---------------------------------------------------------------------------------------------- subjects
-def frames_subject(ns: str, room: str, fps: int, instance: str) -> str:
-    """Where an engine instance publishes one room's messages at one fps: poses, statuses and its hellos."""
-    return f"{ns}.room.{room}.{fps}.{instance}"
-
-
-def frames_filter(ns: str, room: str, fps: int) -> str:
-    """What a relay subscribes to for a room at one fps (any engine instance)."""
-    return f"{ns}.room.{room}.{fps}.*"
-
-
-def hello_bucket(ns: str) -> str:
-    return f"{ns}-hello"
-
-
-def hello_key(room: str, fps: int) -> str:
-    return f"{room}.{fps}"
-
-
-def new_instance() -> str:
-    """An engine instance's id: its start time (ms, hex, fixed width: a later start sorts later), 32 random bits."""
-    return f"{time.time_ns() // 1_000_000:012x}{secrets.token_hex(4)}"
-
-
-@dataclass(frozen=True)
-class HelloRecord:
-    """A KV value: the encoded hello a viewer gets first, and the engine instance that made it."""
-
-    instance: str
-    hello: bytes
-    at: float = 0.0
-
-    def pack(self) -> bytes:
-        return msgpack.packb({"instance": self.instance, "hello": self.hello, "at": self.at}, use_bin_type=True)
-
-    @classmethod
-    def unpack(cls, data: bytes) -> HelloRecord:
-        try:
-            d = msgpack.unpackb(data, raw=False)
-            if not isinstance(d, dict) or not isinstance(d.get("hello"), bytes):
-                raise TypeError("not a map with the hello's bytes")
-            rec = cls(str(d["instance"]), d["hello"], float(d.get("at", 0.0)))
-        except (ValueError, KeyError, TypeError, msgpack.ExtraData, msgpack.FormatError) as exc:
-            raise WireError(f"bad hello record in the broker's KV bucket: {exc}") from exc
-        if message_kind(rec.hello) != "hello":
-            raise WireError("the broker's hello record does not hold a hello message")
-        return rec
-
-
-def message_kind(data: bytes) -> str:
-    """``pose``, ``status``, ``hello``, ...: read from the encoding's first key (``type``), else decoded."""
-    if len(data) > 7 and 0x80 <= data[0] <= 0x8F and data[1:6] == b"\xa4type" and 0xA0 <= data[6] <= 0xBF:
-        return data[7:7 + data[6] - 0xA0].decode("ascii", "replace")
-    return str(from_wire(data).TYPE)
-
-
-def pose_sent(data: bytes) -> float | None:
-    """A pose's ``sent`` (Unix time) read from its bytes without decoding the rest; None if not found."""
-    i = data.find(_SENT)
-    if i < 0 or i + len(_SENT) + 8 > len(data):
-        return None
-    return float(_DOUBLE.unpack_from(data, i + len(_SENT))[0])
+    rooms: dict[str, Any]
+    room_listeners: list[Any]
 
 
 # ---------------------------------------------------------------------------------------------- connection
@@ -234,14 +131,6 @@ class _Tapped:
     taps: list[tuple[Group, Tap]] = field(default_factory=list)
 
 
-def server_rooms(server: Any) -> dict[str, RoomLike]:
-    """The server's rooms by name: ``server.rooms``, or the one-room server itself as the default room."""
-    rooms = getattr(server, "rooms", None)
-    if isinstance(rooms, dict):
-        return dict(rooms)
-    return {DEFAULT_ROOM: server}
-
-
 class BrokerLink:
     """The engine's side of broker mode: taps on every room's groups publish each encoded message once.
 
@@ -250,7 +139,7 @@ class BrokerLink:
     Each room's hello per fps goes to the KV bucket and inline on the frames subject, after every status
     and every ``HELLO_REFRESH_S``."""
 
-    def __init__(self, server: Any, nc: NATS, kv: KeyValue, addr: BrokerAddress, instance: str | None = None,
+    def __init__(self, server: ServerLike, nc: NATS, kv: KeyValue, addr: BrokerAddress, instance: str | None = None,
                  outbox: int = OUTBOX_MESSAGES, refresh_s: float = HELLO_REFRESH_S) -> None:
         self.server = server
         self.nc = nc
@@ -279,11 +168,9 @@ class BrokerLink:
 
     async def start(self) -> None:
         """Tap every room, put the first hellos (awaited: a late viewer finds them at once), start the tasks."""
-        for name, room in server_rooms(self.server).items():
+        for name, room in dict(self.server.rooms).items():
             self.attach(name, room)
-        listeners = getattr(self.server, "room_listeners", None)
-        if isinstance(listeners, list):
-            listeners.append(self._on_room)
+        self.server.room_listeners.append(self._on_room)
         loop = asyncio.get_running_loop()
         await self._put_pending()  # the KV records first: a relay that sees this instance's inline hello and
         # reads the KV store for a reconnecting viewer must find this instance's record, not the last one's
@@ -292,12 +179,11 @@ class BrokerLink:
         self._kv_task = loop.create_task(self._kv_loop(), name="broker-kv")
         log.info("broker link %s: %d room(s) on %s", self.instance, len(self._rooms), self.addr.display)
 
-    def _on_room(self, room: Any, added: bool) -> None:
-        name = str(getattr(room, "name", DEFAULT_ROOM))
+    def _on_room(self, room: RoomLike, added: bool) -> None:
         if added:
-            self.attach(name, room)
+            self.attach(room.name, room)
         else:
-            self.detach(name)
+            self.detach(room.name)
 
     def attach(self, name: str, room: RoomLike) -> None:
         """Publish this room (its hellos at once, then every message of its groups)."""
@@ -459,9 +345,8 @@ class BrokerLink:
             return
         for name in list(self._rooms):
             self.detach(name)
-        listeners = getattr(self.server, "room_listeners", None)
-        if isinstance(listeners, list) and self._on_room in listeners:
-            listeners.remove(self._on_room)
+        if self._on_room in self.server.room_listeners:
+            self.server.room_listeners.remove(self._on_room)
         self.closed = True
         self._wake.set()
         self._kv_wake.set()

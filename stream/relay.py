@@ -29,11 +29,11 @@ from websockets.http11 import Request, Response
 from engine.errors import ConfigError
 from engine.wire import POSE_FPS, WireError
 
-from . import broker as brk
-from .broker import BrokerAddress, HelloRecord, connect_broker, frames_filter, hello_key, hello_store
+from .broker import JS_TIMEOUT_S, connect_broker, hello_store
 from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, Subscriber
 from .roomname import DEFAULT_ROOM, check_room_name
 from .security import OriginPolicy, check_token, install_redaction, token_ok
+from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
 from .web import WEB_DIST, StaticFiles, response
 
 log = logging.getLogger(__name__)
@@ -287,7 +287,7 @@ class Relay:
         if self._kv is None:
             assert self.nc is not None
             try:
-                self._kv = await hello_store(self.nc.jetstream(timeout=brk.JS_TIMEOUT_S), self.broker, create=False)
+                self._kv = await hello_store(self.nc.jetstream(timeout=JS_TIMEOUT_S), self.broker, create=False)
             except ConfigError as exc:
                 raise NatsError(str(exc)) from exc
             if self._kv is None:
@@ -328,7 +328,7 @@ class Relay:
         subject, data = msg.subject, msg.data
         instance = subject[subject.rfind(".") + 1:]
         try:
-            kind = brk.message_kind(data)
+            kind = message_kind(data)
         except WireError as exc:
             log.warning("room %s: dropped a message that is not ours: %s", feed.room, exc)
             return
@@ -343,7 +343,7 @@ class Relay:
             return
         feed.last_seen = time.monotonic()
         if kind == "pose":
-            sent = brk.pose_sent(data)
+            sent = pose_sent(data)
             if sent is not None:
                 self.hop_ms.append((time.time() - sent) * 1000.0)
             sub = feed.sub

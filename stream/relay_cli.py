@@ -11,9 +11,9 @@ from typing import Any
 
 from engine.errors import ConfigError
 
-from .broker import DEFAULT_BROKER, DEFAULT_NAMESPACE
 from .security import SUBSCRIBER_TOKEN_ENV
 from .signals import install_signals, remove_signals
+from .subjects import DEFAULT_BROKER, DEFAULT_NAMESPACE
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +60,8 @@ def run_relay(args: argparse.Namespace) -> int:
 
 
 async def _relay(args: argparse.Namespace, t0: float) -> int:
-    from .broker import BrokerAddress
     from .relay import Relay, RelayConfig
+    from .subjects import BrokerAddress
 
     addr = BrokerAddress.parse(args.broker, args.namespace)
     _raise_fd_limit(args.max_viewers + 256)

@@ -34,19 +34,10 @@ from websockets.exceptions import InvalidStatus
 from clients.subscribe import Frame, Subscription
 from engine.errors import ConfigError
 from engine.wire import Hello, Pose, Status, WireError, from_wire
-from stream.broker import (
-    BrokerAddress,
-    BrokerLink,
-    HelloRecord,
-    attach_broker,
-    connect_broker,
-    frames_filter,
-    hello_store,
-    message_kind,
-    pose_sent,
-)
+from stream.broker import BrokerLink, attach_broker, connect_broker, hello_store
 from stream.fanout import Group
 from stream.relay import Relay, RelayConfig
+from stream.subjects import BrokerAddress, HelloRecord, frames_filter, message_kind, pose_sent
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
