@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from urllib.parse import parse_qs
 
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import Frame, Opcode
 from websockets.protocol import State
 
-from engine.wire import Message, to_wire
+from engine.wire import POSE_FPS, Message, to_wire
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +144,44 @@ class Subscriber:
 Tap = Callable[[bytes, bool], None]
 """Something besides subscribers that takes every encoded message of a group (data, is_frame), e.g. a
 broker publisher; it must not block (it runs on the event loop, inside the pacer)."""
+
+
+def query_fps(query: str) -> int | None:
+    """The frame rate a /poses URL's query asks for (default 20); None when it is not one of POSE_FPS."""
+    vals = parse_qs(query).get("fps", ["20"])
+    try:
+        fps = int(vals[-1])
+    except ValueError:
+        return None
+    return fps if fps in POSE_FPS else None
+
+
+def set_sndbuf(ws: ServerConnection, nbytes: int | None) -> None:
+    """Set the connection's kernel send buffer (None: leave the OS's)."""
+    sock = ws.transport.get_extra_info("socket") if ws.transport is not None and nbytes is not None else None
+    if sock is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, nbytes)
+
+
+async def attend(ws: ServerConnection, group: Group, stats: FanoutStats, queue_frames: int, stall_s: float,
+                 write_limit: int, on_change: Callable[[], Awaitable[None]]) -> None:
+    """Serve one viewer whose hello went out: its Subscriber joins ``group`` until the connection closes
+    (reading it notices the close and enforces the size limit; viewers send nothing we need).
+    ``on_change`` is awaited after it joins and after it left."""
+    sub = Subscriber(ws, group.fps, stats, queue_frames, stall_s, write_limit)
+    sub.start()
+    group.subs.add(sub)
+    stats.subscribers_total += 1
+    await on_change()
+    try:
+        async for _ in ws:
+            pass
+    except ConnectionClosed:
+        pass
+    finally:
+        group.subs.discard(sub)
+        await sub.finish()
+        await on_change()
 
 
 class Group:

@@ -6,16 +6,14 @@ import asyncio
 import functools
 import json
 import logging
-import socket
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
-import numpy as np
 from nats.aio.client import Client as NATS
 from nats.aio.msg import Msg
 from nats.aio.subscription import Subscription
@@ -30,11 +28,12 @@ from engine.errors import ConfigError
 from engine.wire import POSE_FPS, WireError
 
 from .broker import JS_TIMEOUT_S, connect_broker, hello_store
-from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, Subscriber
+from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, attend, query_fps, set_sndbuf
+from .metrics import percentiles_ms
 from .roomname import DEFAULT_ROOM, check_room_name
 from .security import OriginPolicy, check_token, install_redaction, token_ok
 from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
-from .web import WEB_DIST, StaticFiles, response
+from .web import WEB_DIST, StaticFiles, text_response
 
 log = logging.getLogger(__name__)
 
@@ -177,25 +176,25 @@ class Relay:
     async def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
         if url.path == "/healthz":
-            return _response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
+            return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
-            return _response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
+            return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
         if url.path == "/poses" or url.path.startswith("/poses/"):
             try:
                 room = room_of(url.path)
             except ConfigError as exc:
-                return _response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
-            fps = _query_fps(url.query)
+                return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
+            fps = query_fps(url.query)
             if fps is None:
-                return _response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+                return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
             if not OriginPolicy(self.cfg.allowed_origins).allows(request.headers.get("Origin"), publishing=False):
-                return _response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
+                return text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
             if not token_ok(self.cfg.subscriber_token, request.headers, url.query):
-                return _response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n")
+                return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n")
             if self.state != "running":
-                return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
+                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
             if self.n_viewers >= self.cfg.max_viewers:
-                return _response(HTTPStatus.SERVICE_UNAVAILABLE, "too many viewers\n")
+                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many viewers\n")
             feed = self._feed(room, fps)
             feed.refs += 1  # held while the handshake waits, so the feed is not retired under it
             try:
@@ -203,19 +202,20 @@ class Relay:
             finally:
                 self._release(feed)
             if ready is not None:
-                return _response(ready[0], ready[1])
+                return text_response(ready[0], ready[1])
             return None
         if url.path == "/audio":
-            return _response(HTTPStatus.NOT_FOUND, "a relay serves no audio: the engine's server does (GET /audio)\n")
+            return text_response(HTTPStatus.NOT_FOUND,
+                                 "a relay serves no audio: the engine's server does (GET /audio)\n")
         page = self.static.response(url.path)
         if page is not None:
             return page
-        return _response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /healthz or /metrics\n")
+        return text_response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /healthz or /metrics\n")
 
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
         url = urlsplit(ws.request.path)
-        feed = self._feed(room_of(url.path), _query_fps(url.query) or 20)
+        feed = self._feed(room_of(url.path), query_fps(url.query) or 20)
         feed.refs += 1
         try:
             if feed.hello is None and await self._ready(feed) is not None:
@@ -226,10 +226,7 @@ class Relay:
             self._release(feed)
 
     async def _serve_viewer(self, ws: ServerConnection, feed: Feed) -> None:
-        if self.cfg.sndbuf is not None:
-            sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
-            if sock is not None:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.cfg.sndbuf)
+        set_sndbuf(ws, self.cfg.sndbuf)
         instance, hello = feed.instance, feed.hello
         assert hello is not None
         try:
@@ -239,20 +236,8 @@ class Relay:
         if feed.instance != instance:  # the engine restarted while the hello was going out
             await ws.close(CLOSE_RESTART, "engine restarted: reconnect")
             return
-        sub = Subscriber(ws, feed.fps, self.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit)
-        sub.start()
-        feed.group.subs.add(sub)
-        self.stats.subscribers_total += 1
-        await self._notify()
-        try:
-            async for _ in ws:  # viewers send nothing we need; reading notices the close
-                pass
-        except ConnectionClosed:
-            pass
-        finally:
-            feed.group.subs.discard(sub)
-            await sub.finish()
-            await self._notify()
+        await attend(ws, feed.group, self.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
+                     self._notify)
 
     # ------------------------------------------------------------------ feeds
     def _feed(self, room: str, fps: int) -> Feed:
@@ -410,11 +395,7 @@ class Relay:
         return sum(len(f.group.subs) for f in self.feeds.values())
 
     def hop_percentiles(self) -> dict[str, float | None]:
-        if not self.hop_ms:
-            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
-        a = np.fromiter(self.hop_ms, float)
-        return {"p50_ms": round(float(np.percentile(a, 50)), 3), "p99_ms": round(float(np.percentile(a, 99)), 3),
-                "max_ms": round(float(a.max()), 3)}
+        return percentiles_ms(self.hop_ms, digits=3)
 
     def health(self) -> dict[str, Any]:
         nc = self.nc
@@ -453,19 +434,6 @@ class Relay:
             lines += [f"# HELP choreograph_relay_{name} {help_}", f"# TYPE choreograph_relay_{name} counter",
                       f"choreograph_relay_{name} {v}"]
         return "\n".join(lines) + "\n"
-
-
-def _query_fps(query: str) -> int | None:
-    vals = parse_qs(query).get("fps", ["20"])
-    try:
-        fps = int(vals[-1])
-    except ValueError:
-        return None
-    return fps if fps in POSE_FPS else None
-
-
-def _response(status: HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8") -> Response:
-    return response(status, body.encode(), content_type)
 
 
 def room_of(path: str) -> str:

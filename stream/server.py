@@ -5,18 +5,16 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
 import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
@@ -27,7 +25,7 @@ from engine.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
 from .clock import Clock
-from .fanout import CLOSE_GOING_AWAY, Group, Subscriber
+from .fanout import CLOSE_GOING_AWAY, Group, attend, query_fps, set_sndbuf
 from .loader import Loaded
 from .metrics import render_metrics
 from .pipeline import Pipeline
@@ -35,7 +33,7 @@ from .room import DEFAULT_ROOM, Avatar, Room, Source, check_room_name
 from .security import TOKEN_ENV, OriginPolicy, check_token, install_redaction, is_loopback, token_ok
 from .sources import CLOSE_BUSY as CLOSE_TRY_LATER
 from .sources import IngestGate
-from .web import AUDIO_PATH, WEB_DIST, StaticFiles, audio_response
+from .web import AUDIO_PATH, WEB_DIST, StaticFiles, audio_response, text_response
 from .worker import EngineThread
 
 log = logging.getLogger(__name__)
@@ -294,25 +292,25 @@ class ChoreoServer:
         head = parts[1] if len(parts) > 1 else ""
         name = parts[2] if len(parts) == 3 else (DEFAULT_ROOM if len(parts) == 2 else None)
         if head in ("poses", "ingest", "audio") and name is None:
-            return _response(HTTPStatus.NOT_FOUND, f"use /{head} or /{head}/ROOM\n")
+            return text_response(HTTPStatus.NOT_FOUND, f"use /{head} or /{head}/ROOM\n")
         if head == "audio":
             room = self.rooms.get(name or "")
             if room is None or room.audio_file is None:
-                return _response(HTTPStatus.NOT_FOUND, "no audio: this room is not replaying a file\n")
+                return text_response(HTTPStatus.NOT_FOUND, "no audio: this room is not replaying a file\n")
             return audio_response(room.audio_file, request.headers.get("Range"))
         if url.path == "/healthz":
-            return _response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
+            return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
-            return _response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
+            return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
         if url.path == "/rooms":
-            return _response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
+            return text_response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
                              "application/json")
         if head in ("poses", "ingest"):
             return self._check_ws(connection, request, head, name or "", url.query)
         page = self.static.response(url.path)
         if page is not None:
             return page
-        return _response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
+        return text_response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
                                                "/healthz or /metrics\n")
 
     def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
@@ -320,15 +318,15 @@ class ChoreoServer:
         publishing = head == "ingest"
         if not self.origins.allows(request.headers.get("Origin"), publishing):
             self.refused["origin"] += 1
-            return _response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
+            return text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
         expected = self.cfg.token if publishing else self.cfg.subscriber_token
         if not token_ok(expected, request.headers, query):
             self.refused["unauthorized"] += 1
             log.warning("refused %s without a valid token", "a publisher" if publishing else "a subscriber")
-            return _response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
+            return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
                              extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
         if self.state != "waiting" and self.state != "streaming":
-            return _response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
+            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
         room = self.rooms.get(name)
         if publishing:
             connection.protocol.max_message_size = self.cfg.max_ingest_message
@@ -336,18 +334,18 @@ class ChoreoServer:
                                                               len(self.rooms) < self.cfg.max_rooms):
                 return None  # the handler creates it
             if room is None:
-                return _response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+                return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
             if room.gate is None:
-                return _response(HTTPStatus.FORBIDDEN, "this room does not take audio (start it with --ingest)\n")
+                return text_response(HTTPStatus.FORBIDDEN, "this room does not take audio (start it with --ingest)\n")
             return None
         if room is None:
-            return _response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+            return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
         if self.n_subscribers >= self.cfg.max_subscribers:
             self.refused["busy"] += 1
-            return _response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n",
+            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n",
                              extra=[("Retry-After", "5")])
-        if _query_fps(query) is None:
-            return _response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+        if query_fps(query) is None:
+            return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
         return None
 
     async def _handler(self, ws: ServerConnection) -> None:
@@ -366,7 +364,7 @@ class ChoreoServer:
                 if room.on_demand and not room.closed and room.gate.publisher is None:
                     self._track(self._retire_when_idle(room))
         elif parts[1] == "poses" and room is not None:
-            await self._subscribe(ws, room, _query_fps(url.query) or 20)
+            await self._subscribe(ws, room, query_fps(url.query) or 20)
 
     def _track(self, coro: Any) -> asyncio.Task[Any]:
         """Run ``coro`` as a task the server keeps (and cancels on stop)."""
@@ -394,30 +392,13 @@ class ChoreoServer:
             return None
 
     async def _subscribe(self, ws: ServerConnection, room: Room, fps: int) -> None:
-        hello = room.hello(fps)
-        if self.cfg.sndbuf is not None:
-            sock = ws.transport.get_extra_info("socket") if ws.transport is not None else None
-            if sock is not None:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.cfg.sndbuf)
+        set_sndbuf(ws, self.cfg.sndbuf)
         try:
-            await ws.send(hello.to_wire())
+            await ws.send(room.hello(fps).to_wire())
         except ConnectionClosed:
             return
-        sub = Subscriber(ws, fps, room.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit)
-        sub.start()
-        group = room.groups[fps]
-        group.subs.add(sub)
-        room.stats.subscribers_total += 1
-        await self._notify_subscribers()
-        try:
-            async for _ in ws:  # subscribers send nothing we need; reading notices the close (and size limits)
-                pass
-        except ConnectionClosed:
-            pass
-        finally:
-            group.subs.discard(sub)
-            await sub.finish()
-            await self._notify_subscribers()
+        await attend(ws, room.groups[fps], room.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
+                     self._notify_subscribers)
 
     async def _notify_subscribers(self) -> None:
         async with self._subs_changed:
@@ -454,20 +435,3 @@ class ChoreoServer:
     def metrics_text(self) -> str:
         by_fps = {str(f): sum(len(r.groups[f].subs) for r in self.rooms.values()) for f in POSE_FPS}
         return render_metrics(self.health(), by_fps)
-
-
-def _query_fps(query: str) -> int | None:
-    vals = parse_qs(query).get("fps", ["20"])
-    try:
-        fps = int(vals[-1])
-    except ValueError:
-        return None
-    return fps if fps in POSE_FPS else None
-
-
-def _response(status: HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8",
-              extra: list[tuple[str, str]] | None = None) -> Response:
-    data = body.encode()
-    headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(data))),
-                       ("Cache-Control", "no-store"), ("Connection", "close")] + (extra or []))
-    return Response(status.value, status.phrase, headers, data)

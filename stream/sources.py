@@ -5,8 +5,8 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import deque
-from collections.abc import Callable, Generator
-from contextlib import closing
+from collections.abc import AsyncGenerator, Callable
+from contextlib import aclosing
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -74,8 +74,9 @@ class ReplaySource:
         self.overflows = 0
         self.passes = 0  # passes over the music begun (more than one only with ``loop``)
 
-    def blocks(self) -> Generator[np.ndarray, None, None]:
-        """One pass over the music in blocks of ``block_s`` (the last may be shorter)."""
+    async def blocks(self) -> AsyncGenerator[np.ndarray, None]:
+        """One pass over the music in blocks of ``block_s`` (the last may be shorter). A file is decoded in
+        a worker thread, a decoder block at a time, so reading and resampling never hold up the event loop."""
         self.passes += 1
         if self.audio is not None:
             for s0 in range(0, self.audio.shape[0], self.block):
@@ -83,9 +84,15 @@ class ReplaySource:
             return
         assert self.path is not None
         decoded = decode_blocks(self.path, self.rates.sample_rate)
+        pending: asyncio.Future[np.ndarray | None] | None = None
         try:
             buf = np.zeros(0, np.float32)
-            for out in decoded:
+            while True:
+                pending = asyncio.ensure_future(asyncio.to_thread(next, decoded, None))
+                out = await asyncio.shield(pending)  # cancelled: the read still ends before the file closes
+                pending = None
+                if out is None:
+                    break
                 buf = np.concatenate([buf, out]) if buf.shape[0] else out
                 whole = buf.shape[0] - buf.shape[0] % self.block
                 for s0 in range(0, whole, self.block):
@@ -94,6 +101,8 @@ class ReplaySource:
             if buf.shape[0]:
                 yield buf
         finally:
+            if pending is not None:
+                await asyncio.gather(pending, return_exceptions=True)
             decoded.close()
 
     async def run(self, sink: AudioSink) -> None:
@@ -103,8 +112,8 @@ class ReplaySource:
         sent = 0
         try:
             while True:
-                with closing(self.blocks()) as blocks:
-                    for b in blocks:
+                async with aclosing(self.blocks()) as blocks:
+                    async for b in blocks:
                         await self.clock.sleep_until(c0 + (sent + b.shape[0]) / sr)
                         await sink.feed(b)
                         sent += b.shape[0]

@@ -45,6 +45,12 @@ def response(status: HTTPStatus, body: bytes, content_type: str, extra: list[tup
     return Response(status.value, status.phrase, headers, body)
 
 
+def text_response(status: HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8",
+                  extra: list[tuple[str, str]] | None = None) -> Response:
+    """A short answer (an error's reason, JSON, metrics text), never cached."""
+    return response(status, body.encode(), content_type, extra)
+
+
 def safe_relative(url_path: str) -> PurePosixPath | None:
     """The URL path as a relative path inside the web root, or None for anything that could leave it
     (``..``, backslashes, NUL, hidden names, absolute or drive paths after decoding)."""

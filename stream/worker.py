@@ -21,6 +21,7 @@ from engine.music import MelWindows, StreamingMel, beat_period_frames, node_musi
 from engine.retarget import Retargeter, Rig
 
 from .hops import Hop
+from .metrics import percentiles_ms
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -277,11 +278,7 @@ class EngineThread:
 
     def percentiles(self) -> dict[str, float | None]:
         """Hop compute p50 / p99 / max in milliseconds over the recent hops (None before any)."""
-        if not self.hop_seconds:
-            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
-        a = np.asarray(self.hop_seconds) * 1000.0
-        return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
-                "max_ms": round(float(a.max()), 2)}
+        return percentiles_ms([x * 1000.0 for x in self.hop_seconds])
 
     def shutdown(self, wait: bool = True) -> None:
         self._pool.shutdown(wait=wait, cancel_futures=True)
