@@ -31,7 +31,7 @@ from .broker import JS_TIMEOUT_S, connect_broker, hello_store
 from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group, attend, query_fps, set_sndbuf
 from .metrics import percentiles_ms
 from .roomname import DEFAULT_ROOM, check_room_name
-from .security import OriginPolicy, check_token, install_redaction, token_ok
+from .security import OriginPolicy, check_token, install_redaction, refusal
 from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
 from .web import WEB_DIST, StaticFiles, text_response
 
@@ -105,6 +105,7 @@ class Relay:
     def __init__(self, broker: BrokerAddress, cfg: RelayConfig | None = None) -> None:
         self.broker = broker
         self.cfg = cfg or RelayConfig()
+        self.origins = OriginPolicy(self.cfg.allowed_origins)
         self.stats = FanoutStats()
         self.feeds: dict[tuple[str, int], Feed] = {}
         self.static = StaticFiles(self.cfg.web_root)
@@ -187,10 +188,9 @@ class Relay:
             fps = query_fps(url.query)
             if fps is None:
                 return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
-            if not OriginPolicy(self.cfg.allowed_origins).allows(request.headers.get("Origin"), publishing=False):
-                return text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
-            if not token_ok(self.cfg.subscriber_token, request.headers, url.query):
-                return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n")
+            refused = refusal(self.origins, self.cfg.subscriber_token, request.headers, url.query, publishing=False)
+            if refused is not None:
+                return refused[1]
             if self.state != "running":
                 return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
             if self.n_viewers >= self.cfg.max_viewers:

@@ -7,11 +7,15 @@ import ipaddress
 import logging
 import re
 from dataclasses import dataclass
+from http import HTTPStatus
 from urllib.parse import parse_qs
 
 from websockets.datastructures import Headers
+from websockets.http11 import Response
 
 from engine.errors import ConfigError
+
+from .web import text_response
 
 TOKEN_ENV = "CHOREOGRAPH_TOKEN"
 """Environment variable read when ``--token`` is not given (keeps the token out of process listings)."""
@@ -78,6 +82,19 @@ class OriginPolicy:
         if self.allowed is None:
             return not publishing
         return origin.rstrip("/").lower() in {o.rstrip("/").lower() for o in self.allowed}
+
+
+def refusal(origins: OriginPolicy, expected_token: str | None, headers: Headers, query: str,
+            publishing: bool) -> tuple[str, Response] | None:
+    """Why a WebSocket request may not connect, and the HTTP answer: ("origin", 403) for a browser page the
+    policy refuses, ("unauthorized", 401) without the token; None: it may. The server and relays both ask."""
+    if not origins.allows(headers.get("Origin"), publishing):
+        return "origin", text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
+    if not token_ok(expected_token, headers, query):
+        return "unauthorized", text_response(HTTPStatus.UNAUTHORIZED,
+                                             "a valid token is needed (Authorization: Bearer T)\n",
+                                             extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+    return None
 
 
 class RedactTokens(logging.Filter):

@@ -30,7 +30,7 @@ from .loader import Loaded
 from .metrics import render_metrics
 from .pipeline import Pipeline
 from .room import DEFAULT_ROOM, Avatar, Room, Source, check_room_name
-from .security import TOKEN_ENV, OriginPolicy, check_token, install_redaction, is_loopback, token_ok
+from .security import TOKEN_ENV, OriginPolicy, check_token, install_redaction, is_loopback, refusal
 from .sources import CLOSE_BUSY as CLOSE_TRY_LATER
 from .sources import IngestGate
 from .web import AUDIO_PATH, WEB_DIST, StaticFiles, audio_response, text_response
@@ -316,15 +316,12 @@ class ChoreoServer:
     def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
                   query: str) -> Response | None:
         publishing = head == "ingest"
-        if not self.origins.allows(request.headers.get("Origin"), publishing):
-            self.refused["origin"] += 1
-            return text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
-        expected = self.cfg.token if publishing else self.cfg.subscriber_token
-        if not token_ok(expected, request.headers, query):
-            self.refused["unauthorized"] += 1
-            log.warning("refused %s without a valid token", "a publisher" if publishing else "a subscriber")
-            return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
-                             extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+        refused = refusal(self.origins, self.cfg.token if publishing else self.cfg.subscriber_token,
+                          request.headers, query, publishing)
+        if refused is not None:
+            self.refused[refused[0]] += 1
+            log.warning("refused %s: %s", "a publisher" if publishing else "a subscriber", refused[0])
+            return refused[1]
         if self.state != "waiting" and self.state != "streaming":
             return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
         room = self.rooms.get(name)
