@@ -44,6 +44,7 @@ class Node:
     node_index: int  # which of the segment's four nodes (0..3)
     cost: float
     candidates: int
+    source_pos: np.ndarray  # (20,) fractional frame of the clip played at each output frame (the time map)
 
 
 @dataclass
@@ -272,4 +273,4 @@ class Choreographer:
         beats = np.flatnonzero(mask)
         last = int(beats[-1]) if beats.size else -n
         self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]))
-        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand)
+        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand, p.copy())
