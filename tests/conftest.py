@@ -10,6 +10,7 @@ Tests never assert on how long something took.
 
 from __future__ import annotations
 
+import asyncio
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -270,3 +271,21 @@ def server_song(music_dir: Path):
 
     audio = load_audio(require_path(music_dir / SERVER_SONG, "the test song"), RATES.sample_rate)
     return audio[: int(SERVER_SONG_SECONDS * RATES.sample_rate)]
+
+
+def closes_observed(subscribers: Sequence[object]) -> tuple[list[int], asyncio.Event]:
+    """Watch the server closing these ``stream.fanout.Subscriber``s: returns (codes, changed), where
+    ``codes`` gets each close code as the server decides it and ``changed`` is set on every close (clear
+    it before waiting again). Lets a test wait for the server's decision (a stall, say) as an event."""
+    codes: list[int] = []
+    changed = asyncio.Event()
+    for sub in subscribers:
+        close = sub.close  # type: ignore[attr-defined]
+
+        def close_and_tell(code: int, reason: str, close: Callable[[int, str], None] = close) -> None:
+            codes.append(code)
+            close(code, reason)
+            changed.set()
+
+        sub.close = close_and_tell  # type: ignore[attr-defined]
+    return codes, changed

@@ -91,13 +91,30 @@ async def test_missed_frames_are_counted_and_the_client_reconnects(server_loaded
         sub = subscribe(server.url("/poses"), 60, backoff_s=(0.01, 0.05))
         got: list[Frame] = []
         reconnected = asyncio.Event()
+        group = server.groups[60]
+        gone: list[int] = []  # seq of every frame the group published while we were disconnected
+        three_gone = asyncio.Event()
+
+        def tap(data: bytes, is_frame: bool) -> None:
+            if is_frame and dropped.is_set() and not three_gone.is_set():
+                gone.append(group.seq)
+                if len(gone) == 3:
+                    three_gone.set()
+
+        dropped = asyncio.Event()
+        group.taps.append(tap)
 
         async def consume() -> None:
             async for f in sub:
                 got.append(f)
-                if len(got) == 5:  # the server drops us: frames go out while we reconnect, and are missed
-                    for s in list(server.groups[60].subs):
+                if len(got) == 5:
+                    # the server drops us, and we come back only after three frames went out without us
+                    # (this loop body holds the client's reconnect), so those frames are missed whatever
+                    # the machine's speed
+                    for s in list(group.subs):
                         s.close(1001, "test")
+                    dropped.set()
+                    await asyncio.wait_for(three_gone.wait(), timeout)
                 if sub.reconnects >= 1 and len(got) > 10:
                     reconnected.set()
                     sub.close()
@@ -108,7 +125,9 @@ async def test_missed_frames_are_counted_and_the_client_reconnects(server_loaded
         await asyncio.wait_for(reconnected.wait(), 3 * timeout)
         await asyncio.wait_for(task, timeout)
     seqs = np.array([f.seq for f in got])
-    assert sub.missed == int(np.sum(np.diff(seqs) - 1)) > 0 and sub.missed == sum(f.missed for f in got)
+    assert len(gone) == 3 and sub.missed == int(np.sum(np.diff(seqs) - 1)) >= 3
+    assert sub.missed == sum(f.missed for f in got)
+    assert not set(gone) & set(seqs.tolist())  # what went out while we were away never reached us
     assert sub.reconnects >= 1 and sub.connections == sub.reconnects + 1
 
 

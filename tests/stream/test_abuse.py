@@ -15,6 +15,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from conftest import closes_observed
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -298,7 +299,10 @@ async def test_ingest_junk_closes_the_publisher_and_ends_the_stream_as_lost(serv
 # ------------------------------------------------------------------ clients that never read
 async def test_clients_that_never_read_are_closed_1008_and_the_others_miss_nothing(server_loaded, server_song,
                                                                                   timeout):
-    async with running(server_loaded, stall_s=0.3, sndbuf=8192, queue_frames=256,
+    # The stall is a quarter of a timeout unit (2.5 s, scaled with CHOREO_TEST_TIMEOUT_SCALE): far beyond any
+    # pause a busy machine gives a client that reads. The song loops until all four are gone, so the song's
+    # end never races the stall decision; the test waits for the server's decisions, not for a time.
+    async with running(server_loaded, stall_s=timeout / 4, sndbuf=8192, queue_frames=4096,
                        close_timeout_s=3 * timeout) as server:
         stalled = []
         for fps in (20, 30, 60, 60):
@@ -306,17 +310,28 @@ async def test_clients_that_never_read_are_closed_1008_and_the_others_miss_nothi
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a small TCP window, and then no reading
             sock.connect(("127.0.0.1", server.port))
             stalled.append(await connect(server.url(f"/poses?fps={fps}"), sock=sock, max_queue=1, compression=None))
+        await wait_subscribers(server, lambda n: n == 4, timeout)
+        closes, changed = closes_observed([s for g in server.groups.values() for s in g.subs])
         live = [await Watcher(server.url(f"/poses?fps={f}")).start(timeout) for f in (20, 60)]
         await wait_subscribers(server, lambda n: n == 6, timeout)
-        server.play(ReplaySource(server_song, server.clock))
-        for w in live:
-            await w.wait(lambda w=w: bool(w.statuses("ended")), 3 * timeout)  # type: ignore[misc]
+        server.play(ReplaySource(server_song, server.clock, loop=True))
+        while len(closes) < 4:
+            changed.clear()
+            await asyncio.wait_for(changed.wait(), 3 * timeout)
         codes = [await closed_code(ws, timeout) for ws in stalled]  # what they had buffered, then the close
         await wait_subscribers(server, lambda n: n == 2, timeout)
+        for w in live:  # and the live ones go on: a few more frames after the last stall
+            n = len(w.poses())
+            await w.wait(lambda w=w, n=n: len(w.poses()) >= n + w.fps, 3 * timeout)  # type: ignore[misc]
         health = server.health()
-    assert codes == [1008] * 4 and health["subscribers_closed_stalled"] == 4
-    for w, fps in zip(live, (20, 60), strict=True):
-        assert whole(w.poses(), 12 * fps)
+        stayed = [not w.closed for w in live]
+        for w in live:
+            await w.stop()
+    assert stayed == [True, True]
+    assert closes == [1008] * 4 and codes == [1008] * 4 and health["subscribers_closed_stalled"] == 4
+    for w in live:
+        ps = w.poses()
+        assert ps[0].frame == 0 and no_gaps(ps)  # every frame from the first, none missed
 
 
 # ------------------------------------------------------------------ connect/disconnect churn

@@ -20,7 +20,7 @@ from engine.errors import InputError
 from engine.features import LogMel
 from engine.music import beat_period_frames
 from engine.wire import AudioFormat, Pose, Status
-from stream.audio_io import decode_blocks, load_audio, probe_audio
+from stream.audio_io import BLOCK_FRAMES, decode_blocks, load_audio, probe_audio
 from stream.clock import Clock
 from stream.hops import SAMPLE_LIMIT, AudioConverter, HopScheduler
 from stream.sources import IngestGate, ReplaySource
@@ -397,9 +397,14 @@ async def test_an_hour_long_file_decodes_and_replays_in_constant_memory(tmp_path
         assert np.sqrt(sink.sumsq / sink.samples) == pytest.approx(np.sqrt(0.3 ** 2 / 2 + 0.05 ** 2), rel=0.02)
         peaks[seconds] = (decode_peak, replay_peak)
     logging.getLogger(__name__).info("peak traced memory (decode, replay) bytes: %s", peaks)
+    # Constant memory is growth that does not scale with the file: 30x the length may add at most a
+    # few decoded blocks (how many are in flight at the peak depends on how the decoder thread and the
+    # consumer happen to interleave, never on the length), where holding the file would add 334 MB.
+    block = BLOCK_FRAMES * (SR // 8_000) * 4  # one decoded block: float32 at the engine rate (786 KB)
+    hour = 3600 * SR * 4
     for i in range(2):
-        assert peaks[3600][i] < 4e6  # a few blocks, not the 346 MB of a decoded hour
-        assert peaks[3600][i] < peaks[120][i] + 5e5  # independent of the length
+        assert peaks[3600][i] < 8 * block < hour / 40  # a few blocks, not the 346 MB of a decoded hour
+        assert peaks[3600][i] - peaks[120][i] < 3 * block  # independent of the length
 
 
 # ----------------------------------------------------------------------------- through a real server

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -70,8 +71,14 @@ def states(msgs: list[Message]) -> list[str]:
     return [m.state for m in msgs if isinstance(m, Status)]
 
 
-def check_stream(msgs: list[Message], fps: int, duration_s: float, latency_s: float, rate: float) -> list[Pose]:
-    """hello first; frames 0..n-1 at t = i / fps, consecutive seq; never sent before their music time."""
+def check_stream(msgs: list[Message], fps: int, duration_s: float, latency_s: float, rate: float,
+                 fed_from: float) -> list[Pose]:
+    """hello first; frames 0..n-1 at t = i / fps, consecutive seq; never sent before their music time.
+
+    ``fed_from``: a Unix time taken before the audio source started. A source delivers the samples up to
+    music time s no earlier than s / rate after it starts, and the music clock runs on from arrivals, so
+    frame t may leave no earlier than fed_from + (t + latency) / rate, however slow the machine (a slow
+    machine only makes frames later). 2 ms covers reading time.time() against the monotonic clock."""
     assert isinstance(msgs[0], Hello) and msgs[0].fps == fps
     ps = poses(msgs)
     assert len(ps) == n_output_frames(duration_s, fps)
@@ -79,8 +86,7 @@ def check_stream(msgs: list[Message], fps: int, duration_s: float, latency_s: fl
     assert np.allclose([p.t for p in ps], np.arange(len(ps)) / fps)
     assert np.all(np.diff([p.t for p in ps]) > 0)
     assert np.all(np.diff([p.seq for p in ps]) == 1)  # nothing missed
-    started = next(m for m in msgs if isinstance(m, Status) and m.state == "started")
-    assert all(p.sent >= started.epoch_t0 + (p.t + latency_s) / rate - 0.05 for p in ps)  # paced, never early
+    assert all(p.sent >= fed_from + (p.t + latency_s) / rate - 0.002 for p in ps)  # paced, never early
     assert states(msgs)[0] == "started" and states(msgs)[-1] == "ended"
     assert all(np.isfinite(p.positions).all() and p.positions.shape == (21, 3) for p in ps)
     return ps
@@ -91,6 +97,7 @@ async def test_full_latency_replay_streams_exactly_the_offline_dance(server_load
     async with running(server_loaded, clock, latency_s=FULL_LATENCY_S) as server:
         clients = {f: asyncio.create_task(collect(server.url(f"/poses?fps={f}"))) for f in (20, 30, 60)}
         await asyncio.wait_for(server.wait_subscribers(3), timeout)
+        fed_from = time.time()
         server.play(ReplaySource(server_song, clock))
         got = {f: await asyncio.wait_for(t, 3 * timeout) for f, t in clients.items()}
         health = server.health()
@@ -101,7 +108,7 @@ async def test_full_latency_replay_streams_exactly_the_offline_dance(server_load
     assert hello.rest_offsets.shape == (sk.n_joints, 3) and (hello.units, hello.up) == ("metres", "y")
     assert hello.latency_s == FULL_LATENCY_S
     duration = server_song.shape[0] / server_loaded.library.rates.sample_rate
-    ps = {f: check_stream(got[f], f, duration, FULL_LATENCY_S, RATE) for f in got}
+    ps = {f: check_stream(got[f], f, duration, FULL_LATENCY_S, RATE, fed_from) for f in got}
     world20 = np.stack([p.positions for p in ps[20]])
     assert np.array_equal(world20, offline.world)  # identical to `choreograph dance`
     world60 = np.stack([p.positions for p in ps[60]])
@@ -135,6 +142,7 @@ async def test_latency_zero_replay_with_health_and_metrics(server_loaded, server
         assert json.loads(body)["state"] == "waiting"
         client = asyncio.create_task(collect(server.url("/poses?fps=30")))
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
+        fed_from = time.time()
         play = server.play(ReplaySource(server_song, clock))
         msgs = await asyncio.wait_for(client, 3 * timeout)
         await play
@@ -144,7 +152,7 @@ async def test_latency_zero_replay_with_health_and_metrics(server_loaded, server
         assert (await _http_get(server.port, "/poses?fps=25"))[0] == 400
         assert (await _http_get(server.port, "/nothing"))[0] == 404
         assert (await _http_get(server.port, "/ingest"))[0] == 403  # not started with ingest
-    check_stream(msgs, 30, server_song.shape[0] / 24_000, 0.0, RATE)
+    check_stream(msgs, 30, server_song.shape[0] / 24_000, 0.0, RATE, fed_from)
     assert code == 200 and health["state"] == "waiting" and health["streams"] == 1
     assert health["hop_compute_ms"]["p50_ms"] > 0 and health["hop_compute_ms"]["p99_ms"] >= health["hop_compute_ms"][
         "p50_ms"]
@@ -243,6 +251,7 @@ async def test_ingest_end_to_end(server_loaded, server_song, offline, timeout):
         client = asyncio.create_task(collect(server.url("/poses?fps=20")))
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
         sink = _SignallingSink(server.url("/ingest"))
+        fed_from = time.time()
         publisher = asyncio.create_task(ReplaySource(server_song, Clock(RATE)).run(sink))
         await asyncio.wait_for(sink.begun.wait(), timeout)  # the first publisher is streaming
         async with connect(server.url("/ingest"), compression=None) as second:
@@ -252,7 +261,7 @@ async def test_ingest_end_to_end(server_loaded, server_song, offline, timeout):
         await asyncio.wait_for(publisher, 3 * timeout)
         msgs = await asyncio.wait_for(client, 3 * timeout)
         assert server.gate is not None and server.gate.publishers_total == 1
-    ps = check_stream(msgs, 20, server_song.shape[0] / 24_000, FULL_LATENCY_S, RATE)
+    ps = check_stream(msgs, 20, server_song.shape[0] / 24_000, FULL_LATENCY_S, RATE, fed_from)
     assert np.array_equal(np.stack([p.positions for p in ps]), offline.world)
 
 
@@ -293,11 +302,12 @@ async def test_send_audio_command_publishes_a_file_at_latency_zero(server_loaded
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
         args = argparse.Namespace(file=str(song), mic=False, device=None, url=server.url("/ingest"), speed=RATE,
                                   token=None)
+        fed_from = time.time()
         assert await asyncio.wait_for(serve_cli._send(args), 3 * timeout) == 0
         msgs = await asyncio.wait_for(client, 3 * timeout)
     assert "sent 4.0 s of audio" in capsys.readouterr().out
     # the publisher announced the length, so even at latency 0 no frame goes past the end
-    check_stream(msgs, 60, 4.0, 0.0, RATE)
+    check_stream(msgs, 60, 4.0, 0.0, RATE, fed_from)
 
 
 async def test_silence_and_sound_again_are_reported(server_loaded, server_song, timeout):

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+from conftest import closes_observed
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from engine.choreographer import EngineConfig
-from engine.wire import Hello, Pose, Status, from_wire
+from engine.wire import Hello, Pose, from_wire
 from stream.clock import Clock
 from stream.server import ChoreoServer, ServerConfig
 from stream.sources import ReplaySource
@@ -26,9 +27,13 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 async def test_a_stalled_subscriber_is_dropped_and_never_slows_a_live_one(server_loaded, server_song, timeout):
-    clock = Clock(8.0)  # 12 s of music in 1.5 s
-    cfg = ServerConfig(port=0, latency_s=0.0, stall_s=0.3, sndbuf=8192, warm_up=False, close_timeout_s=3 * timeout,
-                       queue_frames=256)
+    """A client that stops reading is closed with 1008 once it made no progress for stall_s while frames
+    waited; a live client beside it misses no frame. The stall is a quarter of a timeout unit (2.5 s, scaled
+    with CHOREO_TEST_TIMEOUT_SCALE), far beyond any pause a busy machine gives a client that reads, and the
+    song loops until the stalled one is gone, so no race between the song's end and the stall decides it."""
+    clock = Clock(8.0)
+    cfg = ServerConfig(port=0, latency_s=0.0, stall_s=timeout / 4, sndbuf=8192, warm_up=False,
+                       close_timeout_s=3 * timeout, queue_frames=4096)
     server = ChoreoServer(server_loaded, EngineConfig(), cfg, clock)
     await server.start()
     try:
@@ -37,29 +42,31 @@ async def test_a_stalled_subscriber_is_dropped_and_never_slows_a_live_one(server
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: a small TCP window
         sock.connect(("127.0.0.1", server.port))
         stalled = await connect(server.url("/poses?fps=60"), sock=sock, max_queue=1, compression=None)
+        await asyncio.wait_for(server.wait_subscribers(1), timeout)
+        codes, dropped = closes_observed(list(server.groups[60].subs))
         live: list = []
 
         async def live_client() -> None:
             async with connect(server.url("/poses?fps=20"), compression=None) as ws:
                 async for data in ws:
                     live.append(from_wire(data))
-                    if isinstance(live[-1], Status) and live[-1].state == "ended":
-                        return
 
         task = asyncio.create_task(live_client())
         await asyncio.wait_for(server.wait_subscribers(2), timeout)
-        server.play(ReplaySource(server_song, clock))
-        await asyncio.wait_for(task, 3 * timeout)
+        server.play(ReplaySource(server_song, clock, loop=True))
+        await asyncio.wait_for(dropped.wait(), 3 * timeout)
         health = server.health()
         with pytest.raises(ConnectionClosed) as closed:
             while True:  # what the stalled client had buffered, then the server's close
                 await asyncio.wait_for(stalled.recv(), timeout)
     finally:
         await server.stop()
+    await asyncio.wait_for(asyncio.gather(task, return_exceptions=True), timeout)
     frames = [m for m in live if isinstance(m, Pose)]
-    assert len(frames) == 240 and np.all(np.diff([p.seq for p in frames]) == 1)  # the live one missed nothing
-    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
-    assert health["subscribers_closed_stalled"] == 1
+    assert len(frames) > 20 and np.all(np.diff([p.seq for p in frames]) == 1)  # the live one missed nothing
+    assert [p.frame for p in frames] == list(range(len(frames)))
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008 and codes == [1008]
+    assert health["subscribers_closed_stalled"] == 1  # only the stalled one
 
 
 async def test_stop_closes_every_subscriber_with_1001(server_loaded, server_song, timeout):
