@@ -44,6 +44,7 @@ REPO = Path(__file__).resolve().parents[2]
 BROKER = os.environ.get("CHOREO_TEST_BROKER", "nats://127.0.0.1:4222")
 NATS_SERVER = os.environ.get("CHOREO_NATS_SERVER") or shutil.which("nats-server") or "/usr/sbin/nats-server"
 OTHER_SONG = "Kevin_MacLeod_-_P_I_Tchaikovsky_Dance_of_the_Sugar_Plum_Fairy.hq.ogg"
+REQUIRE_BROKER = os.environ.get("CHOREO_REQUIRE_BROKER", "") not in ("", "0")
 HOW_TO_START = ("start one with JetStream: `nats-server -a 127.0.0.1 -p 4222 -js -sd /var/lib/nats-server` "
                 "(Debian: apt-get install nats-server; .ci/run starts it), or set CHOREO_TEST_BROKER=nats://HOST:PORT")
 
@@ -58,14 +59,17 @@ def _broker_url(ns: str, base: str = BROKER) -> str:
 
 @pytest.fixture(scope="module")
 def broker() -> str:
-    """The system broker's address; fails (never skips) with how to start one when it is not reachable."""
+    """The system broker's address. Not reachable: the tests skip, saying how to start one (or fail, where
+    ``CHOREO_REQUIRE_BROKER=1`` says a broker must be there, as `.ci/run` does after starting one)."""
     addr = BrokerAddress.parse(BROKER)
     host, _, port = addr.servers[0].split("://", 1)[1].rpartition(":")
     try:
         socket.create_connection((host, int(port)), timeout=TIMEOUT / 5).close()
     except OSError as exc:
-        pytest.fail(f"no NATS broker at {BROKER} ({exc}); these tests need the real one: {HOW_TO_START}",
-                    pytrace=False)
+        why = f"no NATS broker at {BROKER} ({exc}); these tests need the real one: {HOW_TO_START}"
+        if REQUIRE_BROKER:
+            pytest.fail(f"{why} (CHOREO_REQUIRE_BROKER is set)", pytrace=False)
+        pytest.skip(why)
     return BROKER
 
 
@@ -377,8 +381,10 @@ class PrivateBroker:
 
     def __init__(self, store: Path) -> None:
         if not Path(NATS_SERVER).exists():
-            pytest.fail(f"nats-server not found at {NATS_SERVER} (set CHOREO_NATS_SERVER); {HOW_TO_START}",
-                        pytrace=False)
+            why = f"nats-server not found at {NATS_SERVER} (set CHOREO_NATS_SERVER); {HOW_TO_START}"
+            if REQUIRE_BROKER:
+                pytest.fail(f"{why} (CHOREO_REQUIRE_BROKER is set)", pytrace=False)
+            pytest.skip(why)
         self.store = store
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
