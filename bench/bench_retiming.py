@@ -13,7 +13,10 @@ pooled over all motion beats); the worst song's ratio is printed beside each.
 
 --songs keeps the songs whose name contains any of the words given (e.g. DANCE_C_6 Vibe_Ace);
 --quick dances only the first 60 s of every song. --baseline: an earlier run's output; its
-choreograph FPD / FMD per set are the "no worse than today" reference.
+choreograph FPD / FMD per set are the "no worse than today" reference. The run on main before the
+issue-12 changes (commit 1d03f38) is kept in bench/baselines/retiming_1d03f38.jsonl (and
+retiming_1d03f38_quick.jsonl for --quick): pass it as --baseline. A full run takes about 2 minutes
+of CPU (4 minutes wall on the shared 2-core machine), --quick about 1.
 """
 
 from __future__ import annotations
