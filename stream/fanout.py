@@ -184,19 +184,69 @@ async def attend(ws: ServerConnection, group: Group, stats: FanoutStats, queue_f
         await on_change()
 
 
+class _Subscribers(set[Subscriber]):
+    """A group's subscribers: a set that tells its group when it changes."""
+
+    def __init__(self, changed: Callable[[], None]) -> None:
+        super().__init__()
+        self._changed = changed
+
+    def add(self, sub: Subscriber) -> None:
+        super().add(sub)
+        self._changed()
+
+    def discard(self, sub: object) -> None:
+        super().discard(sub)
+        self._changed()
+
+    def remove(self, sub: Subscriber) -> None:
+        super().remove(sub)
+        self._changed()
+
+
+class _Taps(list[Tap]):
+    """A group's taps: a list that tells its group when one is added or removed."""
+
+    def __init__(self, changed: Callable[[], None]) -> None:
+        super().__init__()
+        self._changed = changed
+
+    def append(self, tap: Tap) -> None:
+        super().append(tap)
+        self._changed()
+
+    def remove(self, tap: Tap) -> None:
+        super().remove(tap)
+        self._changed()
+
+
 class Group:
     """The subscribers at one frame rate, that rate's frame counter (``seq``, from server start) and its taps."""
 
     def __init__(self, fps: int) -> None:
         self.fps = fps
-        self.subs: set[Subscriber] = set()
-        self.taps: list[Tap] = []
+        self.subs: set[Subscriber] = _Subscribers(self._changed)
+        self.taps: list[Tap] = _Taps(self._changed)
         self.seq = 0
+        self._change = asyncio.Event()
 
     @property
     def active(self) -> bool:
         """Someone takes this group's messages (a subscriber or a tap): frames are worth encoding."""
         return bool(self.subs or self.taps)
+
+    def _changed(self) -> None:
+        self._change.set()
+        self._change = asyncio.Event()
+
+    async def wait_change(self, *also: asyncio.Event) -> None:
+        """Wait until a subscriber or tap comes or goes (or one of ``also`` is set)."""
+        waits = [asyncio.ensure_future(e.wait()) for e in (self._change, *also)]
+        try:
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
 
     def publish(self, msg: Message, is_frame: bool = True) -> None:
         """Encode once and offer to every subscriber and tap."""

@@ -37,7 +37,7 @@ class Hop:
     """One hop of mono audio at the engine rate: samples [start, start + n) of the stream.
 
     Every hop holds exactly ``rates.hop_samples`` samples except the stream's last (``last``), which
-    holds what was left (possibly none).
+    holds what was left (possibly none), and the first when its scheduler was given a shorter one.
     """
 
     index: int
@@ -95,11 +95,16 @@ class HopScheduler:
 
     ``feed`` returns the hops that became complete; ``finish`` returns the last, partial hop.
     The result depends only on the concatenated samples, never on how they were split.
+    ``first``: the length of the first hop (1..hop_samples; default a whole hop), so that the hops end at
+    ``first + k * hop_samples`` (see ``engine_first_hop``).
     """
 
-    def __init__(self, rates: Rates = RATES) -> None:
+    def __init__(self, rates: Rates = RATES, first: int | None = None) -> None:
         self.rates = rates
         self.hop_samples = rates.hop_samples
+        self.first = rates.hop_samples if first is None else int(first)
+        if not 1 <= self.first <= self.hop_samples:
+            raise ValueError(f"the first hop must hold 1..{self.hop_samples} samples, got {first}")
         self._pending: list[np.ndarray] = []
         self._n_pending = 0
         self._next_start = 0
@@ -121,18 +126,21 @@ class HopScheduler:
             return []
         self._pending.append(b)
         self._n_pending += b.shape[0]
-        if self._n_pending < self.hop_samples:
+        if self._n_pending < self._need():
             return []
         buf = np.concatenate(self._pending)
         hops = []
         off = 0
-        while buf.shape[0] - off >= self.hop_samples:
-            hops.append(self._make(buf[off: off + self.hop_samples].copy(), last=False))
-            off += self.hop_samples
+        while buf.shape[0] - off >= (need := self._need()):
+            hops.append(self._make(buf[off: off + need].copy(), last=False))
+            off += need
         rest = buf[off:]
         self._pending = [rest] if rest.shape[0] else []
         self._n_pending = rest.shape[0]
         return hops
+
+    def _need(self) -> int:
+        return self.first if self._index == 0 else self.hop_samples
 
     def finish(self) -> Hop:
         """The final hop: the samples left over (fewer than a hop, maybe none), marked ``last``."""
@@ -152,6 +160,14 @@ class HopScheduler:
         self._index += 1
         self._next_start += samples.shape[0]
         return hop
+
+
+def engine_first_hop(latency_s: float, lead_s: float, rates: Rates = RATES) -> int:
+    """The first hop's length (samples) for an engine that chooses the node for second t ``lead_s`` before
+    audio up to t + ``latency_s`` has arrived: hops then end at t + latency_s - lead_s (mod one hop)."""
+    n = rates.hop_samples
+    first = int(round((latency_s - lead_s) * rates.sample_rate)) % n
+    return first or n
 
 
 class AudioConverter:

@@ -42,8 +42,10 @@ class Loaded:
 def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1) -> Loaded:
     """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
 
-    The per-clip index is computed with torch's default threads; afterwards torch uses
-    ``inference_threads`` (one window per hop is latency-bound: more threads only contend)."""
+    The per-clip index is computed with torch's and BLAS's default threads; afterwards both use
+    ``inference_threads`` (one window per hop is latency-bound: more threads only contend; a second
+    OpenBLAS thread made the mel's (60, 1025) x (1025, 96) product 78 ms instead of 0.2 ms on a busy
+    2-core machine)."""
     t0 = time.monotonic()
     lp = Path(library) if library else DEFAULT_LIBRARY
     mp = Path(models) if models else DEFAULT_MODELS
@@ -52,9 +54,21 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     index = ClipIndex.build(lib, bundle, _cached_features(lib, bundle, lp, mp))
     torch.set_num_threads(inference_threads)
+    limit_blas_threads(inference_threads)
     dt = time.monotonic() - t0
     log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
     return Loaded(lib, bundle, index, lp, mp, dt)
+
+
+def limit_blas_threads(n: int) -> None:
+    """Let numpy's and scipy's BLAS use ``n`` threads from now on (threadpoolctl comes with librosa's
+    scikit-learn; without it the OS's defaults stay)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - librosa depends on scikit-learn, which depends on it
+        log.debug("threadpoolctl is not installed: BLAS keeps its default threads")
+        return
+    threadpool_limits(limits=n, user_api="blas")
 
 
 def cache_dir() -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -18,7 +19,7 @@ from engine.wire import Pose, Status
 
 from .clock import Clock, MusicClock
 from .fanout import Group
-from .hops import AudioConverter, Hop, HopScheduler
+from .hops import AudioConverter, Hop, HopScheduler, engine_first_hop
 from .worker import EngineThread, HopResult, LiveDancer, NodeFrames
 
 log = logging.getLogger(__name__)
@@ -119,6 +120,10 @@ class Timeline:
         for t in [t for t in self.nodes if t < below]:
             del self.nodes[t]
 
+    def changed(self) -> asyncio.Event:
+        """An event set at the next change (a node, the end, the stream's length)."""
+        return self._changed
+
     def _notify(self) -> None:
         self._changed.set()
         self._changed = asyncio.Event()
@@ -134,14 +139,19 @@ class StreamInfo:
 
 
 class Stream:
-    """One continuous piece of music from sample 0: its scheduler, music clock, timeline and pacers."""
+    """One continuous piece of music from sample 0: its schedulers, music clock, timeline and pacers.
 
-    def __init__(self, info: StreamInfo, clock: Clock, sample_rate: int, channels: int, rates: Rates) -> None:
+    Two cuts of the same samples: ``scheduler`` into whole seconds from 0 (silence and its status), and
+    ``engine_hops`` into the hops the engine takes, which end ``lead_s`` before a node falls due."""
+
+    def __init__(self, info: StreamInfo, clock: Clock, sample_rate: int, channels: int, rates: Rates,
+                 engine_first: int | None = None) -> None:
         self.info = info
         self.rates = rates
         self.converter = AudioConverter(sample_rate, channels, rates,
                                         name=f"stream {info.id} ({info.kind}{': ' + info.name if info.name else ''})")
         self.scheduler = HopScheduler(rates)
+        self.engine_hops = HopScheduler(rates, engine_first)
         self.music = MusicClock(clock)
         self.timeline = Timeline(rates)
         self.pacers: list[asyncio.Task[None]] = []
@@ -175,15 +185,20 @@ class Pipeline:
 
     Sources await ``feed``: the hop queue is bounded, so a source that outruns the engine waits. The
     engine thread owns the Choreographer; this event loop only moves hops, nodes and frames.
+
+    ``lead_s``: the engine takes the node for second t ``lead_s`` before it falls due (audio up to
+    t + latency - lead), so a hop's compute time never stalls the frames (0: at the moment it is due).
     """
 
     def __init__(self, chor: Choreographer, engine: EngineThread, clock: Clock, latency_s: float,
-                 groups: dict[int, Group], rates: Rates = RATES, hop_queue: int = 8, rig: Rig | None = None) -> None:
+                 groups: dict[int, Group], rates: Rates = RATES, hop_queue: int = 8, rig: Rig | None = None,
+                 lead_s: float = 0.0) -> None:
         self.rates = rates
         self.clock = clock
         self.latency_s = latency_s
+        self.lead_s = lead_s
         self.engine = engine
-        self.dancer = LiveDancer(chor, latency_s, rates, rig=rig)
+        self.dancer = LiveDancer(chor, latency_s, rates, rig=rig, lead_s=lead_s)
         self.groups = groups
         self.jobs: asyncio.Queue[_Job] = asyncio.Queue(maxsize=hop_queue)
         self.current: Stream | None = None  # the stream being fed
@@ -209,7 +224,8 @@ class Pipeline:
             await self.end(detail="replaced by a new stream")
         self.streams_started += 1
         info = StreamInfo(self.streams_started, kind, name)
-        self.current = Stream(info, self.clock, sample_rate, channels, self.rates)
+        self.current = Stream(info, self.clock, sample_rate, channels, self.rates,
+                              engine_first_hop(self.latency_s, self.lead_s, self.rates))
         self._streams[info.id] = self.current
         if expected_s is not None:
             self.current.timeline.expect(expected_s)
@@ -228,10 +244,11 @@ class Pipeline:
         if s is None:
             raise InputError("audio before the stream began")
         mono = s.converter.convert(block)
-        hops = s.scheduler.feed(mono)
+        for second in s.scheduler.feed(mono):
+            self._silence(s, second)
+        hops = s.engine_hops.feed(mono)
         s.music.advance(s.scheduler.samples / self.rates.sample_rate)
         for hop in hops:
-            self._silence(s, hop)
             await self.jobs.put((s, hop))
 
     async def end(self, lost: bool = False, detail: str = "") -> None:
@@ -241,9 +258,11 @@ class Pipeline:
             return
         self.current = None
         self.samples_repaired += s.converter.nonfinite + s.converter.clamped
-        hops = s.scheduler.feed(s.converter.flush())
-        hops.append(s.scheduler.finish())
-        duration = s.scheduler.samples / self.rates.sample_rate
+        rest = s.converter.flush()
+        s.scheduler.feed(rest)
+        hops = s.engine_hops.feed(rest)
+        hops.append(s.engine_hops.finish())
+        duration = s.engine_hops.samples / self.rates.sample_rate
         s.music.advance(duration)
         s.music.end()
         s.timeline.end(duration)
@@ -314,13 +333,22 @@ class Pipeline:
             self.playing = None
 
     async def _pace(self, s: Stream, group: Group) -> None:
-        """Send frame i (music time i / fps) once its node exists and the music has reached i / fps + latency."""
+        """Send frame i (music time i / fps) once its node exists and the music has reached i / fps + latency.
+
+        While nobody takes the group's frames (no subscriber, no tap) the pacer sleeps instead of counting
+        frames one by one; when someone comes it goes on from the frame it would have reached, with ``seq``
+        advanced by the frames it passed, as if it had counted them."""
         fps, n = group.fps, self.rates.motion_fps
         i = 0
         while True:
             total = s.timeline.n_frames(fps)
             if total is not None and i >= total:
                 break
+            if not group.active:
+                i = await self._idle(s, group, i)
+                if not group.active:
+                    break  # the stream ended while nobody watched
+                continue
             t = (i * n // fps) // n
             if not await s.timeline.wait_node(t):
                 break
@@ -335,10 +363,48 @@ class Pipeline:
                                    beat=beat, music_beat=music_beat, rotations=_NO_ROTATIONS if rot is None else rot))
             group.seq += 1
             i += 1
-            if s.progress.get(fps) != t:
-                s.progress[fps] = t
-                if len(s.progress) == len(self.groups):
-                    s.timeline.trim(min(s.progress.values()))
+            self._progress(s, fps, t)
+
+    async def _idle(self, s: Stream, group: Group, i: int) -> int:
+        """Wait while ``group`` has no taker; returns the frame a pacer that counted every frame would be at."""
+        while True:
+            j = self._reached(s, group.fps, i)
+            if j > i:
+                group.seq += j - i
+                i = j
+            self._progress(s, group.fps, (i * self.rates.motion_fps // group.fps) // self.rates.motion_fps)
+            total = s.timeline.n_frames(group.fps)
+            over = (total is not None and i >= total) or (s.timeline.complete and not self._has_node(s, group.fps, i))
+            if group.active or over:
+                return i
+            await group.wait_change(s.timeline.changed())
+
+    def _has_node(self, s: Stream, fps: int, i: int) -> bool:
+        n = self.rates.motion_fps
+        return (i * n // fps) // n in s.timeline.nodes
+
+    def _reached(self, s: Stream, fps: int, i: int) -> int:
+        """The first frame from ``i`` on that a counting pacer would not have passed yet: not due (music
+        before its time + latency), or its node not chosen, or past the stream's end."""
+        pos = s.music.position()
+        due = max(i, math.floor((pos - self.latency_s) * fps) + 1)  # then made exact by the pacer's own test
+        while due > i and not pos >= (due - 1) / fps + self.latency_s:
+            due -= 1
+        while pos >= due / fps + self.latency_s:
+            due += 1
+        t = (i * self.rates.motion_fps // fps) // self.rates.motion_fps
+        while t in s.timeline.nodes:
+            t += 1
+        j = min(due, t * fps)
+        total = s.timeline.n_frames(fps)
+        return max(i, j if total is None else min(j, total))
+
+    def _progress(self, s: Stream, fps: int, t: int) -> None:
+        """Pacer ``fps`` needs no node before ``t`` any more: drop those every pacer has passed."""
+        if s.progress.get(fps) != t:
+            s.progress[fps] = t
+            if len(s.progress) == len(self.groups):
+                s.timeline.trim(min(s.progress.values()))
 
     # ------------------------------------------------------------------ status
     def status(self, s: Stream | None, state: str, t: float, duration_s: float | None = None, detail: str = "") -> None:

@@ -56,7 +56,7 @@ class Room:
     groups (one per frame rate), fan-out counters, and either a source or an ingest gate (or both idle)."""
 
     def __init__(self, name: str, chor: Choreographer, avatar: Avatar, clock: Clock, latency_s: float,
-                 ingest: bool, rates: Rates, hop_queue: int = 8, on_demand: bool = False) -> None:
+                 ingest: bool, rates: Rates, hop_queue: int = 8, on_demand: bool = False, lead_s: float = 0.0) -> None:
         self.name = check_room_name(name)
         self.avatar = avatar
         self.latency_s = latency_s
@@ -65,7 +65,7 @@ class Room:
         self.engine = EngineThread()
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
-        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig)
+        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig, lead_s)
         self.gate = IngestGate(self.pipeline) if ingest else None
         self.source: Source | None = None
         self.audio_file: Path | None = None
@@ -116,7 +116,7 @@ class Room:
         p = self.pipeline
         s = p.playing or p.current
         return {"state": p.state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
-                "source": self.source_kind or None, "latency_s": self.latency_s,
+                "source": self.source_kind or None, "latency_s": self.latency_s, "lead_s": p.lead_s,
                 "hop_compute_ms": self.engine.percentiles(), "hops": self.engine.hops,
                 "subscribers": self.n_subscribers,
                 "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},

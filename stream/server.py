@@ -39,6 +39,13 @@ from .worker import EngineThread
 log = logging.getLogger(__name__)
 
 
+DEFAULT_LEAD_S = 0.3
+"""How long before a node falls due the engine chooses it: a hop costs 20-60 ms on an idle 2-core machine
+and up to about 150 ms with three rooms on a busy one (bench/bench_live.py), and 0.3 s is a whole number of
+the replay's 0.1-s blocks. The part of the window not heard yet is predicted anyway; at full latency
+(5 s) the window is complete 0.7 s before the node is chosen, so the dance stays that of `choreograph dance`."""
+
+
 @dataclass(frozen=True)
 class ServerConfig:
     """Where to listen, who may connect, and how the stream behaves."""
@@ -46,6 +53,7 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 8765  # 0: any free port
     latency_s: float = 0.0  # 0: live; >= FULL_LATENCY_S: identical to `choreograph dance`
+    lead_s: float = DEFAULT_LEAD_S  # the engine chooses a node this long before it falls due (0: when due)
     ingest: bool = False  # the default room accepts publishers on /ingest
     queue_frames: int = 32  # per-subscriber queue (latest frame wins)
     stall_s: float = 2.0  # a subscriber that makes no progress this long while frames wait is closed
@@ -69,6 +77,8 @@ class ServerConfig:
     def __post_init__(self) -> None:
         if self.latency_s < 0:
             raise ConfigError(f"latency must be >= 0 seconds, got {self.latency_s}")
+        if not 0 <= self.lead_s < 1:
+            raise ConfigError(f"the engine's lead must be >= 0 and under 1 second, got {self.lead_s}")
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"port {self.port} is out of range")
         check_token(self.token, "the publisher token")
@@ -153,7 +163,7 @@ class ChoreoServer:
     def _make_room(self, name: str, ingest: bool, latency_s: float | None = None, on_demand: bool = False) -> Room:
         return Room(name, self.loaded.engine(self.engine_cfg), self.avatar, self.clock,
                     self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
-                    on_demand)
+                    on_demand, self.cfg.lead_s)
 
     # the default room's parts, by their old names
     @property

@@ -52,7 +52,8 @@ class HopResult:
 class LiveDancer:
     """Owns a stream's StreamingMel, MelWindows and the Choreographer. Not thread-safe: one worker runs it.
 
-    The node for second t is chosen once audio up to ``t + latency_s`` has arrived, from
+    The node for second t is chosen once audio up to ``t + latency_s - lead_s`` has arrived (``lead_s``:
+    started early so that it is ready when due; the unheard part of its window is predicted anyway), from
     ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
     end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
 
@@ -65,13 +66,16 @@ class LiveDancer:
     """
 
     def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
-                 keep_s: int = 16, rig: Rig | None = None) -> None:
+                 keep_s: int = 16, rig: Rig | None = None, lead_s: float = 0.0) -> None:
         if latency_s < 0 or not math.isfinite(latency_s):
             raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency_s}")
+        if not 0 <= lead_s < rates.hop_seconds:
+            raise ValueError(f"lead must be >= 0 and shorter than a hop, got {lead_s}")
         if keep_s < rates.window_seconds + 8:
             raise ValueError("keep_s must cover a window and the beat-period look-back")
         self.chor = chor
         self.latency_s = latency_s
+        self.lead_s = lead_s
         self.rates = rates
         self.rebase_after = rebase_after_s * rates.mel_fps
         self.keep = keep_s * rates.mel_fps
@@ -119,7 +123,7 @@ class LiveDancer:
             duration = self.samples / self.rates.sample_rate
             n = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
         else:
-            n = int(math.floor((self.samples / self.rates.sample_rate - self.latency_s)
+            n = int(math.floor((self.samples / self.rates.sample_rate - self.latency_s + self.lead_s)
                                / self.rates.hop_seconds + 1e-9)) + 1
         nodes = []
         while self.next_t < n:
@@ -157,7 +161,7 @@ class LiveDancer:
 
     def _due(self, audio_s: float) -> tuple[NodeFrames, ...]:
         hop = self.rates.hop_seconds
-        n = int(math.floor((audio_s - self.latency_s) / hop + 1e-9)) + 1
+        n = int(math.floor((audio_s - self.latency_s + self.lead_s) / hop + 1e-9)) + 1
         return self._upto(n)
 
     def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
@@ -307,13 +311,13 @@ def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: 
                **dancer: float) -> tuple[np.ndarray, list[NodeFrames]]:
     """The server's 20-fps dance of mono ``audio`` at ``latency_s``, without sockets or clocks.
 
-    The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets);
-    returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes. For evaluations."""
-    from .hops import HopScheduler
+    The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets; give the
+    server's ``lead_s``); returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes."""
+    from .hops import HopScheduler, engine_first_hop
 
     d = LiveDancer(chor, latency_s, rates, **dancer)  # type: ignore[arg-type]
     nodes = list(d.begin().nodes)
-    sched = HopScheduler(rates)
+    sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
     for hop in [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]:
         nodes += d.hop(hop).nodes
     n = n_output_frames(audio.shape[0] / rates.sample_rate, rates.motion_fps)
