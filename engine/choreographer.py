@@ -9,13 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from .beattrack import BeatCue
 from .clipindex import ClipIndex
 from .config import RATES, VARIANTS, EngineConfig, Rates
 from .dtw import subsequence_dtw_batch
 from .models.bundle import ModelBundle
 from .models.warper import sample_frames
 
-__all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment"]
+__all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,31 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
 
 
+def tempo_target(density: np.ndarray, cue: BeatCue | None, style_dist: np.ndarray, cfg: EngineConfig
+                 ) -> tuple[np.ndarray, float]:
+    """The warper's target for one window and the tracker's weight in it: (q (80,), w in [0, 1]).
+
+    density: T_m's (80,); cue: the tracked beats' bump curve (same convention) and confidence;
+    style_dist: (n_clips,) distances of the window's s_m to the library's clip styles. T_m's confidence
+    is how close the music is to the music it was trained with: exp(-d^2 / (2 tm_domain_scale^2)), d the
+    mean distance to the 16 nearest clips. "fused": q = (c_bt bumps + c_tm density) / (c_bt + c_tm);
+    "tm": the density (the paper); "tracker": the bumps (the density where the tracker has no beats)."""
+    d = np.asarray(density, np.float64)
+    if cue is None or cfg.tempo_target == "tm":
+        return d, 0.0
+    bumps = np.asarray(cue.bumps, np.float64)
+    if cfg.tempo_target == "tracker":
+        return (bumps, 1.0) if cue.beats.size else (d, 0.0)
+    n = min(16, style_dist.shape[0])
+    near = float(np.partition(style_dist, n - 1)[:n].mean()) if n else np.inf
+    c_tm = float(np.exp(-0.5 * (near / cfg.tm_domain_scale) ** 2))
+    c_bt = float(cue.confidence) if cue.beats.size else 0.0
+    if c_bt + c_tm <= 0.0:
+        return d, 0.0
+    w = c_bt / (c_bt + c_tm)
+    return w * bumps + (1.0 - w) * d, w
+
+
 @dataclass
 class Choreographer:
     """Owns the Dynamic Graph and the blending state. Not thread-safe: one worker owns it."""
@@ -109,10 +135,12 @@ class Choreographer:
         self._rng = np.random.default_rng(self.cfg.seed)
 
     # ------------------------------------------------------------- the step
-    def step(self, mel_window: np.ndarray, target: np.ndarray | None = None) -> Node:
+    def step(self, mel_window: np.ndarray, target: np.ndarray | BeatCue | None = None) -> Node:
         """Feed m^t (240, 96) dB, the 4-s window starting at second t; returns the node for second t.
 
-        ``target`` optionally replaces T_m's predicted density (80,) (used by the live predictor).
+        ``target``: the beat tracker's ``BeatCue`` for the window (``engine.music.MusicTracker``), combined
+        with T_m's density as ``cfg.tempo_target`` says (``tempo_target``); an (80,) array replaces the
+        target outright; None: T_m's density alone.
         """
         t = self.t
         s_m, beat_pred = self.models.music_style_and_beats(mel_window[None])
@@ -146,20 +174,24 @@ class Choreographer:
         ages = (0,) if self.cfg.variant == "motion-graph" else (0, 1, 2, 3)
         return [s for s in self.segments if self.t - s.t in ages]
 
-    def _insert(self, t: int, mel: np.ndarray, s_m: np.ndarray, beat_pred: float, target: np.ndarray | None) -> Segment:
+    def _insert(self, t: int, mel: np.ndarray, s_m: np.ndarray, beat_pred: float,
+                target: np.ndarray | BeatCue | None) -> Segment:
         ix, k = self.index, self.k
+        dist = np.linalg.norm(ix.style - s_m, axis=1)
         if self.cfg.variant == "random":
             assert self._rng is not None
             clips = self._rng.choice(ix.n_clips, size=k, replace=False)
         else:
-            cost = (self.cfg.lambda_cs * np.linalg.norm(ix.style - s_m, axis=1)
-                    + self.cfg.lambda_b * np.abs(beat_pred - ix.mid_beats))
+            cost = self.cfg.lambda_cs * dist + self.cfg.lambda_b * np.abs(beat_pred - ix.mid_beats)
             clips = np.argpartition(cost, k - 1)[:k] if k < ix.n_clips else np.arange(ix.n_clips)
             clips = clips[np.argsort(cost[clips], kind="stable")]
         if self.cfg.variant in ("no-retempo", "random"):
             pos = np.broadcast_to(self._mid, (k, self._mid.shape[0])).copy()
         else:
-            q = self.models.music_density(mel[None])[0] if target is None else np.asarray(target, np.float64)
+            if target is None or isinstance(target, BeatCue):
+                q, _ = tempo_target(self.models.music_density(mel[None])[0], target, dist, self.cfg)
+            else:
+                q = np.asarray(target, np.float64)
             _, _, _, pos = subsequence_dtw_batch(q, ix.density[clips])
         return Segment(t, clips, pos, ix.style[clips])
 

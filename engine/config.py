@@ -90,6 +90,11 @@ FULL_LATENCY_S = float(RATES.window_seconds + RATES.hop_seconds)
 
 VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
 
+TEMPO_TARGETS = ("fused", "tm", "tracker")
+"""The warper's target: T_m's density and the tracked beats' bump curve weighted by their confidences
+("fused"), T_m alone (the paper's variant) or the tracked beats alone."""
+
+
 
 @dataclass(frozen=True)
 class EngineConfig:
@@ -103,10 +108,17 @@ class EngineConfig:
     lambda_b: float = 0.1  # selection, eq. (1) beat-count term
     blend_frames: int = 6  # linear cross-fade after a switch of segment
     root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
+    # the tempo target (engine/beattrack.py): see TEMPO_TARGETS
+    tempo_target: str = "fused"
+    tm_domain_scale: float = 0.15  # style distance (mean to the 16 nearest clips) where T_m's confidence is exp(-1/2)
     variant: str = "choreograph"
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.tempo_target not in TEMPO_TARGETS:
+            raise ConfigError(f"unknown tempo target {self.tempo_target!r}; choose one of {', '.join(TEMPO_TARGETS)}")
+        if not self.tm_domain_scale > 0:
+            raise ConfigError("tm_domain_scale must be > 0")
         if self.variant not in VARIANTS:
             raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.k < 1:

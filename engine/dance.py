@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from .choreographer import Choreographer, Node
-from .music import MelWindows
+from .music import MelWindows, MusicTracker
 
 
 @dataclass
@@ -60,7 +60,10 @@ def n_output_frames(duration_s: float, fps: int) -> int:
 
 def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
                   progress: Callable[[int, int], None] | None = None) -> DanceResult:
-    """Run the engine over every second of a song. mel: (F, 96) dB of the whole song."""
+    """Run the engine over every second of a song. mel: (F, 96) dB of the whole song.
+
+    The beat tracker hears each window's frames before its step, as the live stream does at full latency
+    (``stream.worker.LiveDancer``), and its cue goes to the step with the window."""
     r = chor.rates
     n_frames = n_output_frames(duration_s, r.motion_fps)
     n_nodes = -(-n_frames // r.motion_fps)
@@ -68,9 +71,10 @@ def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
     wins.extend(mel)
     wins.close()
     chor.reset()
+    beats = MusicTracker(r)
     nodes = []
     for t in range(n_nodes):
-        nodes.append(chor.step(wins.window(t)))
+        nodes.append(chor.step(wins.window(t), beats.cue(wins, t)))
         if progress:
             progress(t + 1, n_nodes)
     world = np.concatenate([nd.world for nd in nodes])[:n_frames]

@@ -1,4 +1,4 @@
-"""Incremental music analysis: streaming log-mel (identical to the offline one) and 4-s windows."""
+"""Incremental music analysis: streaming log-mel (identical to the offline one), 4-s windows, the tracked beats."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import logging
 
 import numpy as np
 
+from .beattrack import BeatCue, BeatTrackConfig, BeatTracker, window_cue
 from .config import RATES, Rates
 from .features import LogMel
 
@@ -170,21 +171,42 @@ def window_with_prediction(wins: MelWindows, t: int, period: float | None = None
     return win[: r.window_mel], end - max(mel.shape[0], start)
 
 
-def node_music_beats(history: np.ndarray, ahead: np.ndarray, rates: Rates = RATES,
-                     period: float | None = None) -> np.ndarray:
-    """Music beat times (seconds from the start of ``ahead``, within its span) for one node's second.
+def node_music_beats(cue: BeatCue, t: int, rates: Rates = RATES, total: int | None = None) -> np.ndarray:
+    """Music beat times (seconds from the start of second t, in [0, 1)) for the node of second t: the beats
+    of its window's ``BeatCue`` (``engine.beattrack.window_cue``) within the window's first second, and only
+    on real music (before ``total`` mel frames when the music has ended)."""
+    fps = rates.hop_seconds * rates.mel_fps
+    start = t * fps
+    stop = start + fps if total is None else min(start + fps, total)
+    b = np.asarray(cue.beats, np.float64)
+    return (b[(b >= start) & (b < stop)] - start) / rates.mel_fps
 
-    history: the mel frames heard before the node (a few seconds give the tracker its tempo);
-    ahead: the node's own frames (heard, or predicted by ``window_with_prediction`` at low latency).
-    librosa's beat tracker runs on the onset strength of both; beats before ``ahead`` are dropped.
-    ``period``: the beat period in mel frames when known (``beat_period_frames``), else estimated."""
-    from .features import music_beats, onset_strength
 
-    mel = np.concatenate([history, ahead]) if history.shape[0] else ahead
-    if ahead.shape[0] == 0 or mel.shape[0] < 2 * rates.mel_fps:
-        return np.zeros(0)
-    bpm = None if period is None else 60.0 * rates.mel_fps / period
-    _, times = music_beats(onset_strength(mel, rates), rates, bpm=bpm)
-    times = times - history.shape[0] / rates.mel_fps
-    span = ahead.shape[0] / rates.mel_fps
-    return times[(times >= 0.0) & (times < span)]
+class MusicTracker:
+    """The causal beat tracker fed from the music as the engine needs it, the same way offline and live.
+
+    For the window m^t it has heard the mel frames up to the window's end or up to what has arrived,
+    whichever is first (so at full latency exactly the window, as offline, whatever was received past
+    it), and gives the window's ``BeatCue``. Frames are taken from a ``MelWindows`` whose frame 0 is
+    absolute frame ``base_frames`` (a live stream drops old mel)."""
+
+    def __init__(self, rates: Rates = RATES, cfg: BeatTrackConfig | None = None) -> None:
+        self.rates = rates
+        self.tracker = BeatTracker(rates, cfg or BeatTrackConfig())
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+    def cue(self, wins: MelWindows, t: int, base_frames: int = 0) -> BeatCue:
+        """Feed what window t may hear (``t`` and frames absolute) and return its cue."""
+        r = self.rates
+        end = (t * r.hop_seconds + r.window_seconds) * r.mel_fps
+        heard = base_frames + wins.n_frames
+        upto = min(end, heard)
+        fed = self.tracker.n_frames
+        if upto > fed:
+            if fed < base_frames:
+                raise RuntimeError(f"the beat tracker is at frame {fed}, but the mel before {base_frames} was dropped")
+            self.tracker.feed(wins.mel[fed - base_frames: upto - base_frames])
+        total = heard if wins.closed else None
+        return window_cue(self.tracker, t, r, total)

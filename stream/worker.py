@@ -17,7 +17,7 @@ import numpy as np
 from engine.choreographer import Choreographer
 from engine.config import FULL_LATENCY_S, RATES, Rates
 from engine.dance import n_output_frames
-from engine.music import MelWindows, StreamingMel, beat_period_frames, node_music_beats, window_with_prediction
+from engine.music import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
 from engine.retarget import Retargeter, Rig
 
 from .hops import Hop
@@ -56,6 +56,9 @@ class LiveDancer:
     started early so that it is ready when due; the unheard part of its window is predicted anyway), from
     ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
     end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
+    One causal beat tracker (``engine.music.MusicTracker``) hears the music frame by frame as the nodes
+    need it; its beats are the nodes' ``music_beats``, its period carries the unheard part of a window on,
+    and its cue joins T_m's target in the step.
 
     No second is ever lost: when the engine fails on a second (an exception, or non-finite positions) the
     failure is logged (the traceback once per stream, then one line each), the engine's state is put back
@@ -81,7 +84,7 @@ class LiveDancer:
         self.keep = keep_s * rates.mel_fps
         self.retarget = Retargeter(rig) if rig is not None else None
         self.n_bones = len(rig.bone_names) if rig is not None else 0
-        self.music_beat_context = 8 * rates.mel_fps  # seconds of heard music the beat tracker looks back on
+        self.music = MusicTracker(rates)  # the causal beat tracker: its tempo and phase carry from hop to hop
         self.failures = 0  # seconds (or parts of them) the engine failed on, over every stream
         self.held = 0  # held nodes streamed in their place, over every stream
         self._stream_failures = 0
@@ -92,6 +95,7 @@ class LiveDancer:
         """Start a new stream at music time 0; returns the nodes already due (node 0 at latency 0)."""
         t0 = time.perf_counter()
         self.chor.reset()
+        self.music.reset()
         if self.retarget is not None:
             self.retarget.reset()
         self.mel = StreamingMel(self.rates)
@@ -179,9 +183,11 @@ class LiveDancer:
         saved = chor.snapshot()  # what a failed step may have changed
         predicted = 0
         try:
-            period = beat_period_frames(self.wins.mel, self.rates)  # once: for the prediction and the beats
-            win, predicted = window_with_prediction(self.wins, t - self.base, period)
-            node = chor.step(win)
+            # the tracker hears the window's frames that have arrived (at full latency all of it, as offline);
+            # its period carries the music on where the window is not heard yet, its cue joins T_m's target
+            cue = self.music.cue(self.wins, t, self.base * fps)
+            win, predicted = window_with_prediction(self.wins, t - self.base, cue.period)
+            node = chor.step(win, cue)
             world = node.world.astype(np.float32)
             if not np.isfinite(world).all():
                 raise FloatingPointError("the engine produced non-finite positions")
@@ -190,9 +196,8 @@ class LiveDancer:
             chor.restore(saved, t + 1)  # the next node continues from the last good one: the pose held
             return self._hold(t, predicted)
         try:
-            start = (t - self.base) * fps
-            history = self.wins.mel[max(0, start - self.music_beat_context):start]
-            beats = node_music_beats(history, win[:fps], self.rates, period)
+            total = (self.base * fps + self.wins.n_frames) if self.wins.closed else None
+            beats = node_music_beats(cue, t, self.rates, total)
         except Exception:
             self._failed(t, "the music-beat tracker")
             beats = np.zeros(0)
@@ -250,7 +255,7 @@ class LiveDancer:
 
     def _rebase(self) -> None:
         """Drop old mel once the stream is long: keep the next window and ``keep_s`` seconds of history
-        (the beat-period estimate looks 8 s back), so every window is the same as without dropping."""
+        (the beat tracker keeps its own history), so every window is the same as without dropping."""
         fps = self.rates.mel_fps * self.rates.hop_seconds
         n = self.wins.n_frames
         if n < self.rebase_after or self.wins.closed:
