@@ -50,14 +50,51 @@ class Node:
 
 @dataclass
 class _Chosen:
+    """The node last emitted and the end of its output motion (what the next switch inertializes from)."""
+
     seg: Segment
     k: int
     a: int
     yaw: float
-    last_local: np.ndarray  # (J, 3) last frame after rotation
+    last_local: np.ndarray  # (J, 3) last output frame, root-relative, after rotation and inertialization
     last_beat: int  # last beat frame in node (0..19) or -20 when none
-    root_vel: np.ndarray  # (3,) last horizontal velocity (output frame)
+    root_vel: np.ndarray  # (3,) last horizontal root step (metres per output frame)
     last_height: float  # root height of the last frame (metres)
+    local_vel: np.ndarray  # (J, 3) last output step of the root-relative joints (metres per frame)
+    height_vel: float  # last output step of the root height (metres per frame)
+
+
+def inertial_weights(n: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decay of a switch's offset over the n frames of a node: (h0 (n,), h1 (n,)).
+
+    An offset x0 (metres) changing at v0 (metres per frame) at frame 0 is x0 h0[i] + v0 h1[i] at frame
+    i: the cubic Hermite curve from (x0, v0) to value and slope 0 at frame b (b = 0: no offset; frames
+    i >= b carry none). h0 = 2s^3 - 3s^2 + 1, h1 = b (s^3 - 2s^2 + s), s = i / b.
+    """
+    h0, h1 = np.zeros(n), np.zeros(n)
+    b = min(int(b), n)
+    if b > 0:
+        s = np.arange(b) / b
+        h0[:b] = 2 * s**3 - 3 * s**2 + 1
+        h1[:b] = b * (s**3 - 2 * s**2 + s)
+    return h0, h1
+
+
+def inertial_offset(off: np.ndarray, rate: np.ndarray, h0: np.ndarray, h1: np.ndarray) -> np.ndarray:
+    """(n, ...) offsets from a switch's offset ``off`` (...) and its rate ``rate`` (... per frame).
+
+    Per component the rate is clamped so that the offset's size never grows and never overshoots
+    zero (on the Hermite curve that means b * rate / off within [-3, 0]; b = len of the non-zero h0):
+    the old motion's momentum carries on where it heads towards the new motion, and a foot that was
+    going down fast is not driven on through the floor.
+    """
+    b = int(np.count_nonzero(h0))
+    if b == 0:
+        return np.zeros(h0.shape + off.shape)
+    m = rate * b
+    m = np.where(off > 0, np.clip(m, -3 * off, 0.0), np.clip(m, 0.0, -3 * off))
+    shape = (-1,) + (1,) * off.ndim
+    return h0.reshape(shape) * off + h1.reshape(shape) * (m / b)
 
 
 def yaw_matrix(theta: np.ndarray) -> np.ndarray:
@@ -279,21 +316,15 @@ class Choreographer:
         vel = vel @ rot.T
         height = src_root[:, 1].copy()
         cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
-        if prev is not None and not cont and self.cfg.blend_frames > 0:
-            b = min(self.cfg.blend_frames, n)
-            w = (np.arange(1, b + 1) / (b + 1))[:, None]
-            if prev.a < 3:  # the previous segment's own next second is still there: fade from it
-                pk = np.array([prev.k])
-                old = self._frames(prev.seg, pk, ((prev.a + 1) * n + np.arange(b))[None])[0]
-                old = old @ yaw_matrix(np.array(prev.yaw)).T
-                old_p = prev.seg.pos[prev.k, (prev.a + 1) * n + np.arange(b)]
-                old_h = sample_frames(self.index.root[int(prev.seg.clips[prev.k])], old_p)[:, 1]
-            else:
-                old = np.repeat(prev.last_local[None], b, axis=0)
-                old_h = np.full(b, prev.last_height)
-            local[:b] = old * (1 - w[..., None]) + local[:b] * w[..., None]
-            height[:b] = old_h * (1 - w[:, 0]) + height[:b] * w[:, 0]
-            vel[:b, [0, 2]] = prev.root_vel[[0, 2]] * (1 - w) + vel[:b, [0, 2]] * w
+        if prev is not None and not cont:
+            # inertialization: the new motion plus an offset that starts where the old motion would go
+            # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
+            h0, h1 = inertial_weights(n, int(round(self.cfg.inertia_s * self.rates.motion_fps)))
+            local = local + inertial_offset(prev.last_local + prev.local_vel - local[0],
+                                            prev.local_vel - (local[1] - local[0]), h0, h1)
+            height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
+                                              np.array(prev.height_vel - (height[1] - height[0])), h0, h1)
+            vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])
         root = np.empty((n, 3))
         pos = self._root_pos.copy()
         for i in range(n):
@@ -304,5 +335,6 @@ class Choreographer:
         mask = self._beat_masks(seg, kk, a)[0]
         beats = np.flatnonzero(mask)
         last = int(beats[-1]) if beats.size else -n
-        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]))
+        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]),
+                             local[-1] - local[-2], float(height[-1] - height[-2]))
         return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand, p.copy())

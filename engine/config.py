@@ -106,7 +106,7 @@ class EngineConfig:
     lambda_t: float = 2.0  # transition L_T (eq. 7), metres over all joints
     lambda_cs: float = 1.0  # selection, eq. (1) style distance
     lambda_b: float = 0.1  # selection, eq. (1) beat-count term
-    blend_frames: int = 6  # linear cross-fade after a switch of segment
+    inertia_s: float = 0.3  # after a switch, the pose and velocity offset to the old motion decays over this time
     root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
     # the tempo target (engine/beattrack.py): see TEMPO_TARGETS
     tempo_target: str = "fused"
@@ -123,5 +123,5 @@ class EngineConfig:
             raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.k < 1:
             raise ConfigError("k must be at least 1")
-        if self.blend_frames < 0:
-            raise ConfigError("blend_frames must be >= 0")
+        if not 0.0 <= self.inertia_s <= 1.0:
+            raise ConfigError("inertia_s must be within 0..1 s (one node)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 from collections.abc import Callable, Sequence
@@ -9,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_motion
 from .config import RATES, Rates
 from .errors import InputError
 from .features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
@@ -16,7 +18,7 @@ from .skeleton import Skeleton
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: floor at y = 0, glitches repaired or their clips left out, cleaning report
 DEFAULT_BEAT_CONFIG = MotionBeatConfig()
 
 
@@ -27,6 +29,7 @@ class Performance:
     joints: (T, J, 3) metres, y up, relative to the root trajectory.
     root: (T, 3) metres, y up, the root trajectory.
     audio: (N,) float32 mono at rates.sample_rate, sample 0 at motion frame 0, or None.
+    cleaning: what :func:`clean_performance` did (None: taken as recorded).
     """
 
     name: str
@@ -37,6 +40,7 @@ class Performance:
     genre: str | None
     source: str
     credit: str
+    cleaning: CleanReport | None = None
 
     @property
     def n_frames(self) -> int:
@@ -56,7 +60,8 @@ class Library:
       mel[p]: (T_p * 3, 96) float32 dB or None; onset[p]: (T_p * 3,) float32 or None;
       music_beats[p]: (B,) seconds; motion_beats[p]: (B',) frame indices.
     Clips: clip_perf (C,) int, clip_start (C,) int seconds, clip_mid_beats (C,) int (motion beats in
-    the middle 4 s), clip_has_music (C,) bool.
+    the middle 4 s), clip_has_music (C,) bool. cleaning: per performance name, what import cleaning did
+    (floor, repairs) and how many clips the build left out for impossible motion.
     """
 
     skeleton: Skeleton
@@ -76,6 +81,7 @@ class Library:
     clip_start: np.ndarray
     clip_mid_beats: np.ndarray
     beat_config: MotionBeatConfig = field(default_factory=MotionBeatConfig)
+    cleaning: dict[str, CleanReport] = field(default_factory=dict)
 
     # ------------------------------------------------------------------ views
     @property
@@ -139,7 +145,7 @@ class Library:
         return np.concatenate(self.root).astype(np.float32, copy=False)[self._clip_frame_index()]
 
     def fingerprint(self) -> str:
-        """Short hash of the library's content (names, clip index and motion), for checkpoints."""
+        """Short hash of the library's content (names, clip index, motion and root), for checkpoints and caches."""
         h = hashlib.sha256()
         h.update(f"features-v{FEATURES_VERSION}|".encode())
         h.update("|".join(self.names).encode())
@@ -147,6 +153,8 @@ class Library:
         h.update(self.clip_start.tobytes())
         for j in self.joints:
             h.update(np.ascontiguousarray(j[::97]).astype(np.float16).tobytes())
+        for r in self.root:
+            h.update(np.ascontiguousarray(r[::97]).astype(np.float16).tobytes())
         return h.hexdigest()[:16]
 
 
@@ -157,6 +165,27 @@ def clip_starts(n_frames: int, rates: Rates = RATES) -> np.ndarray:
     if last < 0:
         return np.zeros(0, np.int64)
     return np.arange(0, last + 1, rates.clip_stride_seconds, dtype=np.int64)
+
+
+def clean_performance(perf: Performance, rates: Rates = RATES, cfg: CleanConfig = DEFAULT_CLEAN) -> Performance:
+    """The performance on one floor (y = 0) with its short glitches repaired (engine.cleaning); a copy
+    whose ``cleaning`` reports what was done and which frames are impossible motion left as recorded.
+    Every importer ends with this."""
+    joints, root, report = clean_motion(perf.joints, perf.root, rates.motion_fps, cfg)
+    log.info("%s: floor %+.3f m (%+.3f..%+.3f), %d frames repaired, %d frames of impossible motion",
+             perf.name, report.floor_offset_m, report.floor_min_m, report.floor_max_m, report.frames_repaired,
+             report.bad_frames)
+    return dataclasses.replace(perf, joints=joints, root=root, cleaning=report)
+
+
+def clean_clip_starts(starts: np.ndarray, bad: np.ndarray, rates: Rates = RATES) -> np.ndarray:
+    """The clip starts (seconds) whose 8-s clip holds no bad frame; bad: (T,) bool per motion frame."""
+    if starts.size == 0 or not bad.any():
+        return starts
+    cum = np.concatenate([[0], np.cumsum(bad)])
+    lo = starts * rates.motion_fps
+    hi = np.minimum(lo + rates.clip_frames, bad.shape[0])
+    return starts[cum[hi] - cum[lo] == 0]
 
 
 def check_performance(perf: Performance, rates: Rates = RATES) -> None:
@@ -184,7 +213,8 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
     """Cut performances into clips and precompute their features.
 
     All performances must share one skeleton. A performance shorter than one clip is skipped with
-    a warning; InputError if none is left.
+    a warning; InputError if none is left. Clips holding a frame that the performance's cleaning report
+    marks as impossible motion are left out (the performance is kept, for its other clips).
     """
     if not perfs:
         raise InputError("no performances to build a library from")
@@ -213,6 +243,13 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
         # keep whole seconds only, so mel and motion cover the same span exactly
         n_sec = perf.n_frames // rates.motion_fps
         t = n_sec * rates.motion_fps
+        if perf.cleaning is not None:
+            kept = clean_clip_starts(starts, perf.cleaning.bad_mask(perf.n_frames)[:t], rates)
+            if kept.size < starts.size:
+                log.warning("%s: %d of %d clips left out (impossible motion in %d frames)", perf.name,
+                            starts.size - kept.size, starts.size, perf.cleaning.bad_frames)
+            lib.cleaning[perf.name] = dataclasses.replace(perf.cleaning, clips_left_out=int(starts.size - kept.size))
+            starts = kept
         joints = perf.joints[:t].astype(np.float32)
         root = perf.root[:t].astype(np.float32)
         mel = onset = None
@@ -244,8 +281,8 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
         cb.append(np.searchsorted(dbeats, hi) - np.searchsorted(dbeats, lo))
     if progress:
         progress(len(perfs), len(perfs), "done")
-    if not cp:
-        raise InputError("no performance is long enough for one clip")
+    if not cp or not sum(c.size for c in cp):
+        raise InputError("no performance is long enough for one clip (of clean motion)")
     lib.clip_perf = np.concatenate(cp)
     lib.clip_start = np.concatenate(cs)
     lib.clip_mid_beats = np.concatenate(cb).astype(np.int64)

@@ -34,7 +34,25 @@ def _cmd_library_build(args: argparse.Namespace) -> int:
     s = library_summary(lib)
     print(f"wrote {out}: {s['performances']} performances, {s['clips']} clips, {s['minutes']} min, "
           f"genres {s['genres']}")
+    c = s["cleaning"]
+    print(f"cleaned {c['performances_cleaned']} performances: floor put at y = 0, {c['frames_repaired']} frames "
+          f"repaired, {c['clips_left_out']} clips left out for impossible motion ({c['bad_frames']} frames)")
     return 0
+
+
+def _print_cleaning(c: dict) -> None:
+    """The cleaning lines of `library info`: totals, then one line per performance."""
+    print(f"cleaning    {c['performances_cleaned']} of {len(c['per_performance'])} performances cleaned at import: "
+          f"{c['frames_repaired']} frames repaired, {c['clips_left_out']} clips left out "
+          f"({c['bad_frames']} frames of impossible motion)")
+    width = max([len("performance")] + [len(n) for n in c["per_performance"]])
+    print(f"  {'performance':<{width}}  floor offset (min..max) m  repaired  impossible  clips left out")
+    for name, r in c["per_performance"].items():
+        if r is None:
+            print(f"  {name:<{width}}  not cleaned (taken as recorded)")
+            continue
+        print(f"  {name:<{width}}  {r['floor_offset_m']:+.3f} ({r['floor_min_m']:+.3f}..{r['floor_max_m']:+.3f})"
+              f"     {r['frames_repaired']:>8}  {r['bad_frames']:>10}  {r['clips_left_out']:>14}")
 
 
 def _cmd_library_info(args: argparse.Namespace) -> int:
@@ -60,6 +78,7 @@ def _cmd_library_info(args: argparse.Namespace) -> int:
     print(f"fingerprint {s['fingerprint']}")
     for c in s["credits"]:
         print(f"credit      {c}")
+    _print_cleaning(s["cleaning"])
     return 0
 
 

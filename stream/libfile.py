@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from engine.cleaning import CleanReport
 from engine.config import Rates
 from engine.errors import ChoreoError, ConfigError, LibraryFormatError
 from engine.features import DB_MAX, DB_MIN, MotionBeatConfig
@@ -54,7 +55,8 @@ def library_to_bytes(lib: Library) -> bytes:
         "mel_quantization": {"dtype": "uint8", "db_min": DB_MIN, "db_max": DB_MAX},
         "performances": [
             {"name": n, "genre": g, "source": s, "credit": c, "frames": int(j.shape[0]),
-             "tempo_bpm": t, "has_music": h}
+             "tempo_bpm": t, "has_music": h,
+             "cleaning": lib.cleaning[n].to_dict() if n in lib.cleaning else None}
             for n, g, s, c, j, t, h in zip(lib.names, lib.genres, lib.sources, lib.credits, lib.joints,
                                            lib.tempo, has_music, strict=True)
         ],
@@ -153,6 +155,7 @@ def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where:
             clip_perf=a["clip_perf"].astype(np.int64), clip_start=a["clip_start"].astype(np.int64),
             clip_mid_beats=a["clip_mid_beats"].astype(np.int64),
             beat_config=MotionBeatConfig(**header["beat_config"]),
+            cleaning={q["name"]: CleanReport.from_dict(q["cleaning"]) for q in perfs if q.get("cleaning")},
         )
     except LibraryFormatError:
         raise
@@ -180,4 +183,25 @@ def library_summary(lib: Library, header: dict[str, Any] | None = None) -> dict[
         "motion_beats": asdict(lib.beat_config),
         "credits": sorted(set(lib.credits)),
         "fingerprint": lib.fingerprint(),
+        "cleaning": cleaning_summary(lib),
+    }
+
+
+def cleaning_summary(lib: Library) -> dict[str, Any]:
+    """What import cleaning did, per performance (floor offset, frames repaired, impossible frames left
+    as recorded, clips left out) and in total; performances without a report are listed as not cleaned."""
+    per: dict[str, Any] = {}
+    for n in lib.names:
+        r = lib.cleaning.get(n)
+        per[n] = None if r is None else {
+            "floor_offset_m": round(r.floor_offset_m, 4), "floor_min_m": round(r.floor_min_m, 4),
+            "floor_max_m": round(r.floor_max_m, 4), "frames_repaired": r.frames_repaired,
+            "bad_frames": r.bad_frames, "clips_left_out": r.clips_left_out}
+    done = [r for r in per.values() if r is not None]
+    return {
+        "performances_cleaned": len(done),
+        "frames_repaired": sum(r["frames_repaired"] for r in done),
+        "bad_frames": sum(r["bad_frames"] for r in done),
+        "clips_left_out": sum(r["clips_left_out"] for r in done),
+        "per_performance": per,
     }

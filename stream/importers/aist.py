@@ -18,6 +18,8 @@ feet and hands, rigid bones and exact BVH export, where COCO-17 has none of thes
 without a file of the chosen kind are skipped with a warning. The skeletons are engine.smpl's
 SMPL_SKELETON ('smpl-24') and COCO_PELVIS_SKELETON ('coco-17+pelvis'; the hip midpoint added as
 root). Both are y up, metres, resampled from 60 fps to RATES.motion_fps.
+Every sequence is cleaned as all imports are (engine.library.clean_performance: floor at y = 0 from
+the foot contacts, short glitches repaired, impossible motion marked so that its clips are left out).
 
 The files are Python pickles. Unpickling runs code named by the file, so use this importer only on
 data from a trusted source (the published AIST++ annotations). As a second guard the unpickler
@@ -37,7 +39,7 @@ import numpy as np
 
 from engine.config import RATES
 from engine.errors import InputError
-from engine.library import Performance, check_performance
+from engine.library import Performance, check_performance, clean_performance
 from engine.resample import resample_motion
 from engine.skeleton import Skeleton
 from engine.smpl import COCO_PELVIS_SKELETON, SMPL_SKELETON, coco17_with_pelvis, smpl_forward_kinematics
@@ -194,7 +196,7 @@ def read_sequence(root: Path, name: str, representation: str) -> Performance:
         check_performance(perf)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from exc
-    return perf
+    return clean_performance(perf)
 
 
 def import_aist(root: Path, representation: str = "auto") -> Iterator[Performance]:

@@ -10,6 +10,8 @@ are turned by (x, y, z) -> (x, z, -y). End Sites are dropped. The root trajector
 world position and joints are world minus root, resampled to RATES.motion_fps. Music: a same-stem
 .wav/.ogg/.mp3/.flac beside the file, sample 0 at frame 0 (the motion is cut if the music is shorter).
 Credit: CMU's line for files with 'cmu' in their path, else 'BVH file <name>'.
+Cleaning: as every import (engine.library.clean_performance): floor at y = 0 from the foot
+contacts, short glitches repaired, impossible motion marked so that its clips are left out.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 from engine.bvh import BvhData, bvh_skeleton, forward_kinematics, parse_bvh
 from engine.config import RATES
 from engine.errors import InputError
-from engine.library import Performance, check_performance
+from engine.library import Performance, check_performance, clean_performance
 from engine.resample import resample_motion
 
 from ..audio_io import load_audio
@@ -150,7 +152,7 @@ def read_bvh_performance(path: Path, scale: float | None = None, up: str | None 
         raise InputError(f"{path}: {exc}") from exc
     log.info("%s: %d joints, %.1f s at %g fps -> %d frames, music %s", path, skel.n_joints,
              (bvh.n_frames - 1) / fps, fps, perf.n_frames, music.name if music else "none")
-    return perf
+    return clean_performance(perf)
 
 
 def import_bvh_source(path: Path, scale: float | None = None, up: str | None = None) -> Iterator[Performance]:

@@ -11,7 +11,7 @@ import numpy as np
 
 from engine.config import RATES
 from engine.errors import InputError
-from engine.library import Performance, check_performance
+from engine.library import Performance, check_performance, clean_performance
 from engine.resample import resample_motion
 from engine.skeleton import DWM_SKELETON, DWM_SOURCE_INDEX
 
@@ -36,7 +36,9 @@ def _genre(name: str) -> str | None:
 
 
 def read_performance(d: Path) -> Performance:
-    """One DANCE_<G>_<n> folder -> Performance at 20 fps, metres, audio aligned to frame 0."""
+    """One DANCE_<G>_<n> folder -> Performance at 20 fps, metres, audio aligned to frame 0, cleaned
+    (engine.library.clean_performance: the floor, which drifts up to 0.5 m within these recordings, put
+    at y = 0; short glitches repaired; impossible motion marked so that its clips are left out)."""
     skel_path, cfg_path = d / "skeletons.json", d / "config.json"
     audio_path = next((d / n for n in AUDIO_NAMES if (d / n).is_file()), None)
     if audio_path is None:
@@ -73,7 +75,7 @@ def read_performance(d: Path) -> Performance:
         check_performance(perf)  # the motion was checked above: what is left to fail is the audio
     except InputError as exc:
         raise InputError(f"{audio_path}: {exc}") from exc
-    return perf
+    return clean_performance(perf)
 
 
 def import_dwm(src: Path) -> Iterator[Performance]:

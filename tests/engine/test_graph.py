@@ -317,24 +317,85 @@ def test_root_decays_towards_the_origin() -> None:
     assert x_near[-1] == pytest.approx(bound, rel=0.02)
 
 
-def test_root_height_is_blended_at_a_switch() -> None:
+def test_root_height_is_continuous_at_a_switch() -> None:
     """Two clips with the same pose whose roots are recorded at different heights (0.9 m and 0.6 m):
     a switch between them must not move the whole body 30 cm in one frame; like the joints, the
-    root height should be cross-faded over blend_frames."""
+    root height is inertialized: it continues the old height (and its rate) at the switch and reaches
+    the new clip's height after inertia_s, never faster than the Hermite decay's steepest step."""
     style = np.zeros((2, STYLE_DIM), np.float32)
     style[0, 0] = style[1, 1] = 5.0
     ix = hand_index(n_clips=2, style=style, root_height=np.array([0.9, 0.6]), same_pose=True)
-    chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, blend_frames=6)
+    chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=0.3)
     nodes = [chor.step(window(style[0])), chor.step(window(style[1])), chor.step(window(style[1]))]
     assert [n.clip for n in nodes] == [0, 1, 1]
     world = np.concatenate([n.world for n in nodes])
+    root_y = np.concatenate([n.root for n in nodes])[:, 1]
+    b = round(0.3 * FPS)
+    assert root_y[FPS] == pytest.approx(0.9, abs=1e-6)  # the old height, still (its rate was 0)
+    np.testing.assert_allclose(root_y[FPS + b:], 0.6, atol=1e-6)  # the new clip's height from inertia_s on
     step_y = np.abs(np.diff(world[:, :, 1], axis=0)).max()
-    # the clip's own vertical joint motion (pure clip-1 frames) plus one blend step of the 0.3 m drop
+    # the clip's own vertical joint motion (pure clip-1 frames), the steepest step of the 0.3 m decay
+    # (1.5 x0 / b) and the decay of the joints' own offset at the switch (the old motion carried on one
+    # frame: 2 cm here, the two clips being at other phases of the same motion)
     own = np.abs(np.diff(nodes[2].world[:, :, 1], axis=0)).max()
-    assert step_y <= own + 0.3 / (6 + 1) + 1e-6, f"the body drops {step_y:.3f} m in one frame at the switch"
-    hard = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, blend_frames=0)
+    assert step_y <= own + 0.3 * 1.5 / b + 0.02, f"the body drops {step_y:.3f} m in one frame at the switch"
+    hard = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=0.0)
     unblended = np.concatenate([hard.step(window(style[0])).world, hard.step(window(style[1])).world])
-    assert np.abs(np.diff(unblended[:, :, 1], axis=0)).max() > 0.25  # the drop the blend removes
+    assert np.abs(np.diff(unblended[:, :, 1], axis=0)).max() > 0.25  # the drop the inertialization removes
+
+
+def test_inertial_weights() -> None:
+    """The Hermite decay: full offset and no rate at frame 0, rate ~1 per frame from the velocity
+    term, value and slope 0 at frame b and nothing after; b = 0 is a hard switch."""
+    from engine.choreographer import inertial_weights
+
+    h0, h1 = inertial_weights(FPS, 6)
+    assert h0[0] == 1.0 and h1[0] == 0.0
+    assert h1[1] - h1[0] == pytest.approx(1 - 2 / 6 + 1 / 36)  # d/di of h1 at 0 is 1
+    assert (np.diff(h0[:7]) <= 0).all() and (h1[:6] >= 0).all()
+    assert (h0[6:] == 0).all() and (h1[6:] == 0).all()
+    assert h0[5] < 0.08 and h1[5] < 0.15  # reaching 0 with zero slope
+    h0, h1 = inertial_weights(FPS, 0)
+    assert not h0.any() and not h1.any()
+    h0, _ = inertial_weights(FPS, 50)  # at most one node
+    assert h0[-1] > 0 and h0.shape == (FPS,)
+
+
+def test_inertialization_keeps_pose_and_velocity_continuous_at_a_switch() -> None:
+    """A switch between two moving clips: the first frame after it continues the old motion (its
+    offset from the previous frame is the old motion's last step), the step after that is still that
+    velocity (up to the motions' own acceleration), the offset to the new clip is gone after
+    inertia_s (the output is then the new clip, as after a hard switch), and the root's horizontal
+    step and height go on without a jump."""
+    style = np.zeros((2, STYLE_DIM), np.float32)
+    style[0, 0] = style[1, 1] = 5.0
+    ix = hand_index(n_clips=2, style=style, root_speed=0.02, root_height=np.array([0.9, 0.7]), seed=3)
+    runs = {}
+    for s in (0.0, 0.3):
+        chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=s, root_tau_s=0.0)
+        runs[s] = [chor.step(window(style[0])), chor.step(window(style[1])), chor.step(window(style[1]))]
+    hard, soft = runs[0.0], runs[0.3]
+    assert [n.clip for n in soft] == [0, 1, 1] == [n.clip for n in hard]
+    local = np.concatenate([n.local for n in soft])
+    v_prev = local[FPS - 1] - local[FPS - 2]
+    np.testing.assert_allclose(local[FPS] - local[FPS - 1], v_prev, atol=1e-9)
+    hard_local = np.concatenate([n.local for n in hard])
+    pop = np.abs(hard_local[FPS] - local[FPS - 1] - v_prev).max()  # what a hard switch changes in one frame
+    assert pop > 0.2
+    # the velocity goes on: its change into the second frame is a small part of the pop (the offset's
+    # own decay over 6 frames must move it some), and no larger than the clips' own acceleration allows
+    acc = np.abs(np.diff(ix.joints.astype(np.float64), n=2, axis=1)).max()
+    dv = np.abs(local[FPS + 1] - local[FPS] - v_prev).max()
+    assert dv < 0.25 * pop and dv < 2 * acc
+    b = round(0.3 * FPS)
+    np.testing.assert_allclose(local[FPS + b:], hard_local[FPS + b:], atol=1e-9)
+    assert np.abs(local[FPS + b - 1] - hard_local[FPS + b - 1]).max() < 0.1 * np.abs(local[FPS] - hard_local[FPS]).max()
+    root = np.concatenate([n.root for n in soft])
+    steps = np.diff(root, axis=0)
+    np.testing.assert_allclose(steps[FPS - 1, [0, 2]], steps[FPS - 2, [0, 2]], atol=1e-9)  # horizontal: no jump
+    assert root[FPS, 1] == pytest.approx(0.9, abs=1e-6)  # height: the old one, continued (its rate was 0)
+    assert np.abs(np.diff(root[:, 1])).max() <= 0.2 * 1.5 / b + 1e-6  # the 0.2 m step spread over inertia_s
+    np.testing.assert_allclose(root[FPS + b:, 1], 0.7, atol=1e-6)
 
 
 @pytest.mark.parametrize("slope,start", [(0.5, 40), (2.0, 0)])
@@ -376,27 +437,32 @@ def switch_frames(nodes: list[Node]) -> list[int]:
             if (n.segment_t, n.clip) != (p.segment_t, p.clip)]
 
 
-def test_blending_reduces_the_jump_at_a_switch(tiny_index, random_models, mel30) -> None:
+def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, mel30) -> None:
+    """Real motion, 30 s with switches: with inertialization every joint moves into a switch frame by
+    its step into the frame before (no change of velocity: the second difference is 0), where a hard
+    switch changes it by the pose difference; after inertia_s the two runs are the same motion."""
     runs = {}
-    for b in (0, EngineConfig.blend_frames):
-        chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, blend_frames=b, lambda_s=0.2))
-        runs[b] = dance_offline(chor, mel30, 30.0)
-    hard, soft = runs[0], runs[EngineConfig.blend_frames]
-    # blending changes neither the choice of nodes nor their last frames
+    for s in (0.0, EngineConfig.inertia_s):
+        chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, inertia_s=s, lambda_s=0.2))
+        runs[s] = dance_offline(chor, mel30, 30.0)
+    hard, soft = runs[0.0], runs[EngineConfig.inertia_s]
+    blend = round(EngineConfig.inertia_s * FPS)
+    # inertialization changes neither the choice of nodes nor their last frames
     assert [(n.segment_t, n.clip) for n in hard.nodes] == [(n.segment_t, n.clip) for n in soft.nodes]
     sw = switch_frames(hard.nodes)
     assert len(sw) >= 2, "the run needs switches to test blending"
 
-    def jumps(world: np.ndarray) -> np.ndarray:  # largest joint move into each switch frame
-        return np.array([np.linalg.norm(world[f] - world[f - 1], axis=1).max() for f in sw])
+    def pops(world: np.ndarray) -> np.ndarray:  # largest change of a joint's velocity into each switch frame
+        w = world.astype(np.float64)
+        return np.array([np.linalg.norm(w[f] - 2 * w[f - 1] + w[f - 2], axis=1).max() for f in sw])
 
-    j_hard, j_soft = jumps(hard.world), jumps(soft.world)
-    assert j_soft.max() < j_hard.max()
-    assert (j_soft <= j_hard + 1e-6).mean() >= 0.75
+    p_hard, p_soft = pops(hard.world), pops(soft.world)
+    assert p_soft.max() < 1e-3, p_soft  # (the root's decay to the origin, root_tau_s, bends its path a little)
+    assert np.median(p_hard) > 0.05  # the pops a hard switch makes: the test sees them
     # away from the switches the two runs are the same motion
     far = np.ones(hard.world.shape[0], bool)
     for f in sw:
-        far[f: f + EngineConfig.blend_frames] = False
+        far[f: f + blend] = False
     np.testing.assert_allclose(soft.world[far] - soft.root[far, None], hard.world[far] - hard.root[far, None],
                                atol=1e-5)
 

@@ -9,10 +9,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from engine.cleaning import floor_curve
 from engine.config import RATES
 from engine.errors import InputError
 from engine.features import motion_beats
-from engine.library import Performance, build_library, check_performance, clip_starts
+from engine.library import Performance, build_library, check_performance, clean_clip_starts, clean_performance, clip_starts
 from engine.skeleton import Skeleton
 
 FPS = RATES.motion_fps
@@ -214,3 +215,48 @@ def test_motion_beats_use_world_positions(built):
     _, lib = built
     world = lib.joints[0] + lib.root[0][:, None, :]
     np.testing.assert_array_equal(lib.motion_beats[0], motion_beats(world, FPS, lib.beat_config))
+
+
+# ------------------------------------------------------------------ cleaning at import, clips left out
+
+
+def test_clean_performance_levels_the_floor_and_reports_it():
+    p = perf("floating", 12.0, audio_extra_s=None)
+    lowest = (p.joints + p.root[:, None, :])[:, :, 1].min(axis=1)
+    q = clean_performance(p)
+    assert p.cleaning is None and q.cleaning is not None  # a copy; the original is left alone
+    np.testing.assert_array_equal(q.joints, p.joints)  # nothing to repair in smooth synthetic motion
+    assert q.cleaning.frames_repaired == 0 and q.cleaning.bad_spans == ()
+    shift = p.root[:, 1] - q.root[:, 1]  # the floor under every frame, taken off the root height only
+    np.testing.assert_allclose(shift, floor_curve(p.world(), FPS)[0], atol=1e-9)
+    np.testing.assert_array_equal(q.root[:, [0, 2]], p.root[:, [0, 2]])
+    assert q.cleaning.floor_offset_m == pytest.approx(shift.mean())
+    assert (q.cleaning.floor_min_m, q.cleaning.floor_max_m) == pytest.approx((shift.min(), shift.max()))
+    assert np.abs(np.median((q.joints + q.root[:, None, :])[:, :, 1].min(axis=1))) < np.abs(np.median(lowest))
+
+
+def test_clips_with_impossible_motion_are_left_out_and_reported():
+    """A 30-s performance whose root teleports between frames 299 and 300: the 9 clips that hold one
+    of them (starts 7..15 s) are left out, the other 14 kept; the report says so."""
+    p = perf("teleport", 30.0, audio_extra_s=None)
+    p.root = p.root.copy()
+    p.root[300:, 0] += 2.0
+    q = clean_performance(p)
+    assert q.cleaning is not None and q.cleaning.bad_spans == ((299, 301),)
+    lib = build_library([q, perf("clean", 9.0, audio_extra_s=None, seed=3)])
+    kept = lib.clip_start[lib.clip_perf == 0].tolist()
+    assert kept == [s for s in range(23) if not 7 <= s <= 15]
+    assert lib.cleaning["teleport"].clips_left_out == 9 and lib.cleaning["teleport"].bad_frames == 2
+    assert "clean" not in lib.cleaning  # built from a Performance that was never cleaned: no report
+    starts = np.arange(23)
+    bad = q.cleaning.bad_mask(600)
+    np.testing.assert_array_equal(clean_clip_starts(starts, bad), kept)
+    np.testing.assert_array_equal(clean_clip_starts(starts, np.zeros(600, bool)), starts)
+
+
+def test_a_performance_with_no_clean_clip_is_an_input_error_when_alone():
+    p = perf("all_bad", 8.0, audio_extra_s=None)
+    p.root = p.root.copy()
+    p.root[80:, 0] += 2.0
+    with pytest.raises(InputError, match="no performance is long enough for one clip"):
+        build_library([clean_performance(p)])

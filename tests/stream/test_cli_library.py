@@ -25,6 +25,14 @@ def test_info_prints_counts_and_genres(small_library, small_library_path: Path, 
     assert "audio 24000 Hz, mel 96 bands at 60 fps (hop 400), motion 20 fps" in out
     assert f"fingerprint {small_library.fingerprint()}" in out
     assert "credit      Dance with Melody" in out
+    # what cleaning did, per performance: floor offset, frames repaired, impossible frames, clips left out
+    assert "cleaning    3 of 3 performances cleaned at import: " in out
+    for name in small_library.names:
+        r = small_library.cleaning[name]
+        line = next(x for x in out.splitlines() if x.strip().startswith(name))
+        off, lo, hi = (round(v, 4) for v in (r.floor_offset_m, r.floor_min_m, r.floor_max_m))
+        assert f"{off:+.3f} ({lo:+.3f}..{hi:+.3f})" in line
+        assert line.split()[-3:] == [str(r.frames_repaired), str(r.bad_frames), str(r.clips_left_out)]
 
 
 def test_info_json(small_library, small_library_path: Path, capsys):
@@ -35,6 +43,9 @@ def test_info_json(small_library, small_library_path: Path, capsys):
                            for g in ("waltz", "rumba", "cha-cha")}
     assert s["skeleton"]["joints"] == 21 and s["rates"]["mel_fps"] == 60
     assert s["path"] == str(small_library_path)
+    per = s["cleaning"]["per_performance"]
+    assert set(per) == set(small_library.names)
+    assert all(r["floor_offset_m"] == round(small_library.cleaning[n].floor_offset_m, 4) for n, r in per.items())
 
 
 def test_info_on_a_missing_library_is_one_line(tmp_path: Path, capsys, monkeypatch):
@@ -57,6 +68,7 @@ def test_build_then_info(dwm_dir: Callable[[str], Path], tmp_path: Path, capsys)
     assert main(["library", "build", str(dwm_dir("DANCE_W_24")), "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     assert f"wrote {out}: 1 performances, " in printed and "waltz" in printed
+    assert "cleaned 1 performances: floor put at y = 0, " in printed
     lib = load_library(out)
     assert lib.names == ["DANCE_W_24"] and lib.n_clips == 38 - 8 + 1
     assert main(["library", "info", "--library", str(out), "--json"]) == 0

@@ -74,6 +74,12 @@ def test_real_performances_import(small_library_performances, dwm_dir: Callable[
         assert perf.audio is not None and perf.audio.dtype == np.float32
         assert perf.audio.shape[0] >= perf.n_frames / RATES.motion_fps * RATES.sample_rate
         assert 0.01 < np.sqrt(np.mean(perf.audio ** 2)) < 1.0
+        # cleaned at import: the floor (which drifts 0.1-0.2 m in these three takes) at y = 0 throughout
+        assert perf.cleaning is not None and perf.cleaning.bad_spans == ()
+        low = w[:, :, 1].min(axis=1)
+        per_second = low[: low.size // 20 * 20].reshape(-1, 20).min(axis=1)
+        assert abs(np.median(low)) < 0.03 and np.percentile(per_second, 95) - np.percentile(per_second, 5) < 0.08
+        assert perf.cleaning.floor_max_m - perf.cleaning.floor_min_m > 0.1  # the drift that was taken out
 
 
 def test_detect_and_import_a_folder_of_performances(copy_of: Callable[..., Path]):

@@ -79,8 +79,10 @@ def test_smpl_motions_import_in_metres_at_20_fps_with_music(tmp_path: Path) -> N
     (p,) = list(import_source(root))
     assert p.skeleton == SMPL_SKELETON and p.name == SEQ and p.genre == "breaking" and p.source == "aist++"
     assert p.joints.shape == (41, 24, 3) and p.root.shape == (41, 3)
-    # root = smpl_trans / smpl_scaling, resampled: frame k is at k / 20 s
-    np.testing.assert_allclose(p.root, _trajectory_m(T)[::3], atol=1e-9)
+    # root = smpl_trans / smpl_scaling, resampled: frame k is at k / 20 s; its height put on the floor
+    # (engine.cleaning): the still body's lowest joint at y = 0
+    np.testing.assert_allclose(p.root[:, [0, 2]], _trajectory_m(T)[::3][:, [0, 2]], atol=1e-9)
+    np.testing.assert_allclose(p.world()[:, :, 1].min(axis=1), 0.0, atol=1e-9)
     # zero pose: joints sit at the summed rest offsets (metres, y up)
     sk = SMPL_SKELETON
     ankle = SMPL_OFFSETS[[1, 4, 7]].sum(0)
@@ -101,7 +103,8 @@ def test_keypoints_import_uses_optimised_keypoints_and_another_skeleton(tmp_path
     np.testing.assert_allclose(p.joints[:, : 17], np.broadcast_to(kp - pelvis, (41, 17, 3)), atol=1e-9)
     np.testing.assert_allclose(p.joints[:, sk.root], 0.0, atol=1e-12)
     np.testing.assert_allclose(p.root[:, 0], np.arange(41) * 0.6 / 20, atol=1e-9)  # 0.6 m/s, metres
-    assert p.world()[:, sk.index("nose"), 1].min() > 1.6  # y up, metres
+    # y up, metres: the nose 1.57 m above the ankles, which stand on the floor (y = 0, engine.cleaning)
+    np.testing.assert_allclose(p.world()[:, sk.index("nose"), 1], (kp[0, 1] - kp[15, 1]), atol=1e-9)
 
 
 def test_representation_choice_with_both_present(tmp_path: Path) -> None:
@@ -192,4 +195,5 @@ def test_pickles_written_by_numpy_1_load(tmp_path: Path) -> None:
     assert b"numpy.core.multiarray" in raw
     f.write_bytes(raw)
     (p,) = list(import_aist(root))
-    np.testing.assert_allclose(p.root, _trajectory_m(T)[::3], atol=1e-9)
+    np.testing.assert_allclose(p.root[:, [0, 2]], _trajectory_m(T)[::3][:, [0, 2]], atol=1e-9)
+    np.testing.assert_allclose(p.world()[:, :, 1].min(axis=1), 0.0, atol=1e-9)

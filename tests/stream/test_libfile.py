@@ -118,6 +118,25 @@ def test_summary(small_library: Library):
     json.dumps(s)  # plain JSON
 
 
+def test_round_trip_keeps_the_cleaning_reports(small_library: Library, loaded: Library):
+    """The importer cleaned every performance (floor, repairs); the file keeps each report."""
+    assert set(small_library.cleaning) == set(small_library.names)
+    assert loaded.cleaning == small_library.cleaning
+    for name in small_library.names:
+        r = small_library.cleaning[name]
+        assert 0.0 < r.floor_offset_m < 0.5 and r.floor_min_m <= r.floor_offset_m <= r.floor_max_m
+        assert r.clips_left_out == 0  # these three take no clip out
+
+
+def test_summary_reports_the_cleaning(small_library: Library):
+    c = library_summary(small_library)["cleaning"]
+    assert c["performances_cleaned"] == 3 and set(c["per_performance"]) == set(small_library.names)
+    for name, r in c["per_performance"].items():
+        assert r["floor_offset_m"] == round(small_library.cleaning[name].floor_offset_m, 4)
+        assert r["frames_repaired"] == small_library.cleaning[name].frames_repaired
+    assert c["clips_left_out"] == sum(r["clips_left_out"] for r in c["per_performance"].values())
+
+
 # ------------------------------------------------------------------ atomic save
 
 
@@ -247,6 +266,20 @@ def test_wrong_version(tiny_library: Library, tmp_path: Path):
     p = write_npz(tmp_path / "future.npz", {**header, "version": FORMAT_VERSION + 1}, arrays)
     with pytest.raises(LibraryFormatError, match=rf"version {FORMAT_VERSION + 1}.*reads {FORMAT_VERSION}.*rebuild"):
         load_library(p)
+
+
+def test_version_1_files_are_refused_and_the_current_version_read(tiny_library: Library, tmp_path: Path):
+    """Version 2 put the floor at y = 0 and left impossible motion out: a version-1 file (the
+    library before that) must be rebuilt, not read as if it were clean."""
+    assert FORMAT_VERSION == 2
+    header, arrays = arrays_of(tiny_library)
+    old = {**header, "version": 1, "performances": [{k: v for k, v in q.items() if k != "cleaning"}
+                                                      for q in header["performances"]]}
+    with pytest.raises(LibraryFormatError, match=r"old.npz: library format version 1, this build reads 2; "
+                                                 r"rebuild it with `choreograph library build`"):
+        load_library(write_npz(tmp_path / "old.npz", old, arrays))
+    back = load_library(write_npz(tmp_path / "current.npz", header, arrays))
+    assert back.names == tiny_library.names and back.n_clips == tiny_library.n_clips
 
 
 @pytest.mark.parametrize("damage", ["missing_array", "short_joints", "short_mel", "clip_past_end", "bad_skeleton",
