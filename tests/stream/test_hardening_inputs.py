@@ -249,6 +249,7 @@ def test_silence_with_a_dc_offset_is_silent_but_a_change_of_dc_is_heard():
 
 
 # ----------------------------------------------------------------------------- silence and tempo
+@pytest.mark.slow  # minutes of music through the live path
 def test_minutes_of_silence_keep_the_dancer_moving_at_the_default_tempo_then_music_resumes(server_loaded):
     silence, music = 150, clicks(100, 12)
     audio = np.concatenate([np.zeros(silence * SR, np.float32), music])
@@ -264,6 +265,7 @@ def test_minutes_of_silence_keep_the_dancer_moving_at_the_default_tempo_then_mus
     assert beat_period_frames(np.full((8 * 60, 96), -100.0, np.float32)) == 30.0  # 120 bpm: the default
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("latency", [0.0, FULL_LATENCY_S])
 def test_an_abrupt_tempo_change_is_followed_by_the_music_beats(server_loaded, latency):
     audio = np.concatenate([clicks(90, 20, seed=1), clicks(150, 20, seed=2)])

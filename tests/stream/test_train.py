@@ -20,6 +20,7 @@ def trained(small_library_path: Path, tmp_path_factory: pytest.TempPathFactory) 
     return out
 
 
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_quick_training_writes_loadable_models_and_split(trained: Path, small_library):
     b = load_models(trained)
     assert b.skeleton == small_library.skeleton
@@ -29,6 +30,7 @@ def test_quick_training_writes_loadable_models_and_split(trained: Path, small_li
     assert b.meta is not None and b.meta["split"] == split
 
 
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_losses_fall(trained: Path):
     hist = load_models(trained).meta["history"]  # type: ignore[index]
     for stage in ("style", "motion_tempo", "music_tempo"):
@@ -37,6 +39,7 @@ def test_losses_fall(trained: Path):
         assert losses[-1] < losses[0], (stage, losses)
 
 
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_training_is_deterministic_under_a_seed(trained: Path, small_library_path: Path, tmp_path: Path):
     args = ["train", "--quick", "--library", str(small_library_path), "--out", str(tmp_path), "--epochs", "4"]
     assert main(args) == 0
@@ -46,12 +49,14 @@ def test_training_is_deterministic_under_a_seed(trained: Path, small_library_pat
         assert torch.equal(a[k], b[k]), k
 
 
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_rerun_resumes_and_finishes_at_once(trained: Path, small_library_path: Path, capsys):
     args = ["train", "--quick", "--library", str(small_library_path), "--out", str(trained), "--epochs", "4"]
     assert main(args) == 0
     assert "resuming" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_corrupt_and_truncated_checkpoints_give_a_clear_error(trained: Path, tmp_path: Path, capsys):
     for name, data in (("garbage", b"not a checkpoint"), ("truncated", (trained / STYLE_FILE).read_bytes()[:500])):
         d = tmp_path / name
