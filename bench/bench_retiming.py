@@ -86,7 +86,7 @@ def _met(value: float, target: float, kind: str) -> bool | None:
 
 
 def summary(set_name: str, rows: dict[str, dict[str, float]], per_piece: dict[str, list[dict[str, Any]]],
-            baseline: dict[str, Any] | None, seconds: float) -> dict[str, Any]:
+            baseline: dict[str, Any] | None, seconds: float, quick: bool) -> dict[str, Any]:
     """The summary line of one set: its rows and the Done-when checks of the choreograph row."""
     ch = dict(rows.get(WARPED, {}))
     ch["half_or_double_share"] = ch.get("slow_share", math.nan) + ch.get("fast_share", math.nan)
@@ -100,12 +100,18 @@ def summary(set_name: str, rows: dict[str, dict[str, float]], per_piece: dict[st
         worst = (min(vals) if kind == "min" else max(vals)) if vals else math.nan
         checks[name] = {"value": _r(value), "target": target, "kind": kind, "met": _met(value, target, kind),
                         "worst_song": _r(worst)}
+    names = [p["music"] for p in pieces]
+    same = (baseline is not None and sorted(baseline.get("song_names") or []) == sorted(names)
+            and baseline.get("quick") == quick)
     for key in ("fpd", "fmd"):
-        old = (baseline or {}).get(key)
+        old = (baseline or {}).get(key) if same else None
         value = float(ch.get(key, math.nan))
         checks[key] = {"value": _r(value), "baseline": old, "kind": "max",
                        "met": _met(value, float(old), "max") if old is not None else None}
-    return {"bench": "retiming_summary", "set": set_name, "songs": len(pieces), "seconds": round(seconds, 1),
+    if baseline is not None and not same:
+        checks["fpd"]["note"] = checks["fmd"]["note"] = "baseline has other songs or --quick: not compared"
+    return {"bench": "retiming_summary", "set": set_name, "songs": len(pieces), "song_names": names,
+            "quick": quick, "seconds": round(seconds, 1),
             "rows": {v: {k: _r(r.get(k, math.nan)) for k in ROW_KEYS} for v, r in rows.items()},
             "done_when": checks}
 
@@ -115,11 +121,14 @@ def read_baseline(path: str | None) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     if not path:
         return out
-    for line in Path(path).read_text().splitlines():
-        d = json.loads(line)
+    lines = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    for d in lines:
         if d.get("bench") == "retiming_summary":
             row = d["rows"].get(WARPED, {})
-            out[d["set"]] = {"fpd": row.get("fpd"), "fmd": row.get("fmd")}
+            songs = [e for e in lines if e.get("bench") == "retiming" and e.get("set") == d["set"]]
+            out[d["set"]] = {"fpd": row.get("fpd"), "fmd": row.get("fmd"),
+                             "song_names": d.get("song_names", sorted({e["song"] for e in songs})),
+                             "quick": d.get("quick", any(e.get("quick") for e in songs))}
     return out
 
 
@@ -160,8 +169,8 @@ def main() -> int:
             for d in per_piece.get(variant, []):
                 emit(bench="retiming", set=set_name, song=d["music"], variant=variant, k=args.k, seed=args.seed,
                      quick=args.quick, **{k: d.get(k, math.nan) for k in PIECE_KEYS})
-        print(json.dumps(summary(set_name, rows, per_piece, baseline.get(set_name), time.monotonic() - t0)),
-              flush=True)
+        line = summary(set_name, rows, per_piece, baseline.get(set_name), time.monotonic() - t0, args.quick)
+        print(json.dumps(line), flush=True)
     return 0
 
 

@@ -45,7 +45,10 @@ def add_parser(sub: Any) -> None:
                        description="`choreograph eval --music F... [--pairs DWM_DIR]` runs every variant on the "
                                    "same music and prints one table (beat alignment in squared 60-fps frames, BAS, "
                                    "FPD/FMD in m^2 against the library's training dances, FID_k, diversity, the "
-                                   "largest joint jump at node boundaries, run time). `choreograph eval models` "
+                                   "largest joint jump at node boundaries, run time) and a second table of the "
+                                   "dances' character (share of frames at half / double source speed, joint speed "
+                                   "and its CV against no-retempo, floor spread, foot skating, per-frame jumps, beat "
+                                   "RMS over random phase; engine.dance_eval). `choreograph eval models` "
                                    "reports the learned modules on the held-out performances against stand-ins.")
     e.add_argument("what", nargs="?", choices=("dances", "models"), default="dances", help="what to evaluate")
     e.add_argument("--music", nargs="*", default=[], metavar="FILE", help="music files to dance to")
