@@ -20,6 +20,12 @@ with its defaults. The music beats do not depend on the dance, so a small K is t
 runs). The last line times one hop of beat tracking: the tracker (60 frames fed and one window's cue) against
 what each node ran before (librosa's tempo estimate on the last 8 s and its beat tracker on 9 s), medians
 over the same hops of B-Happy, with their ratio.
+
+With --dance-seconds S, the first S seconds of each song are also danced offline (``choreograph dance``'s
+``dance_offline``) with each tempo target (EngineConfig.tempo_target: "tm", T_m alone as in the paper,
+"fused" and "tracker"), and the dance's motion beats (speed minima of the warped source motion) are put
+against the charted grid: RMS distance to the nearest grid beat over what beats at random phase give
+(P / sqrt(12)), and the F-measure above (grid level or half of it).
 """
 
 from __future__ import annotations
@@ -36,8 +42,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from engine.config import EngineConfig  # noqa: E402
+from engine.dance import dance_offline  # noqa: E402
 from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
-from engine.music import MusicTracker, MelWindows, beat_period_frames  # noqa: E402
+from engine.music import MelWindows, MusicTracker, beat_period_frames  # noqa: E402
 from stream.audio_io import load_audio  # noqa: E402
 from stream.loader import load_all  # noqa: E402
 from stream.worker import FULL_LATENCY_S, dance_live  # noqa: E402
@@ -129,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--library", default=None)
     ap.add_argument("--models", default=None)
     ap.add_argument("--cost-hops", type=int, default=120, help="hops timed for the cost line (0: none)")
+    ap.add_argument("--dance-seconds", type=float, default=0.0, help="also dance S s per tempo target (0: no)")
+    ap.add_argument("--dance-k", type=int, default=64)
     args = ap.parse_args(argv)
     import librosa
 
@@ -156,6 +165,23 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"bench": "beats", "song": name, "tracker": "stream (LiveDancer)", "latency_s": lat,
                               **score(streamed_beats(nodes), bpm, first, dur), "k": args.k,
                               "seconds": round(time.monotonic() - t0, 1)}), flush=True)
+    if args.dance_seconds > 0:
+        for name, (bpm, first) in GRIDS.items():
+            n = int(args.dance_seconds * rates.mel_fps)
+            mel = mels[name][:n]
+            dur = mel.shape[0] / rates.mel_fps
+            period = 60.0 / bpm
+            for target in ("tm", "fused", "tracker"):
+                res = dance_offline(loaded.engine(EngineConfig(k=args.dance_k, tempo_target=target)), mel, dur)
+                mb = res.motion_beats_s()
+                mb = mb[mb >= first]
+                g = grid(bpm, first, dur + period)
+                d = np.abs(mb[:, None] - g[None, :]).min(axis=1) if mb.size else np.zeros(0)
+                rms = float(np.sqrt(np.mean(d**2))) if d.size else float("nan")
+                print(json.dumps({"bench": "beats_dance", "song": name, "tempo_target": target, "seconds": dur,
+                                  "k": args.dance_k, "motion_beats": int(mb.size),
+                                  "rms_over_random_phase": round(rms / (period / np.sqrt(12.0)), 3),
+                                  "f_vs_grid": score(mb, bpm, first, dur)["f"]}), flush=True)
     if args.cost_hops > 0:
         print(json.dumps({"bench": "beats_hop_cost", "song": "Ace_of_Beat_-_B-Happy.ogg",
                           **hop_cost(mels["Ace_of_Beat_-_B-Happy.ogg"], args.cost_hops)}), flush=True)

@@ -1,4 +1,4 @@
-"""Causal beat tracking whose tempo, phase and confidence carry from hop to hop (onset flux, tempo HMM, cumulative score)."""
+"""Causal beat tracking whose tempo, phase and confidence carry from hop to hop (tempo HMM, cumulative score)."""
 
 from __future__ import annotations
 

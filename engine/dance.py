@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .choreographer import Choreographer, Node
-from .music import MelWindows, MusicTracker
+from .music import MelWindows, MusicTracker, node_music_beats
 
 
 @dataclass
@@ -25,6 +25,7 @@ class DanceResult:
     nodes: list[Node]
     duration_s: float
     padded: bool  # the music was shorter than one 4-s window and was padded
+    music_beats: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (B,) s: the tracked beats, as streamed
 
     @property
     def boundaries(self) -> np.ndarray:
@@ -63,7 +64,8 @@ def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
     """Run the engine over every second of a song. mel: (F, 96) dB of the whole song.
 
     The beat tracker hears each window's frames before its step, as the live stream does at full latency
-    (``stream.worker.LiveDancer``), and its cue goes to the step with the window."""
+    (``stream.worker.LiveDancer``), and its cue goes to the step with the window; its beats of each second
+    are ``music_beats`` (what the full-latency stream marks)."""
     r = chor.rates
     n_frames = n_output_frames(duration_s, r.motion_fps)
     n_nodes = -(-n_frames // r.motion_fps)
@@ -72,12 +74,14 @@ def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
     wins.close()
     chor.reset()
     beats = MusicTracker(r)
-    nodes = []
+    nodes, music = [], []
     for t in range(n_nodes):
-        nodes.append(chor.step(wins.window(t), beats.cue(wins, t)))
+        cue = beats.cue(wins, t)
+        nodes.append(chor.step(wins.window(t), cue))
+        music.append(t * r.hop_seconds + node_music_beats(cue, t, r, mel.shape[0]))
         if progress:
             progress(t + 1, n_nodes)
     world = np.concatenate([nd.world for nd in nodes])[:n_frames]
     root = np.concatenate([nd.root for nd in nodes])[:n_frames]
     return DanceResult(world.astype(np.float32), root.astype(np.float32), r.motion_fps, nodes, duration_s,
-                       padded=mel.shape[0] < r.window_mel)
+                       padded=mel.shape[0] < r.window_mel, music_beats=np.concatenate(music) if music else np.zeros(0))

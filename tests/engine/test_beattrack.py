@@ -168,7 +168,8 @@ def test_past_the_end_the_beats_are_mirrored_like_the_music() -> None:
     head = got[got < n]
     assert np.array_equal(head, real[real >= t * FPS])
     tail = got[got >= n]
-    assert tail.size and np.allclose(np.sort(2 * n - 1 - tail), real[(2 * n - 1 - real >= n) & (2 * n - 1 - real < (t + 4) * FPS)])
+    mirrored = 2 * n - 1 - real
+    assert tail.size and np.allclose(np.sort(2 * n - 1 - tail), real[(mirrored >= n) & (mirrored < (t + 4) * FPS)])
 
 
 def test_the_window_cue_and_the_node_beats() -> None:

@@ -157,3 +157,51 @@ def test_variants_with_trained_models(tiny_library, trained_models) -> None:
     for variant in VARIANTS:
         res = dance(index, trained_models, 8.25, variant=variant)
         check(res, 8.25, index.joints.shape[2])
+
+
+# ----------------------------------------------------------------------------- the tracked beats and the tempo target
+def test_the_full_latency_stream_marks_the_offline_dance_s_beats_and_dances_it(tiny_index, random_models) -> None:
+    """`choreograph dance` runs the same beat tracker the same way as the stream at full latency: the same
+    beats (bit for bit) and, with the tracker's cue in every step, the same dance."""
+    from stream.worker import FULL_LATENCY_S, dance_live
+
+    y = click_audio(9.3, bpm=134.0)
+    res = dance(tiny_index, random_models, 9.3, audio=y)
+    world, nodes = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=16)), y, FULL_LATENCY_S)
+    streamed = np.concatenate([n.t + n.music_beats for n in nodes])
+    assert np.array_equal(streamed, res.music_beats) and np.array_equal(world, res.world)
+    assert res.music_beats.size == pytest.approx(9.3 * 134 / 60, abs=3)
+
+
+def test_the_streamed_beats_at_latency_0_fall_on_the_clicks(tiny_index, random_models) -> None:
+    """At latency 0 every second's beats are predicted before it is heard: after a few seconds they land on
+    the clicks (within 50 ms), one per click."""
+    from stream.worker import dance_live
+
+    bpm = 120.0
+    y = click_audio(14.0, bpm=bpm)
+    _, nodes = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=8)), y, 0.0)
+    beats = np.concatenate([n.t + n.music_beats for n in nodes])
+    late = beats[(beats >= 5.75) & (beats < 13.75)]  # clicks 6.0, 6.5, ..., 13.5 s
+    clicks = np.arange(0.0, 14.0, 60.0 / bpm)
+    assert late.size == 16
+    assert np.abs(late[:, None] - clicks[None, :]).min(axis=1).max() < 0.05
+
+
+def test_tm_alone_is_the_paper_s_target(tiny_index, random_models) -> None:
+    """tempo_target="tm" ignores the tracker: the same dance as steps that get no cue at all, and the
+    fused target (the default) differs on music the tracker is sure of."""
+    from engine.music import MelWindows
+
+    y = click_audio(8.0, bpm=100.0)
+    mel = LogMel(RATES).offline(y)
+    tm = dance(tiny_index, random_models, 8.0, audio=y, tempo_target="tm")
+    chor = Choreographer(tiny_index, random_models, EngineConfig(k=16))
+    wins = MelWindows(RATES)
+    wins.extend(mel)
+    wins.close()
+    plain = np.concatenate([chor.step(wins.window(t)).world for t in range(len(tm.nodes))])[: tm.world.shape[0]]
+    assert np.array_equal(tm.world, plain.astype(np.float32))
+    fused = dance(tiny_index, random_models, 8.0, audio=y)
+    assert not np.array_equal(fused.world, tm.world)
+    assert np.array_equal(fused.music_beats, tm.music_beats)  # the beats do not depend on the target
