@@ -134,3 +134,29 @@ def test_timeline_length_follows_dance_rounding():
     assert tl.n_frames(60) == 720
     tl.end(12.34)
     assert (tl.n_frames(20), tl.n_frames(30), tl.n_frames(60)) == (247, 370, 740)
+
+
+@pytest.mark.parametrize("hop_s", [0.37, 2.5])
+def test_at_full_latency_any_hop_size_gives_the_same_nodes_and_music_beats(tiny_index, random_models, hop_s):
+    """The beat tracker is fed frame by frame as the nodes need it, so hops of any size give the same
+    nodes at full latency, music beats included, as the server's one-second hops."""
+    from engine.choreographer import Choreographer, EngineConfig
+    from stream.hops import Hop
+    from stream.worker import FULL_LATENCY_S, LiveDancer, dance_live
+
+    rng = np.random.default_rng(4)
+    sr = RATES.sample_rate
+    audio = rng.normal(0, 0.01, int(9.4 * sr)).astype(np.float32)
+    for b in np.arange(0.2, 9.4, 60 / 128):
+        audio[int(b * sr): int(b * sr) + 600] += 0.4
+    _, ref = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=8)), audio, FULL_LATENCY_S)
+    d = LiveDancer(Choreographer(tiny_index, random_models, EngineConfig(k=8)), FULL_LATENCY_S)
+    got = list(d.begin().nodes)
+    n = int(hop_s * sr)
+    starts = list(range(0, audio.shape[0], n))
+    for i, s in enumerate(starts):
+        got += d.hop(Hop(i, s, audio[s: s + n], sr, last=i == len(starts) - 1)).nodes
+    assert [g.t for g in got] == [r.t for r in ref]
+    for g, r in zip(got, ref, strict=True):
+        assert np.array_equal(g.world, r.world) and np.array_equal(g.music_beats, r.music_beats)
+    assert sum(g.music_beats.size for g in got) > 10
