@@ -4,7 +4,8 @@
     .venv/bin/python bench/bench_beats.py --k 64 --cost-hops 200
 
 The beats are the stream's own: ``stream.worker.dance_live`` (the server's hops -> LiveDancer -> the
-engine, no sockets), each node's ``music_beats`` (what sets a pose's ``music_beat`` flag) put at their
+engine, no sockets; the node for second t taken ``--lead-s`` before it is due, as the server does), each
+node's ``music_beats`` (what sets a pose's ``music_beat`` flag) put at their
 music time. The grids are the rhythm-game charts' (../shared/data/README.md): B-Happy 134 BPM from
 0.000 s, The Second Comeback 116.052 BPM from 8.283 s, beat i at first + i * 60 / bpm.
 
@@ -133,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--music", type=Path, default=MUSIC)
     ap.add_argument("--latencies", nargs="*", type=float, default=[0.0, FULL_LATENCY_S])
     ap.add_argument("--k", type=int, default=16)
+    ap.add_argument("--lead-s", type=float, default=0.3,
+                    help="the engine takes each node this long before it is due (the server's lead_s, 0.3 s)")
     ap.add_argument("--library", default=None)
     ap.add_argument("--models", default=None)
     ap.add_argument("--cost-hops", type=int, default=120, help="hops timed for the cost line (0: none)")
@@ -161,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
                           **score(lb2, bpm, first, dur)}), flush=True)
         for lat in args.latencies:
             t0 = time.monotonic()
-            _, nodes = dance_live(loaded.engine(EngineConfig(k=args.k)), audio, lat, rates)
+            _, nodes = dance_live(loaded.engine(EngineConfig(k=args.k)), audio, lat, rates, lead_s=args.lead_s)
             print(json.dumps({"bench": "beats", "song": name, "tracker": "stream (LiveDancer)", "latency_s": lat,
+                              "lead_s": args.lead_s,
                               **score(streamed_beats(nodes), bpm, first, dur), "k": args.k,
                               "seconds": round(time.monotonic() - t0, 1)}), flush=True)
     if args.dance_seconds > 0:
