@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,13 +39,26 @@ class ClipIndex:
         return int(self.joints.shape[0])
 
     @staticmethod
-    def learned_features(lib: Library, models: ModelBundle) -> tuple[np.ndarray, np.ndarray]:
-        """(style (C, 32), density (C, 160)): the model outputs per clip (the slow part of build)."""
+    def learned_features(lib: Library, models: ModelBundle,
+                         progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(style (C, 32), density (C, 160)): the model outputs per clip (the slow part of build).
+
+        Computed 256 clips at a time (the models' own batches, so the result does not depend on it);
+        ``progress(done, C)`` after each."""
         r = lib.rates
         joints = lib.all_clip_motion()
+        root = lib.all_clip_root()
         q = r.window_frames // 2
-        style = models.motion_style_of(joints[:, q : q + r.window_frames])
-        return style, models.motion_density(joints, lib.all_clip_root())
+        n, step = joints.shape[0], 256
+        if n == 0:
+            return models.motion_style_of(joints[:, q : q + r.window_frames]), models.motion_density(joints, root)
+        style, density = [], []
+        for i in range(0, n, step):
+            style.append(models.motion_style_of(joints[i : i + step, q : q + r.window_frames], batch=step))
+            density.append(models.motion_density(joints[i : i + step], root[i : i + step], batch=step))
+            if progress is not None:
+                progress(min(i + step, n), n)
+        return np.concatenate(style), np.concatenate(density)
 
     @staticmethod
     def build(lib: Library, models: ModelBundle, learned: tuple[np.ndarray, np.ndarray] | None = None) -> ClipIndex:

@@ -103,13 +103,14 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.set_defaults(func=_cmd_library_info)
-    from . import dance_cli, eval_cli, relay_cli, serve_cli, train_cli
+    from . import dance_cli, eval_cli, relay_cli, serve_cli, train_cli, warmup_cli
 
     train_cli.add_parser(sub)
     dance_cli.add_parser(sub)
     eval_cli.add_parser(sub)
     serve_cli.add_parser(sub)
     relay_cli.add_parser(sub)
+    warmup_cli.add_parser(sub)
     from clients import cli as clients_cli
 
     clients_cli.add_parser(sub)

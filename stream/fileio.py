@@ -1,4 +1,4 @@
-"""Atomic file output: write beside the target, then rename over it; nothing half-written is left."""
+"""Atomic file output (written beside the target, then renamed over it) and the cache folder."""
 
 from __future__ import annotations
 
@@ -41,3 +41,11 @@ def atomic_write_bytes(out: str | Path, data: bytes) -> Path:
             f.flush()
             os.fsync(f.fileno())
     return target
+
+
+def cache_dir() -> Path:
+    """Where derived per-clip features are cached ($CHOREOGRAPH_CACHE, else $XDG_CACHE_HOME/choreograph)."""
+    env = os.environ.get("CHOREOGRAPH_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "choreograph"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,11 +17,13 @@ from engine.clipindex import ClipIndex
 from engine.library import Library
 from engine.models.bundle import ModelBundle
 
-from .fileio import atomic_path
+from .fileio import atomic_path, cache_dir
 from .libfile import DEFAULT_LIBRARY, load_library
 from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_models
 
 log = logging.getLogger(__name__)
+Report = Callable[[str, str, "float | None"], None]
+"""``report(phase, detail, fraction)``: what loading is doing now (fraction 0..1 when known)."""
 
 
 @dataclass
@@ -39,8 +41,13 @@ class Loaded:
         return Choreographer(self.index, self.models, cfg, self.library.rates)
 
 
-def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1) -> Loaded:
+def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1,
+             report: Report | None = None, build_threads: int | None = None) -> Loaded:
     """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
+
+    ``report`` hears each step (the clip-index cache, built once per library and models, with progress);
+    ``build_threads``: torch's threads for building it (None: torch's default; 1 when another process
+    compiles the kernels beside it: two threads on a busy core took 46 s where one took 21 s).
 
     The per-clip index is computed with torch's and BLAS's default threads; afterwards both use
     ``inference_threads`` (one window per hop is latency-bound: more threads only contend; a second
@@ -49,10 +56,14 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     t0 = time.monotonic()
     lp = Path(library) if library else DEFAULT_LIBRARY
     mp = Path(models) if models else DEFAULT_MODELS
+    say: Report = report or (lambda phase, detail, fraction: None)
+    say("loading the library and models", f"{lp.name}, {mp.name}", None)
     lib = load_library(lp)
     bundle = load_models(mp)
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
-    index = ClipIndex.build(lib, bundle, _cached_features(lib, bundle, lp, mp))
+    if build_threads is not None:
+        torch.set_num_threads(build_threads)
+    index = ClipIndex.build(lib, bundle, _cached_features(lib, bundle, lp, mp, say))
     torch.set_num_threads(inference_threads)
     limit_blas_threads(inference_threads)
     dt = time.monotonic() - t0
@@ -71,23 +82,17 @@ def limit_blas_threads(n: int) -> None:
     threadpool_limits(limits=n, user_api="blas")
 
 
-def cache_dir() -> Path:
-    """Where derived per-clip features are cached ($CHOREOGRAPH_CACHE, else $XDG_CACHE_HOME/choreograph)."""
-    env = os.environ.get("CHOREOGRAPH_CACHE")
-    if env:
-        return Path(env)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "choreograph"
-
-
 def _file_key(*paths: Path) -> str:
+    """A hash of the files' contents (not their paths or times: a copied or freshly cloned tree keeps its cache)."""
     h = hashlib.sha256()
     for p in paths:
-        st = p.stat()
-        h.update(f"{p.resolve()}|{st.st_size}|{st.st_mtime_ns}|".encode())
+        with open(p, "rb") as f:
+            h.update(hashlib.file_digest(f, "sha256").digest())
     return h.hexdigest()[:20]
 
 
-def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path) -> tuple[np.ndarray, np.ndarray]:
+def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path,
+                     say: Report) -> tuple[np.ndarray, np.ndarray]:
     """S_d and T_d of every clip, from the cache when the library and model files are unchanged."""
     path = cache_dir() / f"clipfeatures-{lib.fingerprint()}-{_file_key(lp, mp / STYLE_FILE, mp / TEMPO_FILE)}.npz"
     if path.is_file():
@@ -96,7 +101,9 @@ def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path) -> t
                 return z["style"], z["density"]
         except (OSError, ValueError, KeyError) as exc:
             log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
-    style, density = ClipIndex.learned_features(lib, bundle)
+    what = "building the clip-index cache (once per library and models)"
+    say(what, f"0/{lib.n_clips} clips", 0.0)
+    style, density = ClipIndex.learned_features(lib, bundle, lambda done, n: say(what, f"{done}/{n} clips", done / n))
     try:
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
             np.savez(f, style=style, density=density)

@@ -38,3 +38,53 @@ class Progress:
         if self.enabled:
             self.stream.write(f"\r{self.what}: done in {time.monotonic() - self.t0:.1f}s" + " " * 60 + "\n")
             self.stream.flush()
+
+
+class StepPrinter:
+    """Says on stderr what a start-up is doing: a line per phase (``say(phase, detail, fraction)``), with a
+    bar for the phase's progress on a terminal and a line per quarter elsewhere; ``also`` gets every report
+    too (e.g. the listener that answers /healthz while the server starts)."""
+
+    def __init__(self, prefix: str, stream: TextIO | None = None,
+                 also: Callable[[str, str, float | None], None] | None = None) -> None:
+        self.prefix = prefix
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.also = also
+        self.t0 = time.monotonic()
+        self.phase = ""
+        self._quarter = -1
+        self._bar = False
+
+    def __call__(self, phase: str, detail: str = "", fraction: float | None = None) -> None:
+        if self.also is not None:
+            self.also(phase, detail, fraction)
+        at = f"{time.monotonic() - self.t0:5.1f} s"
+        if phase != self.phase:
+            self._end_bar()
+            self.phase, self._quarter = phase, -1
+            self._write(f"{self.prefix}: [{at}] {phase}{': ' + detail if detail and fraction is None else ''}\n")
+        if fraction is None:
+            return
+        if self.tty:
+            bar = "#" * int(min(1.0, fraction) * 30)
+            self.stream.write(f"\r  [{bar:<30}] {fraction * 100:3.0f}% {detail[:40]:<40}")
+            self.stream.flush()
+            self._bar = True
+        elif int(fraction * 4) > self._quarter:
+            self._quarter = int(fraction * 4)
+            self._write(f"{self.prefix}: [{at}]   {fraction * 100:3.0f}% {detail}\n")
+
+    def done(self, what: str) -> None:
+        self._end_bar()
+        self._write(f"{self.prefix}: [{time.monotonic() - self.t0:5.1f} s] {what}\n")
+        self.phase = ""
+
+    def _end_bar(self) -> None:
+        if self._bar:
+            self.stream.write("\n")
+            self._bar = False
+
+    def _write(self, text: str) -> None:
+        self.stream.write(text)
+        self.stream.flush()

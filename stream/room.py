@@ -76,7 +76,7 @@ class Room:
     async def start(self, warm: bool = True) -> None:
         """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
         if warm:
-            self.warm_up_s = await self.engine.run(warm_up, self.pipeline.dancer.chor, self.rates, 6,
+            self.warm_up_s = await self.engine.run(warm_up, self.pipeline.dancer.chor, self.rates, 3,
                                                    self.avatar.rig)
             log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
         self.pipeline.start()

@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,8 @@ from .signals import install_signals, remove_signals
 
 log = logging.getLogger(__name__)
 BUNDLED_MUSIC = Path(__file__).parent / "assets" / "music"
+DEFAULT_LIBRARY_PATH = Path(__file__).parent / "assets" / "default_library.npz"  # as stream.libfile's, unimported
+DEFAULT_MODELS_PATH = Path(__file__).parent / "assets" / "models"
 AUDIO_EXTS = (".ogg", ".wav", ".flac", ".mp3")
 
 
@@ -78,6 +81,9 @@ def add_parser(sub: Any) -> None:
                    help=f"seconds between hearing the music and sending its pose: 0 (default, live: the engine "
                         f"predicts the coming window) up to 'full' ({FULL_LATENCY_S:g} s: the same dance as "
                         f"`choreograph dance`)")
+    s.add_argument("--lead", type=float, default=None, metavar="S",
+                   help="the engine chooses each second's pose S seconds before it is due (default 0.3; 0: when "
+                        "due, which stalls the frames for the hop's compute time at low latency)")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     s.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port)")
     s.add_argument("--stall", type=float, default=2.0, metavar="S",
@@ -139,12 +145,15 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 async def _serve(args: argparse.Namespace, t0: float) -> int:
-    from .loader import load_all
-    from .server import ChoreoServer, ServerConfig
+    """Bind and answer /healthz (``starting``) at once; import, load and warm up behind it; then serve."""
+    from .serverconfig import ServerConfig
     from .sources import MicSource, ReplaySource
+    from .starting import EarlyListener, bind_socket, check_files_early
+    from .warmup_cli import start_kernels
 
-    cfg = ServerConfig(  # checked first: a bad address or a missing token fails before anything loads
-        host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall,
+    lead = {} if args.lead is None else {"lead_s": args.lead}
+    cfg = ServerConfig(  # checked first: a bad address or a missing token fails before anything binds or loads
+        host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall, **lead,
         token=args.token, subscriber_token=args.subscriber_token,
         allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
         max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout,
@@ -163,10 +172,56 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
     elif args.mic is not None:
         source = MicSource(_device(args.mic) if args.mic else None)
     extra = [(name, _room_source(kind, arg, clock)) for name, kind, arg in args.room]
-    loaded = await asyncio.to_thread(load_all, args.library, args.models)
-    server = ChoreoServer(loaded, engine_config(args), cfg, clock)
+    check_files_early(Path(args.library) if args.library else DEFAULT_LIBRARY_PATH,
+                      Path(args.models) if args.models else DEFAULT_MODELS_PATH)
     try:
-        await server.start()
+        early = EarlyListener(bind_socket(args.host, args.port))
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    await early.start()
+    host = args.host if ":" not in args.host else f"[{args.host}]"
+    print(f"choreograph serve: starting; http://{host}:{early.port}/healthz says what it is doing",
+          file=sys.stderr, flush=True)
+    kernels = start_kernels(args.library, args.models)
+    try:
+        return await _start_and_serve(args, cfg, t0, early, kernels, (replay, loop_replay, clock, source, extra))
+    finally:
+        if kernels is not None and kernels.proc.poll() is None:
+            kernels.proc.terminate()
+        await early.close()
+        early.sock.close()
+
+
+def _import_engine() -> None:
+    """The heavy imports (torch, librosa, numba), in a worker thread so the event loop keeps answering."""
+    from . import loader, server, sources  # noqa: F401
+
+
+async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early: Any, kernels: Any,
+                           sources: tuple[Any, ...]) -> int:
+    from .progress import StepPrinter
+
+    replay, loop_replay, clock, source, extra = sources
+
+    say = StepPrinter("choreograph serve", also=early.set_phase)
+    if kernels is not None:
+        say("compiling numba kernels in a second process (first start after install; `choreograph warm-up` "
+            "does it at install time)")
+    say("importing torch, librosa and numba")
+    await asyncio.to_thread(_import_engine)
+    from .loader import load_all
+    from .server import ChoreoServer
+
+    loaded = await asyncio.to_thread(load_all, args.library, args.models, 1, say, None if kernels is None else 1)
+    if kernels is not None:
+        say("compiling numba kernels in a second process", "waiting for it")
+        await kernels.wait()
+        say.done(f"kernels compiled in {time.monotonic() - kernels.t0:.1f} s")
+    say("preparing the rooms")
+    server = await asyncio.to_thread(ChoreoServer, loaded, engine_config(args), cfg, clock)
+    say("warming up the engine")
+    try:
+        await server.start(early)
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
     link: Any = None
