@@ -5,14 +5,18 @@ library holds motion on one floor and no motion a body cannot make.
 
 **Glitches.** A joint (in world space) that moves faster than ``joint_speed_max`` (7.5 m/s: 0.3 m
 in one 25-fps frame) or a root faster than ``root_speed_max`` (4 m/s) between two frames is
-impossible for a dancer. Such steps closer together than ``max_repair_s`` form one glitch. It is
-mended when a straight line between two good frames around it, at most ``max_repair_s`` apart,
-stays within the limit: the glitch's frames (and, where needed, a few neighbours) are replaced by
-that line, per joint, the root first. That mends spikes and short dropouts (the line between the
-frames either side) and a single over-fast step inside smooth motion (shared with its neighbours).
-Anything else (a teleport, a sustained burst of impossible speed as in much of DANCE_T_5, the only
-tango, or any joint glitch where the root itself is impossible) is left as recorded and its frames
-are marked bad: the library leaves out every clip that contains one.
+impossible for a dancer. Such steps closer together than ``max_repair_s`` form one glitch, steps
+a..b. A glitch is mended, its frames replaced by the straight line from frame a to frame b + 1, when
+it is a short excursion (b + 1 - a <= ``max_repair_s``, the line within the limit) of a point that
+left the body: a bone from or to the joint is stretched in it (length off its median by more than
+``bone_stretch`` of it and ``bone_stretch_m``), as when a marker is lost or swapped. The root has
+no bones; its short excursions are always mended. Anything else is left as recorded and its frames
+marked bad, and the library leaves out every clip that holds one: a teleport, a sustained burst
+of impossible speed, a joint glitch where the root itself is impossible, and fast motion with the
+bones intact, which no interpolation can make slower without inventing motion. The last is what
+Dance with Melody has: DANCE_T_5 (the only tango) has 287 over-fast frames at 20 fps in bursts all
+through the take, its limbs moving whole (0.7 m per frame kicks, the root at 4.5 m/s), and DANCE_C_4
+and DANCE_R_8 one arm or foot swing each just over the limit.
 
 **Floor.** Recordings put the floor at different heights (the lowest joint's 5th percentile
 ranges -0.08..+0.08 m between Dance with Melody performances) and it drifts within one (DANCE_W_31's
@@ -29,6 +33,7 @@ it) and remove only the slow drift.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +49,8 @@ class CleanConfig:
     joint_speed_max: float = 7.5  # 0.3 m in one 25-fps frame
     root_speed_max: float = 4.0
     max_repair_s: float = 0.25  # glitches up to this long are interpolated
+    bone_stretch: float = 0.2  # a bone is stretched when its length is off its median by this share
+    bone_stretch_m: float = 0.05  # ... and by at least this many metres
     floor_window_s: float = 4.0
     contact_speed: float = 0.5  # the lowest joint is on the floor when slower than this
     min_contact_s: float = 0.5  # contact time a floor window needs for its own estimate
@@ -51,8 +58,8 @@ class CleanConfig:
     def __post_init__(self) -> None:
         if min(self.joint_speed_max, self.root_speed_max, self.floor_window_s, self.contact_speed) <= 0:
             raise InputError(f"CleanConfig: speeds and the floor window must be positive, got {self}")
-        if self.max_repair_s < 0 or self.min_contact_s < 0:
-            raise InputError(f"CleanConfig: max_repair_s and min_contact_s must be >= 0, got {self}")
+        if min(self.max_repair_s, self.min_contact_s, self.bone_stretch, self.bone_stretch_m) < 0:
+            raise InputError(f"CleanConfig: repair time, contact time and bone stretch must be >= 0, got {self}")
 
 
 DEFAULT_CLEAN = CleanConfig()
@@ -111,17 +118,17 @@ def _runs(idx: np.ndarray, gap: int) -> list[tuple[int, int]]:
     return [(int(idx[s]), int(idx[e])) for s, e in zip(starts, ends, strict=True)]
 
 
-def repair_track(x: np.ndarray, limit: float, max_span: int, frozen: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def repair_track(x: np.ndarray, limit: float, max_span: int, frozen: np.ndarray | None = None,
+                 mendable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Repair one (T, 3) trajectory whose steps must stay within ``limit`` (metres per frame).
 
     Steps over the limit (step i goes from frame i to i + 1) closer than ``max_span`` frames form one
-    glitch, steps a..b. Its frames are replaced by the straight line between two good frames around
-    it, lo = a - k and hi = b + 1 + k for the smallest k >= 0 whose line stays within the limit and
-    spans at most ``max_span`` frames (k = 0 mends a spike; k > 0 spreads one over-fast step over its
-    neighbours). A glitch no such line mends, or one touching a ``frozen`` frame ((T,) bool: already
-    known to be impossible, e.g. where the root teleports), is left as it is. Returns (repaired copy,
-    (T,) bool frames replaced, (T,) bool frames of the glitches left as they are: a..b+1).
+    glitch, steps a..b. Frames a+1..b are replaced by the straight line from frame a to frame b + 1
+    when there is such a frame (b > a), b + 1 - a <= max_span, the line stays within the limit, no
+    frame a..b+1 is ``frozen`` ((T,) bool: known to be impossible already, e.g. where the root
+    teleports) and, if ``mendable`` ((T,) bool) is given, one of the replaced frames is mendable.
+    Any other glitch is left as it is. Returns (repaired copy, (T,) bool frames replaced, (T,) bool
+    frames of the glitches left as they are: a..b+1).
     """
     x = np.array(x, dtype=np.float64, copy=True)
     n = x.shape[0]
@@ -131,36 +138,56 @@ def repair_track(x: np.ndarray, limit: float, max_span: int, frozen: np.ndarray 
         return x, fixed, bad
     over = np.flatnonzero(np.linalg.norm(np.diff(x, axis=0), axis=-1) > limit)
     for a, b in _runs(over, max_span):
-        if frozen is not None and frozen[a: b + 2].any():
+        span = b + 1 - a
+        ok = (b > a and span <= max_span and np.linalg.norm(x[b + 1] - x[a]) / span <= limit
+              and (frozen is None or not frozen[a: b + 2].any())
+              and (mendable is None or bool(mendable[a + 1: b + 1].any())))
+        if ok:
+            w = (np.arange(1, span) / span)[:, None]
+            x[a + 1: b + 1] = x[a] * (1 - w) + x[b + 1] * w
+            fixed[a + 1: b + 1] = True
+        else:
             bad[a: b + 2] = True
-            continue
-        for k in range(max_span + 1):
-            lo, hi = a - k, b + 1 + k
-            if hi - lo > max_span or lo < 0 or hi >= n:
-                bad[a: b + 2] = True
-                break
-            if hi - lo >= 2 and np.linalg.norm(x[hi] - x[lo]) / (hi - lo) <= limit:
-                w = (np.arange(1, hi - lo) / (hi - lo))[:, None]
-                x[lo + 1: hi] = x[lo] * (1 - w) + x[hi] * w
-                fixed[lo + 1: hi] = True
-                break
     return x, fixed, bad
 
 
-def repair_glitches(joints: np.ndarray, root: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def stretched_bones(world: np.ndarray, parents: Sequence[int], cfg: CleanConfig = DEFAULT_CLEAN) -> np.ndarray:
+    """(T, J) bool: joints with a stretched bone (to their parent or a child) in each frame.
+
+    world: (T, J, 3) metres; parents: (J,) parent index per joint, -1 for the root. A bone is
+    stretched when its length is off its median over the take by more than ``bone_stretch`` of the
+    median and more than ``bone_stretch_m``.
+    """
+    par = np.asarray(parents, np.int64)
+    out = np.zeros(world.shape[:2], bool)
+    kids = np.flatnonzero(par >= 0)
+    if kids.size == 0 or world.shape[0] == 0:
+        return out
+    length = np.linalg.norm(world[:, kids] - world[:, par[kids]], axis=-1)  # (T, B)
+    med = np.median(length, axis=0)
+    bad = np.abs(length - med) > np.maximum(cfg.bone_stretch * med, cfg.bone_stretch_m)
+    out[:, kids] |= bad
+    np.logical_or.at(out.T, par[kids], bad.T)  # a bone stretched is stretched at both ends
+    return out
+
+
+def repair_glitches(joints: np.ndarray, root: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN,
+                    parents: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Repair short glitches of the root, then of every joint in world space (see the module notes).
 
-    joints: (T, J, 3) metres root-relative; root: (T, 3) metres. Returns (joints, root, repaired
-    (T,) bool, bad (T,) bool): copies with the short glitches replaced, the frames changed, and the
-    frames of impossible motion that could not be repaired.
+    joints: (T, J, 3) metres root-relative; root: (T, 3) metres; parents: the skeleton's parent
+    indices, so that only a joint that left its bones is mended (None: any short excursion is).
+    Returns (joints, root, repaired (T,) bool, bad (T,) bool): copies with the short glitches
+    replaced, the frames changed, and the frames of impossible motion left as recorded.
     """
     span = max(2, int(round(cfg.max_repair_s * fps)))
     root2, fixed, bad = repair_track(root, cfg.root_speed_max / fps, span)
     root_bad = bad.copy()  # where the root is impossible the joints are not mended either
     world = np.asarray(joints, np.float64) + root2[:, None, :]
+    stretched = stretched_bones(world, parents, cfg) if parents is not None else None
     for j in range(world.shape[1]):
-        world[:, j], f, b = repair_track(world[:, j], cfg.joint_speed_max / fps, span, frozen=root_bad)
+        world[:, j], f, b = repair_track(world[:, j], cfg.joint_speed_max / fps, span, frozen=root_bad,
+                                         mendable=None if stretched is None else stretched[:, j])
         fixed |= f
         bad |= b
     return world - root2[:, None, :], root2, fixed, bad
@@ -208,14 +235,14 @@ def floor_curve(world: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN,
     return floor, float(contact.mean())
 
 
-def clean_motion(joints: np.ndarray, root: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN
-                 ) -> tuple[np.ndarray, np.ndarray, CleanReport]:
+def clean_motion(joints: np.ndarray, root: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN,
+                 parents: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray, CleanReport]:
     """Repair glitches, then put the floor at y = 0 (the floor curve subtracted from the root height).
 
-    joints: (T, J, 3) metres root-relative; root: (T, 3) metres, y up. Returns (joints float64,
-    root float64, CleanReport).
+    joints: (T, J, 3) metres root-relative; root: (T, 3) metres, y up; parents: see
+    :func:`repair_glitches`. Returns (joints float64, root float64, CleanReport).
     """
-    j, r, fixed, bad = repair_glitches(joints, root, fps, cfg)
+    j, r, fixed, bad = repair_glitches(joints, root, fps, cfg, parents)
     floor, contact = floor_curve(j + r[:, None, :], fps, cfg, exclude=bad)
     r = r.copy()
     r[:, 1] -= floor

@@ -171,7 +171,7 @@ def clean_performance(perf: Performance, rates: Rates = RATES, cfg: CleanConfig 
     """The performance on one floor (y = 0) with its short glitches repaired (engine.cleaning); a copy
     whose ``cleaning`` reports what was done and which frames are impossible motion left as recorded.
     Every importer ends with this."""
-    joints, root, report = clean_motion(perf.joints, perf.root, rates.motion_fps, cfg)
+    joints, root, report = clean_motion(perf.joints, perf.root, rates.motion_fps, cfg, perf.skeleton.parents)
     log.info("%s: floor %+.3f m (%+.3f..%+.3f), %d frames repaired, %d frames of impossible motion",
              perf.name, report.floor_offset_m, report.floor_min_m, report.floor_max_m, report.frames_repaired,
              report.bad_frames)

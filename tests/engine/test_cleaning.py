@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.cleaning import CleanConfig, CleanReport, clean_motion, floor_curve, repair_glitches, repair_track
+from engine.cleaning import CleanConfig, CleanReport, clean_motion, floor_curve, repair_glitches, stretched_bones
 from engine.errors import InputError
 
 FPS = 20
 # a stick figure: pelvis (root), head, and per foot a knee, a heel and a toe
 PELVIS, HEAD, L_KNEE, L_HEEL, L_TOE, R_KNEE, R_HEEL, R_TOE = range(8)
 FEET = (L_HEEL, L_TOE, R_HEEL, R_TOE)
+PARENTS = (-1, PELVIS, PELVIS, L_KNEE, L_KNEE, PELVIS, R_KNEE, R_KNEE)
 
 
 def standing_body(seconds: float = 30.0, floor: float = 0.08, noise: float = 0.01, drift: float = 0.0,
@@ -100,34 +101,48 @@ def test_a_body_that_never_stands_still_gets_one_flat_floor() -> None:
 
 
 # ------------------------------------------------------------------------------------- glitches
-def test_a_spike_is_interpolated() -> None:
-    """A joint thrown 0.5 m for two frames (an impossible 10 m/s jump out and back) is put back on
-    the line between its neighbours; nothing else changes."""
+@pytest.mark.parametrize("parents", [PARENTS, None])
+def test_a_spike_is_interpolated(parents: tuple[int, ...] | None) -> None:
+    """A joint thrown 0.5 m off its body for two frames (an impossible 10 m/s jump out and back: its
+    bone to the pelvis stretched) is put back on the line between its neighbours; nothing else
+    changes. Without the skeleton (parents None) any such short excursion is mended."""
     joints, root = standing_body(seconds=10.0, noise=0.0)
     bad = joints.copy()
     bad[100:102, HEAD] += [0.5, 0.0, 0.0]
-    j2, r2, fixed, impossible = repair_glitches(bad, root, FPS)
+    if parents is not None:
+        stretched = stretched_bones(bad + root[:, None, :], parents)
+        assert np.flatnonzero(stretched[:, HEAD]).tolist() == [100, 101]
+    j2, r2, fixed, impossible = repair_glitches(bad, root, FPS, parents=parents)
     assert np.flatnonzero(fixed).tolist() == [100, 101] and not impossible.any()
     np.testing.assert_allclose(j2[100:102, HEAD], joints[100:102, HEAD], atol=0.01)
     mask = np.ones(joints.shape[0], bool)
     mask[100:102] = False
     np.testing.assert_allclose(j2[mask], joints[mask], atol=1e-12)
     np.testing.assert_allclose(r2, root, atol=1e-12)
-    _, _, report = clean_motion(bad, root, FPS)
+    _, _, report = clean_motion(bad, root, FPS, parents=parents)
     assert report.frames_repaired == 2 and report.bad_spans == ()
 
 
-def test_one_over_fast_step_is_spread_over_its_neighbours() -> None:
-    """A hand swinging once at 8 m/s (0.4 m in one 20-fps frame) between slower frames: the step is
-    shared with the frames on either side, so no step exceeds the 7.5 m/s limit."""
-    x = np.zeros((40, 3))
-    steps = np.full(39, 0.05)
-    steps[18:21] = [0.3, 0.4, 0.3]
-    x[1:, 0] = np.cumsum(steps)
-    y, fixed, bad = repair_track(x, 7.5 / FPS, 5)
-    assert not bad.any() and fixed.sum() == 2
-    assert np.linalg.norm(np.diff(y, axis=0), axis=1).max() <= 7.5 / FPS + 1e-12
-    np.testing.assert_array_equal(y[[0, 18, 21, 39]], x[[0, 18, 21, 39]])  # the frames around stay
+def test_a_fast_kick_with_its_bones_intact_is_marked_not_mended() -> None:
+    """The whole left leg kicks 0.6 m forward and back in 4 frames (9 m/s, over the 7.5 m/s limit):
+    the bones keep their length, so this is motion, too fast, not a lost marker; drawing a line
+    through it would invent another motion. It is left as recorded and marked impossible."""
+    joints, root = standing_body(seconds=10.0, noise=0.0)
+    kick = joints.copy()
+    for i, angle in zip(range(100, 105), (0.0, 0.45, 0.9, 0.45, 0.0), strict=True):  # the leg swings about the pelvis
+        c, s = np.cos(angle), np.sin(angle)
+        turn = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about x: the foot goes forward and up
+        kick[i, [L_KNEE, L_HEEL, L_TOE]] = kick[i, [L_KNEE, L_HEEL, L_TOE]] @ turn.T
+    steps = np.linalg.norm(np.diff(kick[99:106, L_TOE], axis=0), axis=1)
+    assert steps.max() > 7.5 / FPS  # too fast
+    assert not stretched_bones(kick + root[:, None, :], PARENTS).any()  # and rigid
+    j2, r2, fixed, impossible = repair_glitches(kick, root, FPS, parents=PARENTS)
+    assert not fixed.any() and np.flatnonzero(impossible).tolist() == list(range(100, 105))
+    np.testing.assert_allclose(j2, kick, atol=1e-12)  # (back from world space: float rounding only)
+    _, _, report = clean_motion(kick, root, FPS, parents=PARENTS)
+    assert report.bad_spans == ((100, 105),) and report.frames_repaired == 0
+    _, _, fixed, _ = repair_glitches(kick, root, FPS, parents=None)
+    assert fixed.any()  # without the skeleton's bones the kick would have been taken for a glitch
 
 
 def test_a_teleport_and_a_sustained_burst_are_marked_not_repaired() -> None:

@@ -13,7 +13,14 @@ from engine.cleaning import floor_curve
 from engine.config import RATES
 from engine.errors import InputError
 from engine.features import motion_beats
-from engine.library import Performance, build_library, check_performance, clean_clip_starts, clean_performance, clip_starts
+from engine.library import (
+    Performance,
+    build_library,
+    check_performance,
+    clean_clip_starts,
+    clean_performance,
+    clip_starts,
+)
 from engine.skeleton import Skeleton
 
 FPS = RATES.motion_fps
