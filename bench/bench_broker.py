@@ -400,8 +400,8 @@ def main(argv: list[str] | None = None) -> int:
                 g.p.stdin.flush()
             results = [json.loads(g.wait("{", args.seconds + 120)) for g in gens]
             wall = time.monotonic() - t0
-            cpu = {k: [round(100 * (cpu_s(p) - c0) / wall, 1) for p, c0 in zip(v, cpu0[k], strict=True)]
-                   for k, v in pids.items()}
+            used = {k: [cpu_s(p) - c0 for p, c0 in zip(v, cpu0[k], strict=True)] for k, v in pids.items()}
+            cpu = {k: [round(100 * x / wall, 1) for x in v] for k, v in used.items()}
             busy1, total1 = machine_busy()
             machine = round(100 * (busy1 - busy0) / (total1 - total0) * (os.cpu_count() or 1), 1)
             ours = sum(sum(v) for v in cpu.values())
@@ -425,6 +425,7 @@ def main(argv: list[str] | None = None) -> int:
                  relay_closed_stalled=[h.get("subscribers_closed_stalled") for h in healths],
                  relay_skipped_behind=[h.get("frames_skipped_behind") for h in healths],
                  relay_cpu_percent=cpu["relays"], broker_cpu_percent=cpu["broker"][0] if cpu["broker"] else None,
+                 relay_us_per_viewer_frame=round(1e6 * sum(used["relays"]) / max(1, frames), 2),  # process CPU time
                  engine_cpu_percent=cpu["engine"][0], loadgen_cpu_percent=cpu["loadgens"],
                  machine_cpu_percent=machine, others_cpu_percent=round(machine - ours, 1),
                  errors=[e for r in results for e in r["errors"]][:3], **env)

@@ -9,6 +9,7 @@ import time
 from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import Any
 from urllib.parse import parse_qs
 
 from websockets.asyncio.server import ServerConnection
@@ -71,20 +72,24 @@ class Subscriber:
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._sender(), name=f"subscriber-{id(self):x}")
 
-    def offer(self, data: bytes, is_frame: bool = True, wire: bytes | None = None) -> None:
+    def offer(self, data: bytes, is_frame: bool = True, wire: bytes | None = None, now: float | None = None) -> bool:
         """Hand over one encoded message (never blocks); ``wire``: the same message already framed by
-        ``ws_frame`` (a group frames each message once for all its subscribers)."""
+        ``ws_frame`` (a group frames each message once for all its subscribers); ``now``: time.monotonic(),
+        when the caller has it. True when it went straight into the connection's buffer (not counted here then:
+        the caller counts those, once per message; see ``Group.publish_bytes``)."""
         transport = self.ws.transport
         if self.closing or transport is None or transport.is_closing():  # gone: its handler unregisters it soon
-            return
-        now = time.monotonic()
+            return False
+        if now is None:
+            now = time.monotonic()
         if not self.queue and not self._sending and transport.get_write_buffer_size() <= self.write_limit:
             # what websockets' broadcast() does, without framing the message again for every connection
-            if self.ws.protocol.state is State.OPEN and getattr(self.ws, "send_in_progress", None) is None:
-                transport.write(wire if wire is not None else ws_frame(data))
+            ws = self.ws
+            if ws.protocol.state is State.OPEN and ws.send_in_progress is None:
+                transport.write(ws_frame(data) if wire is None else wire)
             self._progress_at = now
-            self._count(is_frame)
-            return
+            self.sent += is_frame
+            return True
         if not self.queue:
             self._queued_at = now
         if len(self.queue) == self.queue.maxlen:
@@ -94,6 +99,7 @@ class Subscriber:
         self._wake.set()
         if now - max(self._progress_at, self._queued_at) > self.stall_s:
             self.close(CLOSE_STALLED, "stalled: not reading")
+        return False
 
     def _count(self, is_frame: bool) -> None:
         if is_frame:
@@ -229,6 +235,7 @@ class Group:
         self.taps: list[Tap] = _Taps(self._changed)
         self.seq = 0
         self._change = asyncio.Event()
+        self._snapshot: tuple[Subscriber, ...] | None = None
 
     @property
     def active(self) -> bool:
@@ -236,12 +243,13 @@ class Group:
         return bool(self.subs or self.taps)
 
     def _changed(self) -> None:
+        self._snapshot = None
         self._change.set()
         self._change = asyncio.Event()
 
-    async def wait_change(self, *also: asyncio.Event) -> None:
-        """Wait until a subscriber or tap comes or goes (or one of ``also`` is set)."""
-        waits = [asyncio.ensure_future(e.wait()) for e in (self._change, *also)]
+    async def wait_change(self, *also: Awaitable[Any]) -> None:
+        """Wait until a subscriber or tap comes or goes, or one of ``also`` is done (the rest are cancelled)."""
+        waits = [asyncio.ensure_future(a) for a in (self._change.wait(), *also)]
         try:
             await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -257,8 +265,21 @@ class Group:
     def publish_bytes(self, data: bytes, is_frame: bool = True) -> None:
         """Offer an already encoded message (a relay forwards the engine's bytes unchanged)."""
         if self.subs:
-            wire = ws_frame(data)
-            for s in list(self.subs):
-                s.offer(data, is_frame, wire)
+            wire, now = ws_frame(data), time.monotonic()
+            went = 0
+            for s in self._members():
+                went += s.offer(data, is_frame, wire, now)
+            if went:
+                stats = next(iter(self.subs)).stats  # one FanoutStats per room or relay
+                if is_frame:
+                    stats.frames_sent += went
+                else:
+                    stats.status_sent += went
         for tap in list(self.taps):
             tap(data, is_frame)
+
+    def _members(self) -> tuple[Subscriber, ...]:
+        """The subscribers as a tuple, made again only after they changed (not once per message)."""
+        if self._snapshot is None:
+            self._snapshot = tuple(self.subs)
+        return self._snapshot

@@ -6,6 +6,8 @@ import asyncio
 import logging
 import math
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,6 +131,14 @@ class Timeline:
         self._changed = asyncio.Event()
 
 
+def _with_cpu(fn: Callable[..., HopResult], *args: object) -> tuple[HopResult, float]:
+    """``fn(*args)`` and the CPU time the calling thread spent on it (its wall time also counts waiting for
+    the GIL and for a core: on a busy machine the two differ)."""
+    c = time.thread_time()
+    res = fn(*args)
+    return res, time.thread_time() - c
+
+
 @dataclass
 class StreamInfo:
     """A stream's identity as the status messages tell it."""
@@ -206,6 +216,7 @@ class Pipeline:
         self.streams_started = 0
         self.predicted_frames = 0
         self.samples_repaired = 0  # NaN/Inf or overloaded input samples replaced, over every stream
+        self.hop_cpu_ms: deque[float] = deque(maxlen=2048)  # the engine thread's CPU time per hop (recent)
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
         self._streams: dict[int, Stream] = {}
@@ -301,7 +312,7 @@ class Pipeline:
             s = job.stream
             self.playing = s
             self.status(s, "started", 0.0)
-            self._take(s, await self.engine.run(self.dancer.begin))
+            self._take(s, *await self.engine.run(_with_cpu, self.dancer.begin))
             s.pacers = [asyncio.get_running_loop().create_task(self._pace(s, g), name=f"pacer-{s.id}-{f}")
                         for f, g in self.groups.items()]
         elif isinstance(job, _End):
@@ -310,10 +321,12 @@ class Pipeline:
             task.add_done_callback(self._finishers.discard)
         else:
             s, hop = job
-            self._take(s, await self.engine.run(self.dancer.hop, hop))
+            self._take(s, *await self.engine.run(_with_cpu, self.dancer.hop, hop))
 
-    def _take(self, s: Stream, res: HopResult) -> None:
+    def _take(self, s: Stream, res: HopResult, cpu_s: float | None = None) -> None:
         self.engine.record(res.compute_s)
+        if cpu_s is not None:
+            self.hop_cpu_ms.append(cpu_s * 1000.0)
         for node in res.nodes:
             self.predicted_frames += node.predicted
             s.timeline.add(node)
@@ -377,7 +390,10 @@ class Pipeline:
             over = (total is not None and i >= total) or (s.timeline.complete and not self._has_node(s, group.fps, i))
             if group.active or over:
                 return i
-            await group.wait_change(s.timeline.changed())
+            if s.timeline.complete and total is not None:  # no change will come: the music plays the rest out
+                await group.wait_change(s.music.wait_until((total - 1) / group.fps + self.latency_s))
+            else:
+                await group.wait_change(s.timeline.changed().wait())
 
     def _has_node(self, s: Stream, fps: int, i: int) -> bool:
         n = self.rates.motion_fps

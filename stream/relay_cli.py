@@ -56,7 +56,9 @@ def add_parser(sub: Any) -> None:
 
 
 def run_relay(args: argparse.Namespace) -> int:
-    return asyncio.run(_relay(args, time.monotonic()))
+    from .starting import run_event_loop
+
+    return run_event_loop(_relay(args, time.monotonic()))
 
 
 async def _relay(args: argparse.Namespace, t0: float) -> int:

@@ -19,6 +19,7 @@ from engine.wire import POSE_FPS, Hello
 
 from .clock import Clock
 from .fanout import CLOSE_GOING_AWAY, FanoutStats, Group
+from .metrics import percentiles_ms
 from .pipeline import Pipeline
 from .roomname import DEFAULT_ROOM, check_room_name
 from .sources import AudioSink, IngestGate
@@ -117,7 +118,8 @@ class Room:
         s = p.playing or p.current
         return {"state": p.state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
                 "source": self.source_kind or None, "latency_s": self.latency_s, "lead_s": p.lead_s,
-                "hop_compute_ms": self.engine.percentiles(), "hops": self.engine.hops,
+                "hop_compute_ms": self.engine.percentiles(), "hop_cpu_ms": percentiles_ms(p.hop_cpu_ms),
+                "hops": self.engine.hops,
                 "subscribers": self.n_subscribers,
                 "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},
                 "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,

@@ -141,7 +141,9 @@ def run_serve(args: argparse.Namespace) -> int:
         raise ConfigError("--speed must be positive")
     if args.speed != 1.0 and args.replay is None and (args.mic is not None or args.ingest):
         raise ConfigError("--speed applies to --replay only")
-    return asyncio.run(_serve(args, t0))
+    from .starting import run_event_loop
+
+    return run_event_loop(_serve(args, t0))
 
 
 async def _serve(args: argparse.Namespace, t0: float) -> int:

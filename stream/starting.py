@@ -8,20 +8,39 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import pickletools
 import socket
 import time
 import zipfile
+from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 LISTEN_BACKLOG = 1024
 """The listen queue (asyncio's default of 100 overflows on a burst of connects; each dropped SYN costs 1 s)."""
 
 _REQUEST_LIMIT = 8192  # bytes of request line and headers read before answering
 _REQUEST_TIMEOUT_S = 5.0
+
+
+def run_event_loop(main: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run(main)``, on uvloop's event loop when it is installed (``pip install choreograph-live[fast]``;
+    its C transports write to sockets with less CPU per viewer-frame) unless CHOREOGRAPH_EVENT_LOOP=asyncio."""
+    choice = os.environ.get("CHOREOGRAPH_EVENT_LOOP", "auto")
+    if choice != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            if choice == "uvloop":
+                log.warning("CHOREOGRAPH_EVENT_LOOP=uvloop, but uvloop is not installed: using asyncio's loop")
+        else:
+            with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+                return runner.run(main)
+    return asyncio.run(main)
 
 
 def bind_socket(host: str, port: int, backlog: int = LISTEN_BACKLOG) -> socket.socket:

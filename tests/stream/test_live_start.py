@@ -134,3 +134,20 @@ async def _until_node(server: ChoreoServer, t: int) -> None:
     tl = p.playing.timeline
     while t not in tl.nodes:
         await tl.changed().wait()
+
+
+def test_the_event_loop_is_asyncios_when_asked_or_without_uvloop(monkeypatch):
+    from stream.starting import run_event_loop
+
+    async def which() -> str:
+        return type(asyncio.get_running_loop()).__module__
+
+    monkeypatch.setenv("CHOREOGRAPH_EVENT_LOOP", "asyncio")
+    assert run_event_loop(which()).startswith("asyncio")
+    monkeypatch.setenv("CHOREOGRAPH_EVENT_LOOP", "auto")
+    try:
+        import uvloop  # noqa: F401
+    except ImportError:
+        assert run_event_loop(which()).startswith("asyncio")
+    else:
+        assert run_event_loop(which()).startswith("uvloop")

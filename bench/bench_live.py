@@ -1,0 +1,228 @@
+"""Benchmark the live stream as an outside viewer sees it, the hop inside the server, idle cost and start-up.
+
+    .venv/bin/python bench/bench_live.py                  # everything (about 5 minutes)
+    .venv/bin/python bench/bench_live.py --only stream    # or: idle, start
+    .venv/bin/python bench/bench_live.py --seconds 30     # longer windows
+
+One JSON line per measurement on stdout (progress on stderr); each figure is a median over the runs
+where there are several, and every new figure has its same-run baseline:
+- stream: `choreograph serve --replay SONG --loop --latency 0` with 1 and 3 rooms (the others replay the
+  same song), one viewer at 30 fps and one at 60 fps in every room (loopback, this process), recorded for
+  --seconds after --warm seconds: lateness (arrival - (epoch_t0 + t)) p50/p99/max, inter-frame gaps
+  p50/p99/max and the count over 100 ms, the hop compute p50/p99 of each room (/healthz) and the server's
+  CPU (process time / wall time). Baseline: the same with `--lead 0` (the node computed when it is due,
+  as before this change).
+- idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
+- start: `python -c "import torch, librosa, numba"` (the imports) and `choreograph serve`'s ready time on
+  a warm machine, --starts runs each, interleaved; ready - imports is the start's own cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from engine.wire import Hello, Pose, Status, from_wire  # noqa: E402
+
+SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
+
+
+def emit(**row: Any) -> None:
+    print(json.dumps(row), flush=True)
+
+
+def log(msg: str) -> None:
+    print(f"[bench_live] {msg}", file=sys.stderr, flush=True)
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loadavg() -> float:
+    return float(Path("/proc/loadavg").read_text().split()[0])
+
+
+def q(a: np.ndarray, p: float) -> float | None:
+    return round(float(np.percentile(a, p)), 1) if a.size else None
+
+
+class Server:
+    """`choreograph serve` in a subprocess; ``url(path)`` once it printed its ready line."""
+
+    def __init__(self, args: argparse.Namespace, rooms: int, extra: list[str]) -> None:
+        cmd = [sys.executable, "-m", "stream.cli", "serve", "--replay", str(args.song), "--loop", "--latency", "0",
+               "--port", "0", "--k", str(args.k), *extra]
+        for i in range(1, rooms):
+            cmd += ["--room", f"r{i}=replay:{args.song}"]
+        self.rooms = ["default"] + [f"r{i}" for i in range(1, rooms)]
+        self.t0 = time.monotonic()
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        assert self.proc.stdout is not None
+        self.ready_s = None
+        self.base = ""
+        for line in self.proc.stdout:
+            if line.startswith("choreograph serve: ready"):
+                self.ready_s = time.monotonic() - self.t0
+            m = re.search(r"health\s+(http://\S+)/healthz", line)
+            if m:
+                self.base = m.group(1)
+                break
+        if not self.base:
+            raise SystemExit(f"server did not start (exit {self.proc.wait()})")
+
+    def health(self) -> dict[str, Any]:
+        return json.loads(urllib.request.urlopen(f"{self.base}/healthz", timeout=10).read())
+
+    def poses(self, room: str, fps: int) -> str:
+        path = "/poses" if room == "default" else f"/poses/{room}"
+        return self.base.replace("http://", "ws://") + f"{path}?fps={fps}"
+
+    def stop(self) -> None:
+        self.proc.send_signal(2)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+async def viewer(url: str, warm_s: float, seconds: float) -> dict[str, Any]:
+    """One viewer: frames for ``seconds`` after ``warm_s``; lateness and gaps between arrivals (ms)."""
+    from websockets.asyncio.client import connect
+
+    late: list[float] = []
+    arrivals: list[float] = []
+    seqs: list[int] = []
+    async with connect(url, compression=None, max_size=None, open_timeout=60) as ws:
+        hello = from_wire(await ws.recv())
+        assert isinstance(hello, Hello)
+        t0 = hello.epoch_t0
+        start = time.monotonic()
+        try:
+            async with asyncio.timeout(warm_s + seconds):
+                async for data in ws:
+                    now, mono = time.time(), time.monotonic()
+                    msg = from_wire(data)
+                    if isinstance(msg, Status) and msg.state == "started":
+                        t0 = msg.epoch_t0
+                    elif isinstance(msg, Pose) and mono - start >= warm_s:
+                        late.append((now - (t0 + msg.t)) * 1000.0)
+                        arrivals.append(mono)
+                        seqs.append(msg.seq)
+        except TimeoutError:
+            pass
+    a, g = np.asarray(late), np.diff(np.asarray(arrivals)) * 1000.0
+    return {"frames": int(a.size), "missed": int(np.sum(np.diff(seqs) - 1)) if len(seqs) > 1 else 0,
+            "late_p50_ms": q(a, 50), "late_p99_ms": q(a, 99), "late_max_ms": q(a, 100),
+            "gap_p50_ms": q(g, 50), "gap_p99_ms": q(g, 99), "gap_max_ms": q(g, 100),
+            "gaps_over_100ms": int(np.sum(g > 100.0))}
+
+
+async def watch(srv: Server, fps_list: tuple[int, ...], warm_s: float, seconds: float) -> list[dict[str, Any]]:
+    jobs = [(room, fps) for room in srv.rooms for fps in fps_list]
+    res = await asyncio.gather(*(viewer(srv.poses(room, fps), warm_s, seconds) for room, fps in jobs))
+    return [{"room": room, "fps": fps, **r} for (room, fps), r in zip(jobs, res, strict=True)]
+
+
+def bench_stream(args: argparse.Namespace, env: dict[str, Any]) -> None:
+    for rooms in args.rooms:
+        for name, extra in (("lead 0.3 s (new)", []), ("lead 0 (baseline: node computed when due)", ["--lead", "0"])):
+            log(f"stream: {rooms} room(s), {name}")
+            srv = Server(args, rooms, extra)
+            try:
+                load0 = loadavg()
+                c0, w0 = cpu_s(srv.proc.pid), time.monotonic()
+                views = asyncio.run(watch(srv, (30, 60), args.warm, args.seconds))
+                cpu = 100.0 * (cpu_s(srv.proc.pid) - c0) / (time.monotonic() - w0)
+                h = srv.health()
+            finally:
+                srv.stop()
+            hops = {r: h["rooms"][r]["hop_compute_ms"] for r in srv.rooms}
+            for fps in (30, 60):
+                vs = [v for v in views if v["fps"] == fps]
+                emit(bench="stream", variant=name, rooms=rooms, fps=fps, viewers_per_room=2,
+                     late_p99_ms=max(v["late_p99_ms"] or 0 for v in vs),
+                     gap_max_ms=max(v["gap_max_ms"] or 0 for v in vs),
+                     gaps_over_100ms=sum(v["gaps_over_100ms"] for v in vs), per_room=vs,
+                     hop_ms_per_room=hops, server_cpu_percent=round(cpu, 1), loadavg_before=load0,
+                     loadavg_after=loadavg(), **env)
+
+
+def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
+    for rooms in args.rooms:
+        log(f"idle: {rooms} room(s), no viewer")
+        srv = Server(args, rooms, [])
+        try:
+            time.sleep(args.warm)
+            load0 = loadavg()
+            c0, w0 = cpu_s(srv.proc.pid), time.monotonic()
+            time.sleep(args.seconds)
+            cpu = 100.0 * (cpu_s(srv.proc.pid) - c0) / (time.monotonic() - w0)
+            h = srv.health()
+        finally:
+            srv.stop()
+        emit(bench="idle", rooms=rooms, server_cpu_percent_of_a_core=round(cpu, 1),
+             per_room_percent=round(cpu / rooms, 1),
+             hop_ms_per_room={r: h["rooms"][r]["hop_compute_ms"] for r in srv.rooms}, loadavg_before=load0,
+             loadavg_after=loadavg(), **env)
+
+
+def bench_start(args: argparse.Namespace, env: dict[str, Any]) -> None:
+    imports, ready = [], []
+    for i in range(args.starts):
+        t = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import torch, librosa, numba"], cwd=REPO, check=True)
+        imports.append(time.monotonic() - t)
+        srv = Server(args, 1, [])
+        ready.append(srv.ready_s or float("nan"))
+        srv.stop()
+        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s, ready {ready[-1]:.2f} s")
+    imp, rdy = float(np.median(imports)), float(np.median(ready))
+    emit(bench="start", runs=args.starts, imports_s=round(imp, 2), ready_s=round(rdy, 2),
+         ready_minus_imports_s=round(rdy - imp, 2), imports_runs=[round(x, 2) for x in imports],
+         ready_runs=[round(x, 2) for x in ready], loadavg=loadavg(), **env)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--song", type=Path, default=SONG)
+    ap.add_argument("--k", type=int, default=512)
+    ap.add_argument("--seconds", type=float, default=15.0, help="measured window (default 15)")
+    ap.add_argument("--warm", type=float, default=3.0, help="seconds after ready before measuring (default 3)")
+    ap.add_argument("--rooms", type=int, nargs="+", default=[1, 3])
+    ap.add_argument("--starts", type=int, default=3)
+    ap.add_argument("--only", choices=("stream", "idle", "start"), action="append")
+    args = ap.parse_args(argv)
+    env = {"machine": platform.node(), "cpus": os.cpu_count(), "k": args.k, "song": args.song.name,
+           "seconds": args.seconds}
+    only = set(args.only or ("stream", "idle", "start"))
+    if "start" in only:
+        bench_start(args, env)
+    if "idle" in only:
+        bench_idle(args, env)
+    if "stream" in only:
+        bench_stream(args, env)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
