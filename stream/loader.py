@@ -42,12 +42,13 @@ class Loaded:
 
 
 def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1,
-             report: Report | None = None, build_threads: int | None = None) -> Loaded:
+             report: Report | None = None, build_threads: int | None = None, read: Library | None = None) -> Loaded:
     """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
 
     ``report`` hears each step (the clip-index cache, built once per library and models, with progress);
     ``build_threads``: torch's threads for building it (None: torch's default; 1 when another process
-    compiles the kernels beside it: two threads on a busy core took 46 s where one took 21 s).
+    compiles the kernels beside it: two threads on a busy core took 46 s where one took 21 s); ``read``: the
+    library already read from ``library`` (``choreograph serve`` reads it while torch imports).
 
     The per-clip index is computed with torch's and BLAS's default threads; afterwards both use
     ``inference_threads`` (one window per hop is latency-bound: more threads only contend; a second
@@ -58,7 +59,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     mp = Path(models) if models else DEFAULT_MODELS
     say: Report = report or (lambda phase, detail, fraction: None)
     say("loading the library and models", f"{lp.name}, {mp.name}", None)
-    lib = load_library(lp)
+    lib = read if read is not None else load_library(lp)
     bundle = load_models(mp)
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     if build_threads is not None:

@@ -199,6 +199,14 @@ def _import_engine() -> None:
     from . import loader, server, sources  # noqa: F401
 
 
+def _read_library(path: str | None) -> Any:
+    """The library file, read in a second thread while the first imports torch (decompressing it mostly
+    leaves the GIL free)."""
+    from .libfile import load_library
+
+    return load_library(path)
+
+
 async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early: Any, kernels: Any,
                            sources: tuple[Any, ...]) -> int:
     from .progress import StepPrinter
@@ -209,12 +217,13 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     if kernels is not None:
         say("compiling numba kernels in a second process (first start after install; `choreograph warm-up` "
             "does it at install time)")
-    say("importing torch, librosa and numba")
-    await asyncio.to_thread(_import_engine)
+    say("importing torch, librosa and numba", "and reading the library beside it")
+    _, lib = await asyncio.gather(asyncio.to_thread(_import_engine), asyncio.to_thread(_read_library, args.library))
     from .loader import load_all
     from .server import ChoreoServer
 
-    loaded = await asyncio.to_thread(load_all, args.library, args.models, 1, say, None if kernels is None else 1)
+    loaded = await asyncio.to_thread(load_all, args.library, args.models, 1, say, None if kernels is None else 1,
+                                     lib)
     if kernels is not None:
         say("compiling numba kernels in a second process", "waiting for it")
         await kernels.wait()

@@ -167,13 +167,10 @@ def _zip_problem(p: Path, members: tuple[str, ...]) -> str | None:
     if not p.is_file():
         return "no such file"
     try:
-        with zipfile.ZipFile(p) as z:
+        with zipfile.ZipFile(p) as z:  # its directory only: reading every member would cost 0.15 s here
             names = z.namelist()
-            bad = z.testzip()
     except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
         return f"corrupt or unreadable file ({exc.__class__.__name__}: {exc})"
-    if bad is not None:
-        return f"corrupt file (bad CRC in {bad})"
     missing = [m for m in members if m not in names]
     return f"not a ChoreoGraph file (no {', '.join(missing)})" if missing else None
 
