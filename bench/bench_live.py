@@ -9,12 +9,13 @@ where there are several, and every new figure has its same-run baseline:
 - stream: `choreograph serve --replay SONG --loop --latency 0` with 1 and 3 rooms (the others replay the
   same song), one viewer at 30 fps and one at 60 fps in every room (loopback, this process), recorded for
   --seconds after --warm seconds: lateness (arrival - (epoch_t0 + t)) p50/p99/max, inter-frame gaps
-  p50/p99/max and the count over 100 ms, the hop compute p50/p99 of each room (/healthz) and the server's
-  CPU (process time / wall time). Baseline: the same with `--lead 0` (the node computed when it is due,
-  as before this change).
+  p50/p99/max and the count over 100 ms, the hop p50/p99 of each room (/healthz: wall time, and the engine
+  thread's CPU time, which a busy machine does not inflate) and the server's CPU (process time / wall
+  time). Baseline: the same with `--lead 0` (the node computed when it is due, as before this change).
 - idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
 - start: `python -c "import torch, librosa, numba"` (the imports) and `choreograph serve`'s ready time on
   a warm machine, --starts runs each, interleaved; ready - imports is the start's own cost.
+- cold: one first start after installing (empty numba and clip-index caches): ready time and what it said.
 """
 
 from __future__ import annotations
@@ -67,15 +68,16 @@ def q(a: np.ndarray, p: float) -> float | None:
 class Server:
     """`choreograph serve` in a subprocess; ``url(path)`` once it printed its ready line."""
 
-    def __init__(self, args: argparse.Namespace, rooms: int, extra: list[str]) -> None:
+    def __init__(self, args: argparse.Namespace, rooms: int, extra: list[str], env: dict[str, str] | None = None,
+                 stderr: Any = subprocess.DEVNULL) -> None:
         cmd = [sys.executable, "-m", "stream.cli", "serve", "--replay", str(args.song), "--loop", "--latency", "0",
                "--port", "0", "--k", str(args.k), *extra]
         for i in range(1, rooms):
             cmd += ["--room", f"r{i}=replay:{args.song}"]
         self.rooms = ["default"] + [f"r{i}" for i in range(1, rooms)]
         self.t0 = time.monotonic()
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
         assert self.proc.stdout is not None
         self.ready_s = None
         self.base = ""
@@ -156,7 +158,8 @@ def bench_stream(args: argparse.Namespace, env: dict[str, Any]) -> None:
                 h = srv.health()
             finally:
                 srv.stop()
-            hops = {r: h["rooms"][r]["hop_compute_ms"] for r in srv.rooms}
+            hops = {r: {"wall": h["rooms"][r]["hop_compute_ms"], "cpu": h["rooms"][r].get("hop_cpu_ms")}
+                    for r in srv.rooms}
             for fps in (30, 60):
                 vs = [v for v in views if v["fps"] == fps]
                 emit(bench="stream", variant=name, rooms=rooms, fps=fps, viewers_per_room=2,
@@ -182,7 +185,8 @@ def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
             srv.stop()
         emit(bench="idle", rooms=rooms, server_cpu_percent_of_a_core=round(cpu, 1),
              per_room_percent=round(cpu / rooms, 1),
-             hop_ms_per_room={r: h["rooms"][r]["hop_compute_ms"] for r in srv.rooms}, loadavg_before=load0,
+             hop_ms_per_room={r: {"wall": h["rooms"][r]["hop_compute_ms"], "cpu": h["rooms"][r].get("hop_cpu_ms")}
+                              for r in srv.rooms}, loadavg_before=load0,
              loadavg_after=loadavg(), **env)
 
 
@@ -202,6 +206,22 @@ def bench_start(args: argparse.Namespace, env: dict[str, Any]) -> None:
          ready_runs=[round(x, 2) for x in ready], loadavg=loadavg(), **env)
 
 
+def bench_cold(args: argparse.Namespace, env: dict[str, Any]) -> None:
+    """A first start after installing: empty numba and clip-index caches (fresh folders for both)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cold = {"NUMBA_CACHE_DIR": f"{tmp}/numba", "CHOREOGRAPH_CACHE": f"{tmp}/cache"}
+        log("cold start: empty numba and clip-index caches")
+        with open(f"{tmp}/stderr.txt", "w+") as err:
+            srv = Server(args, 1, [], cold, err)
+            srv.stop()
+            err.seek(0)
+            said = [line.strip() for line in err if line.startswith("choreograph serve:")]
+    emit(bench="cold_start", ready_s=round(srv.ready_s or float("nan"), 2), lines_on_stderr=len(said),
+         first_lines=said[:3], progress_lines=[ln for ln in said if "%" in ln], loadavg=loadavg(), **env)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--song", type=Path, default=SONG)
@@ -210,11 +230,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warm", type=float, default=3.0, help="seconds after ready before measuring (default 3)")
     ap.add_argument("--rooms", type=int, nargs="+", default=[1, 3])
     ap.add_argument("--starts", type=int, default=3)
-    ap.add_argument("--only", choices=("stream", "idle", "start"), action="append")
+    ap.add_argument("--only", choices=("stream", "idle", "start", "cold"), action="append")
     args = ap.parse_args(argv)
     env = {"machine": platform.node(), "cpus": os.cpu_count(), "k": args.k, "song": args.song.name,
            "seconds": args.seconds}
-    only = set(args.only or ("stream", "idle", "start"))
+    only = set(args.only or ("stream", "idle", "start", "cold"))
+    if "cold" in only:
+        bench_cold(args, env)
     if "start" in only:
         bench_start(args, env)
     if "idle" in only:
