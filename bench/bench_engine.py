@@ -1,4 +1,5 @@
-"""Engine benchmarks: per-step time at K=512, batched DTW vs a librosa loop, and `choreograph dance` wall time.
+"""Engine benchmarks: per-step time at K=512, batched DTW vs a librosa loop (the paper's kernel, then the
+engine's warper with its step weights and time-map fit), and `choreograph dance` wall time.
 
 Prints one JSON line per measurement. Machines here are shared and noisy: medians and ratios
 measured in the same run are what to compare.
@@ -21,7 +22,7 @@ import numpy as np
 import soundfile as sf
 
 from engine.choreographer import EngineConfig
-from engine.dtw import STEPS, subsequence_dtw_batch
+from engine.dtw import MAX_RATE, MIN_RATE, STEPS, smoother_matrix, step_weights, subsequence_dtw_batch
 from engine.features import LogMel
 from engine.music import MelWindows
 from stream.audio_io import load_audio
@@ -84,6 +85,52 @@ def bench_steps(args: argparse.Namespace) -> None:
         batched_median_ms=round(1000 * float(np.median(bt)), 2),
         librosa_loop_median_ms=round(1000 * float(np.median(lt)), 1),
         speedup=round(float(np.median(lt) / np.median(bt)), 1),
+        target_speedup=20,
+    )
+    bench_warp(chor.cfg, q, src)
+
+
+def bench_warp(cfg: EngineConfig, q: np.ndarray, src: np.ndarray) -> None:
+    """The engine's warper (weighted steps and the fitted time map) against the fairest baseline: a
+    librosa loop with the same step weights, then the same fit (one matrix product for all K, the
+    rate bounds and shifts vectorised in numpy)."""
+    kw = dict(step_penalty=cfg.warp_step_penalty, equal_frames=cfg.warp_equal_frames, smooth=cfg.warp_smooth,
+              peak_weight=cfg.warp_peak_weight, steady=cfg.warp_steady, taper=cfg.warp_taper)
+    _, _, _, ours = subsequence_dtw_batch(q, src, **kw)  # type: ignore[arg-type]
+    bt = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        subsequence_dtw_batch(q, src, **kw)  # type: ignore[arg-type]
+        bt.append(time.perf_counter() - t0)
+    mul, add = step_weights(cfg.warp_step_penalty, cfg.warp_equal_frames)
+    fit = smoother_matrix(q, cfg.warp_smooth, cfg.warp_peak_weight, cfg.warp_steady, cfg.warp_taper)
+    lt, pos = [], np.empty_like(ours)
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for k in range(src.shape[0]):
+            _, wp = librosa.sequence.dtw(C=np.abs(q[:, None] - src[k][None, :]), subseq=True, step_sizes_sigma=STEPS,
+                                         weights_mul=mul, weights_add=add)
+            path = np.full(q.shape[0], np.nan)
+            path[wp[:, 0]] = wp[:, 1]
+            gap = np.isnan(path)
+            path[gap] = np.interp(np.flatnonzero(gap), np.flatnonzero(~gap), path[~gap])
+            pos[k] = path
+        if fit.shape[0]:
+            sm = pos @ fit.T
+            rate = np.clip(np.diff(sm, axis=1), MIN_RATE, MAX_RATE)
+            p = np.concatenate([np.zeros((sm.shape[0], 1)), np.cumsum(rate, axis=1)], axis=1)
+            p += np.maximum(sm.mean(1) - p.mean(1), 0)[:, None]
+            p -= np.maximum(p[:, -1] - (src.shape[1] - 1), 0)[:, None]
+            pos = np.where((p[:, :1] >= 0), p, pos)
+        lt.append(time.perf_counter() - t0)
+    emit(
+        bench="warp_batch_vs_librosa",
+        k=int(src.shape[0]),
+        settings=kw,
+        batched_median_ms=round(1000 * float(np.median(bt)), 2),
+        baseline_median_ms=round(1000 * float(np.median(lt)), 1),
+        speedup=round(float(np.median(lt) / np.median(bt)), 1),
+        same_maps=bool(np.allclose(pos, ours, atol=1e-6)),
         target_speedup=20,
     )
 

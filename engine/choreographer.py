@@ -12,7 +12,7 @@ import numpy as np
 from .beattrack import BeatCue
 from .clipindex import ClipIndex
 from .config import RATES, VARIANTS, EngineConfig, Rates
-from .dtw import subsequence_dtw_batch
+from .dtw import warp_batch
 from .models.bundle import ModelBundle
 from .models.warper import sample_frames
 
@@ -229,7 +229,7 @@ class Choreographer:
                 q, _ = tempo_target(self.models.music_density(mel[None])[0], target, dist, self.cfg)
             else:
                 q = np.asarray(target, np.float64)
-            _, _, _, pos = subsequence_dtw_batch(q, ix.density[clips])
+            _, _, _, pos = warp_batch(q, ix.density[clips], self.cfg)
         return Segment(t, clips, pos, ix.style[clips])
 
     def _frames(self, seg: Segment, k: np.ndarray, frames: np.ndarray) -> np.ndarray:

@@ -108,6 +108,13 @@ class EngineConfig:
     lambda_b: float = 0.1  # selection, eq. (1) beat-count term
     inertia_s: float = 0.3  # after a switch, the pose and velocity offset to the old motion decays over this time
     root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
+    # the warper (engine/dtw.py): step weights and the smooth time map fitted through its path
+    warp_equal_frames: bool = True  # a (2, 1) step counts its cost for both output frames it plays
+    warp_step_penalty: float = 0.2  # added to each (1, 2) and (2, 1) step (density units)
+    warp_smooth: float = 3000.0  # weight of the squared change of rate in the time-map fit (0: the raw path)
+    warp_steady: float = 3.0  # weight of the squared deviation of the rate from the map's mean rate in the fit
+    warp_peak_weight: float = 1.0  # fit weight of the path at the target density's peaks (1: all frames alike)
+    warp_taper: float = 10.0  # the fit's weight ramps up from 1/taper over the first and last this many frames
     # the tempo target (engine/beattrack.py): see TEMPO_TARGETS
     tempo_target: str = "fused"
     tm_domain_scale: float = 0.15  # style distance (mean to the 16 nearest clips) where T_m's confidence is exp(-1/2)
@@ -125,3 +132,7 @@ class EngineConfig:
             raise ConfigError("k must be at least 1")
         if not 0.0 <= self.inertia_s <= 1.0:
             raise ConfigError("inertia_s must be within 0..1 s (one node)")
+        warp = (self.warp_step_penalty, self.warp_smooth, self.warp_steady, self.warp_taper)
+        if min(warp) < 0 or self.warp_peak_weight <= 0:
+            raise ConfigError("warp_step_penalty, warp_smooth, warp_steady and warp_taper must be >= 0, "
+                              "warp_peak_weight > 0")

@@ -406,7 +406,10 @@ def test_root_velocity_follows_the_warp_across_node_boundaries(slope: float, sta
     v = 0.02
     ix = hand_index(n_clips=1, root_speed=v, same_pose=True)
     q = np.interp(start + slope * np.arange(80), np.arange(F), ix.density[0])  # T_m: the clip's own T_d, warped
-    chor = engine(ix, k=1, variant="choreograph", root_tau_s=0.0)
+    # the paper's warper (the DTW path itself) plays this exactly uniformly; the engine's fitted map leans
+    # to the clip's own speed at its free ends
+    paper_warp = {"warp_equal_frames": False, "warp_step_penalty": 0.0, "warp_smooth": 0.0, "warp_steady": 0.0}
+    chor = engine(ix, k=1, variant="choreograph", root_tau_s=0.0, **paper_warp)
     nodes = [chor.step(window(ix.style[0], q)) for _ in range(3)]
     assert [(n.segment_t, n.node_index) for n in nodes] == [(0, 0), (0, 1), (0, 2)]
     np.testing.assert_allclose(np.diff(chor.segments[0].pos[0, :60]), slope)
