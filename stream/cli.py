@@ -1,4 +1,4 @@
-"""The `choreograph` command line: library, train, eval, dance, serve, relay and the clients' vmc and record.
+"""The `choreograph` command line: library, train, eval, dance, serve, relay, warm-up and the clients' vmc and record.
 
 The one module of stream/ that may import clients/ (to register their subcommands)."""
 
