@@ -14,14 +14,17 @@ the alignment is then measured against, so it shows what the warper itself can d
 - dance (the chosen nodes, what is seen): the same rate shares over the played time map, mean
   root-relative joint speed and its coefficient of variation relative to the `no-retempo` variant
   (which also chooses other clips) and relative to the chosen clips' own speed at the source frames
-  played (the warper's share alone),
-  and the speed-minimum motion beats of the output against librosa's beats: RMS distance over the
-  RMS at random phase (the beats shifted uniformly over one beat period), and over `no-retempo`'s.
+  played (the warper's share alone), and the speed-minimum motion beats of the output against
+  librosa's beats (where librosa found beats): RMS distance over the RMS at random phase (the
+  beats shifted uniformly over one beat period), and over `no-retempo`'s.
 
-A last line per setting averages the songs. Baselines (the paper's kernel, `no-retempo`) run in
-the same process.
+A last line per setting and target averages the songs (song "mean"). Baselines (the paper's kernel,
+`no-retempo`) run in the same process. The default grid on --songs all (the six held-out pairs and
+the eight shared songs, 60 s each, K=512, both targets) takes about 40 minutes on the shared 2-core
+machine; --quick about 2.
 
-    python bench/bench_warp_sweep.py [--quick] [--k 512] [--seconds 60] [--only NAME ...]
+    python bench/bench_warp_sweep.py [--quick] [--k 512] [--seconds 60] [--songs NAME ... | all]
+        [--targets engine beats] [--only NAME ...] [--extra PEN,SMOOTH,STEADY[,TAPER[,PEAK]] ...] [--default]
 """
 
 from __future__ import annotations
