@@ -42,13 +42,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from engine.config import EngineConfig  # noqa: E402
+from engine.config import FULL_LATENCY_S, EngineConfig  # noqa: E402
 from engine.dance import dance_offline  # noqa: E402
 from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
+from engine.live import dance_live  # noqa: E402
 from engine.music import MelWindows, MusicTracker, beat_period_frames  # noqa: E402
 from stream.audio_io import load_audio  # noqa: E402
 from stream.loader import load_all  # noqa: E402
-from stream.worker import FULL_LATENCY_S, dance_live  # noqa: E402
 
 MUSIC = REPO.parent / "shared" / "data" / "music"
 GRIDS = {  # file: (bpm, first beat s)

@@ -23,12 +23,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from engine.config import FULL_LATENCY_S  # noqa: E402
 from engine.dance_eval import Piece, beat_scores  # noqa: E402
 from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
+from engine.live import dance_live  # noqa: E402
 from stream.audio_io import load_audio  # noqa: E402
 from stream.dance_cli import engine_config  # noqa: E402
 from stream.loader import load_all  # noqa: E402
-from stream.worker import FULL_LATENCY_S, dance_live  # noqa: E402
 
 MUSIC = REPO.parent / "shared" / "data" / "music"
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 from .errors import ConfigError
@@ -86,6 +87,13 @@ RATES = Rates()
 FULL_LATENCY_S = float(RATES.window_seconds + RATES.hop_seconds)
 """Latency at which every window is complete when its node is chosen: the 4-s window plus one hop
 (the last mel frames of a window need n_fft/2 samples past it). The stream then equals `choreograph dance`."""
+
+
+def check_latency(latency_s: float) -> float:
+    """``latency_s`` if it is a finite number of seconds >= 0 (the one check of a latency), else ConfigError."""
+    if not 0 <= latency_s < math.inf:
+        raise ConfigError(f"latency must be a finite number of seconds >= 0, got {latency_s}")
+    return float(latency_s)
 
 
 VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")

@@ -12,8 +12,7 @@ import soundfile as sf
 
 from engine.config import RATES
 from engine.errors import InputError
-
-from .hops import AudioConverter, check_format
+from engine.hops import AudioConverter, check_format
 
 log = logging.getLogger(__name__)
 

@@ -7,136 +7,50 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from engine.choreographer import Choreographer
 from engine.config import RATES, Rates
-from engine.dance import n_output_frames
 from engine.errors import InputError
-from engine.retarget import Rig, nlerp
+from engine.hops import AudioConverter, Hop, HopScheduler, engine_first_hop
+from engine.live import HopResult, LiveDancer
+from engine.retarget import Rig
+from engine.timeline import Timeline
 from engine.wire import Pose, Status
 
 from .clock import Clock, MusicClock
 from .fanout import Group
-from .hops import AudioConverter, Hop, HopScheduler, engine_first_hop
-from .worker import EngineThread, HopResult, LiveDancer, NodeFrames
+from .worker import EngineThread, timed
 
 log = logging.getLogger(__name__)
 _NO_ROTATIONS = np.zeros((0, 4), np.float32)
 
 
-class Timeline:
-    """The nodes of one stream as they are chosen, sampled at any of the output frame rates.
-
-    Frame i at rate f is music time i / f. At 20 fps it is the engine's frame exactly; at 30 and 60 it is
-    interpolated between the node's 20-fps frames, and past a node's last frame extrapolated from its last
-    two (the next node may not exist yet at low latency), so the output never depends on timing.
-    """
+class LiveTimeline(Timeline):
+    """A stream's ``Timeline`` whose changes wake the pacers waiting on them (on the event loop)."""
 
     def __init__(self, rates: Rates = RATES) -> None:
-        self.rates = rates
-        self.nodes: dict[int, NodeFrames] = {}
-        self.duration_s: float | None = None  # the stream's length once its audio ended
-        self.expected_s: float | None = None  # the length the source announced (a file's), if any
-        self.complete = False  # every node of the stream has been chosen
-        self._changed = asyncio.Event()
-
-    def add(self, node: NodeFrames) -> None:
-        self.nodes[node.t] = node
-        self._notify()
-
-    def expect(self, duration_s: float) -> None:
-        """The source knows the stream's length in advance: no frame past it is sent."""
-        self.expected_s = duration_s
-        self._notify()
-
-    def end(self, duration_s: float) -> None:
-        """The audio ended after ``duration_s`` seconds."""
-        self.duration_s = duration_s
-        self._notify()
-
-    def finish(self) -> None:
-        """The engine chose the stream's last node."""
-        self.complete = True
-        self._notify()
-
-    def n_frames(self, fps: int) -> int | None:
-        """Frames of the stream at ``fps`` (the length of `choreograph dance`), once known.
-
-        Before the audio ends that is only known when the source announced it. At low latency a
-        stream that ends unannounced (a microphone, a publisher without a length) may have sent up to
-        the music clock's lead of frames past its end."""
-        d = self.duration_s if self.duration_s is not None else self.expected_s
-        return None if d is None else n_output_frames(d, fps)
+        self._event = asyncio.Event()
+        super().__init__(rates)
 
     async def wait_node(self, t: int) -> bool:
         """Wait for node t; False when the stream was completed without it."""
         while t not in self.nodes:
             if self.complete:
                 return False
-            ev = self._changed
+            ev = self._event
             await ev.wait()
         return True
 
-    def sample(self, i: int, fps: int) -> tuple[np.ndarray, bool]:
-        """(J, 3) positions of frame i at fps, and whether a motion beat falls on it (node must exist)."""
-        n = self.rates.motion_fps
-        num = i * n
-        j0, rem = divmod(num, fps)
-        node = self.nodes[j0 // n]
-        k = j0 % n
-        w = node.world
-        if rem == 0:
-            pos = w[k]
-        else:
-            frac = rem / fps
-            nxt = w[k + 1] if k + 1 < n else w[k] + (w[k] - w[k - 1])
-            pos = (w[k] * (1.0 - frac) + nxt * frac).astype(np.float32)
-        beat = bool(j0 * fps > (i - 1) * n and np.any(node.beats == k))
-        return pos, beat
-
-    def frame(self, i: int, fps: int) -> tuple[np.ndarray, bool, np.ndarray | None, bool]:
-        """Frame i at fps: positions and motion beat as ``sample``, the local bone rotations (B, 4)
-        interpolated the same way (normalised lerp of the node's 20-fps quaternions; None without a
-        rig), and whether a music beat falls on it (the frame whose span [i / fps, (i + 1) / fps) holds it)."""
-        pos, beat = self.sample(i, fps)
-        n = self.rates.motion_fps
-        j0, rem = divmod(i * n, fps)
-        node = self.nodes[j0 // n]
-        k = j0 % n
-        rot = node.rotations
-        if rot is not None and rem:
-            frac = rem / fps
-            rot = nlerp(rot[k], rot[k + 1], frac) if k + 1 < n else nlerp(rot[k - 1], rot[k], 1.0 + frac)
-        elif rot is not None:
-            rot = rot[k]
-        t0 = node.t * self.rates.hop_seconds
-        music_beat = bool(np.any(np.floor((t0 + node.music_beats) * fps + 1e-9).astype(np.int64) == i))
-        return pos, beat, rot, music_beat
-
-    def trim(self, below: int) -> None:
-        """Forget nodes before ``below`` (every pacer has passed them)."""
-        for t in [t for t in self.nodes if t < below]:
-            del self.nodes[t]
-
     def changed(self) -> asyncio.Event:
         """An event set at the next change (a node, the end, the stream's length)."""
-        return self._changed
+        return self._event
 
-    def _notify(self) -> None:
-        self._changed.set()
-        self._changed = asyncio.Event()
-
-
-def _with_cpu(fn: Callable[..., HopResult], *args: object) -> tuple[HopResult, float]:
-    """``fn(*args)`` and the CPU time the calling thread spent on it (its wall time also counts waiting for
-    the GIL and for a core: on a busy machine the two differ)."""
-    c = time.thread_time()
-    res = fn(*args)
-    return res, time.thread_time() - c
+    def _changed(self) -> None:
+        self._event.set()
+        self._event = asyncio.Event()
 
 
 @dataclass
@@ -163,7 +77,7 @@ class Stream:
         self.scheduler = HopScheduler(rates)
         self.engine_hops = HopScheduler(rates, engine_first)
         self.music = MusicClock(clock)
-        self.timeline = Timeline(rates)
+        self.timeline = LiveTimeline(rates)
         self.pacers: list[asyncio.Task[None]] = []
         self.progress: dict[int, int] = {}
         self.silent = False
@@ -299,7 +213,8 @@ class Pipeline:
                 log.exception("engine failed on %s", type(job).__name__)
                 if isinstance(job, tuple):  # held nodes stand in for the hop's seconds: no pacer waits forever
                     try:
-                        self._take(job[0], await self.engine.run(self.dancer.recover, job[1]))
+                        res, wall_s, _ = await self.engine.run(timed, self.dancer.recover, job[1])
+                        self._take(job[0], res, wall_s)
                     except Exception:
                         log.exception("could not hold the pose for the failed hop")
                     if job[1].last and not job[0].timeline.complete:
@@ -312,7 +227,7 @@ class Pipeline:
             s = job.stream
             self.playing = s
             self.status(s, "started", 0.0)
-            self._take(s, *await self.engine.run(_with_cpu, self.dancer.begin))
+            self._take(s, *await self.engine.run(timed, self.dancer.begin))
             s.pacers = [asyncio.get_running_loop().create_task(self._pace(s, g), name=f"pacer-{s.id}-{f}")
                         for f, g in self.groups.items()]
         elif isinstance(job, _End):
@@ -321,10 +236,10 @@ class Pipeline:
             task.add_done_callback(self._finishers.discard)
         else:
             s, hop = job
-            self._take(s, *await self.engine.run(_with_cpu, self.dancer.hop, hop))
+            self._take(s, *await self.engine.run(timed, self.dancer.hop, hop))
 
-    def _take(self, s: Stream, res: HopResult, cpu_s: float | None = None) -> None:
-        self.engine.record(res.compute_s)
+    def _take(self, s: Stream, res: HopResult, wall_s: float, cpu_s: float | None = None) -> None:
+        self.engine.record(wall_s)
         if cpu_s is not None:
             self.hop_cpu_ms.append(cpu_s * 1000.0)
         for node in res.nodes:

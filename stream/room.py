@@ -13,6 +13,7 @@ import numpy as np
 from engine.choreographer import Choreographer
 from engine.config import Rates
 from engine.errors import ConfigError
+from engine.live import warm_up
 from engine.retarget import Rig
 from engine.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
@@ -24,7 +25,7 @@ from .pipeline import Pipeline
 from .roomname import DEFAULT_ROOM, check_room_name
 from .sources import AudioSink, IngestGate
 from .web import AUDIO_PATH
-from .worker import EngineThread, warm_up
+from .worker import EngineThread, timed
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +78,8 @@ class Room:
     async def start(self, warm: bool = True) -> None:
         """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
         if warm:
-            self.warm_up_s = await self.engine.run(warm_up, self.pipeline.dancer.chor, self.rates, 3,
-                                                   self.avatar.rig)
+            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.pipeline.dancer.chor, self.rates, 3,
+                                                         self.avatar.rig)
             log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
         self.pipeline.start()
 

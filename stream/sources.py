@@ -16,11 +16,11 @@ from websockets.exceptions import ConnectionClosed
 
 from engine.config import RATES, Rates
 from engine.errors import InputError
+from engine.hops import check_format
 from engine.wire import AudioBlock, AudioEnd, AudioFormat, Status, WireError, from_wire
 
 from .audio_io import AudioFileInfo, decode_blocks, probe_audio
 from .clock import Clock
-from .hops import check_format
 
 log = logging.getLogger(__name__)
 

@@ -75,9 +75,9 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
 
     from engine.choreographer import EngineConfig
     from engine.clipindex import ClipIndex
+    from engine.live import warm_up
 
     from .server import library_rig
-    from .worker import warm_up
 
     lp, mp = Path(library) if library else DEFAULT_LIBRARY, Path(models) if models else DEFAULT_MODELS
     lib, bundle = load_library(lp), load_models(mp)

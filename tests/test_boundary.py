@@ -1,8 +1,10 @@
 """The package boundaries, checked on the source with ``ast`` (nothing is imported or run).
 
 - engine/ is pure computation: no asyncio, sockets, sound devices, audio files, threads,
-  subprocesses or HTTP, no import of stream/ or clients/, and no file I/O (builtin ``open``,
+  subprocesses, clocks or HTTP, no import of stream/ or clients/, and no file I/O (builtin ``open``,
   ``Path.read_text/read_bytes/write_text/write_bytes``).
+- The live core (hops, the live dancer, the timeline's sampling) is engine code, defined once: stream/
+  wraps it in its event loop, threads and clocks, and never defines it again.
 - clients/ never imports stream/; stream/ never imports clients/, except stream/cli.py, the one
   place allowed to wire the two together.
 """
@@ -19,6 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 ENGINE_FORBIDDEN_IMPORTS = frozenset({
     "asyncio", "socket", "websockets", "sounddevice", "soundfile", "stream", "clients",
     "threading", "subprocess", "http", "aiohttp",
+    "concurrent", "multiprocessing", "_thread", "queue", "selectors", "signal", "ssl", "urllib", "nats", "uvloop",
+    "time", "datetime",  # clocks: the engine counts samples; the server times its calls
 })
 FILE_IO_METHODS = frozenset({"read_text", "read_bytes", "write_text", "write_bytes"})
 STREAM_MAY_IMPORT_CLIENTS = frozenset({"stream/cli.py"})
@@ -161,3 +165,32 @@ def test_clients_never_import_stream(path: Path):
 def test_stream_never_imports_clients(path: Path):
     bad = [f"{rel(path)}:{line}: imports {name}" for line, name in imports_of(path) if top(name) == "clients"]
     assert not bad, "stream/ must not import clients/ (only stream/cli.py may):\n" + "\n".join(bad)
+
+
+# ------------------------------------------------------------------ the live core
+
+LIVE_CORE = {
+    "engine/hops.py": {"Hop", "HopScheduler", "AudioConverter", "check_format", "engine_first_hop"},
+    "engine/live.py": {"LiveDancer", "NodeFrames", "HopResult", "dance_live", "warm_up"},
+    "engine/timeline.py": {"Timeline"},
+}
+
+
+def defined_names(path: Path) -> set[str]:
+    """Top-level classes and functions a module defines."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    return {n.name for n in tree.body if isinstance(n, (ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))}
+
+
+def test_the_live_core_is_engine_code_checked_for_purity():
+    engine = {rel(p) for p in ENGINE_FILES}
+    for module, names in LIVE_CORE.items():
+        assert module in engine, f"{module} is not among the engine sources the purity test checks"
+        assert names <= defined_names(REPO / module), f"{module} lacks {sorted(names - defined_names(REPO / module))}"
+
+
+@pytest.mark.parametrize("path", sources("stream"), ids=rel)
+def test_stream_does_not_define_the_live_core_again(path: Path):
+    core = set().union(*LIVE_CORE.values())
+    again = sorted(core & defined_names(path))
+    assert not again, f"{rel(path)} defines {again}: the live core lives in engine/ (wrap it, do not copy it)"

@@ -163,7 +163,8 @@ def test_variants_with_trained_models(tiny_library, trained_models) -> None:
 def test_the_full_latency_stream_marks_the_offline_dance_s_beats_and_dances_it(tiny_index, random_models) -> None:
     """`choreograph dance` runs the same beat tracker the same way as the stream at full latency: the same
     beats (bit for bit) and, with the tracker's cue in every step, the same dance."""
-    from stream.worker import FULL_LATENCY_S, dance_live
+    from engine.config import FULL_LATENCY_S
+    from engine.live import dance_live
 
     y = click_audio(9.3, bpm=134.0)
     res = dance(tiny_index, random_models, 9.3, audio=y)
@@ -176,7 +177,7 @@ def test_the_full_latency_stream_marks_the_offline_dance_s_beats_and_dances_it(t
 def test_the_streamed_beats_at_latency_0_fall_on_the_clicks(tiny_index, random_models) -> None:
     """At latency 0 every second's beats are predicted before it is heard: after a few seconds they land on
     the clicks (within 50 ms), one per click."""
-    from stream.worker import dance_live
+    from engine.live import dance_live
 
     bpm = 120.0
     y = click_audio(14.0, bpm=bpm)

@@ -22,15 +22,16 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from engine.choreographer import Choreographer, EngineConfig
+from engine.config import FULL_LATENCY_S
 from engine.dance import n_output_frames
 from engine.errors import InputError
+from engine.hops import HopScheduler
+from engine.live import LiveDancer, NodeFrames
 from engine.retarget import Retargeter
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.clock import Clock
-from stream.hops import HopScheduler
 from stream.server import ChoreoServer, ServerConfig, library_rig
 from stream.sources import MicSource, ReplaySource
-from stream.worker import FULL_LATENCY_S, LiveDancer, NodeFrames
 
 REPO = Path(__file__).resolve().parents[2]
 SR = 24_000
@@ -89,7 +90,7 @@ def test_a_failed_engine_second_is_held_and_the_stream_goes_on(server_loaded, se
                                                                caplog, how):
     dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S)
     fail_steps(monkeypatch, {3}, how)
-    with caplog.at_level(logging.ERROR, "stream.worker"):
+    with caplog.at_level(logging.ERROR, "engine.live"):
         nodes = run_dancer(dancer, server_song)
     assert [n.t for n in nodes] == list(range(12))  # no second lost
     assert all(np.array_equal(a.world, b.world) for a, b in zip(nodes[:3], reference[:3], strict=True))
@@ -124,7 +125,7 @@ def test_a_stream_that_fails_on_its_first_node_stands_in_the_rest_pose(server_lo
 def test_repeated_failures_log_the_traceback_once_then_one_line_each(server_loaded, server_song, monkeypatch, caplog):
     dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0)
     fail_steps(monkeypatch, {2, 3, 7})
-    with caplog.at_level(logging.ERROR, "stream.worker"):
+    with caplog.at_level(logging.ERROR, "engine.live"):
         nodes = run_dancer(dancer, server_song[: 9 * SR])
     assert [n.t for n in nodes] == list(range(len(nodes))) and len(nodes) >= 9 and np.isfinite(world_of(nodes)).all()
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
@@ -135,10 +136,10 @@ def test_repeated_failures_log_the_traceback_once_then_one_line_each(server_load
 
 def test_a_failing_beat_tracker_or_rotation_solve_loses_only_that_part(server_loaded, server_song, reference,
                                                                       monkeypatch):
-    import stream.worker as worker
+    import engine.live as live
 
     rig = library_rig(server_loaded)
-    real_beats, real_solve = worker.node_music_beats, Retargeter.__call__
+    real_beats, real_solve = live.node_music_beats, Retargeter.__call__
     count = {"beats": 0, "solve": 0}
 
     def beats(*args: Any, **kw: Any) -> np.ndarray:
@@ -153,7 +154,7 @@ def test_a_failing_beat_tracker_or_rotation_solve_loses_only_that_part(server_lo
             raise FloatingPointError("injected rotation failure")
         return real_solve(self, world)
 
-    monkeypatch.setattr(worker, "node_music_beats", beats)
+    monkeypatch.setattr(live, "node_music_beats", beats)
     monkeypatch.setattr(Retargeter, "__call__", solve)
     dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig)
     nodes = run_dancer(dancer, server_song)

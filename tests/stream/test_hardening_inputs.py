@@ -14,17 +14,17 @@ import soundfile as sf
 import soxr
 
 from engine.choreographer import EngineConfig
-from engine.config import RATES
+from engine.config import FULL_LATENCY_S, RATES
 from engine.dance import n_output_frames
 from engine.errors import InputError
 from engine.features import LogMel
+from engine.hops import SAMPLE_LIMIT, AudioConverter, HopScheduler
+from engine.live import dance_live
 from engine.music import beat_period_frames
 from engine.wire import AudioFormat, Pose, Status
 from stream.audio_io import BLOCK_FRAMES, decode_blocks, load_audio, probe_audio
 from stream.clock import Clock
-from stream.hops import SAMPLE_LIMIT, AudioConverter, HopScheduler
 from stream.sources import IngestGate, ReplaySource
-from stream.worker import FULL_LATENCY_S, dance_live
 
 SR = RATES.sample_rate
 BUNDLED_SONG = Path(__file__).resolve().parents[2] / "stream" / "assets" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"

@@ -11,10 +11,10 @@ from hypothesis import strategies as st
 
 from engine.config import RATES
 from engine.errors import InputError
+from engine.hops import AudioConverter, HopScheduler
+from engine.live import NodeFrames
+from engine.timeline import Timeline
 from stream.clock import Clock, MusicClock
-from stream.hops import AudioConverter, HopScheduler
-from stream.pipeline import Timeline
-from stream.worker import NodeFrames
 
 HOP = RATES.hop_samples
 
@@ -141,8 +141,9 @@ def test_at_full_latency_any_hop_size_gives_the_same_nodes_and_music_beats(tiny_
     """The beat tracker is fed frame by frame as the nodes need it, so hops of any size give the same
     nodes at full latency, music beats included, as the server's one-second hops."""
     from engine.choreographer import Choreographer, EngineConfig
-    from stream.hops import Hop
-    from stream.worker import FULL_LATENCY_S, LiveDancer, dance_live
+    from engine.config import FULL_LATENCY_S
+    from engine.hops import Hop
+    from engine.live import LiveDancer, dance_live
 
     rng = np.random.default_rng(4)
     sr = RATES.sample_rate

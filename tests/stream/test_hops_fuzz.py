@@ -7,7 +7,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from engine.config import RATES
-from stream.hops import AudioConverter, Hop, HopScheduler
+from engine.hops import AudioConverter, Hop, HopScheduler
 
 HOP = RATES.hop_samples
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=60,

@@ -12,13 +12,13 @@ from websockets.exceptions import InvalidStatus
 
 from engine.choreographer import EngineConfig
 from engine.dance import n_output_frames
+from engine.hops import Hop, HopScheduler, engine_first_hop
+from engine.live import LiveDancer
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.clock import Clock
-from stream.hops import Hop, HopScheduler, engine_first_hop
 from stream.server import ChoreoServer, ServerConfig
 from stream.sources import ReplaySource
 from stream.starting import EarlyListener, bind_socket
-from stream.worker import LiveDancer
 
 pytestmark = pytest.mark.slow
 

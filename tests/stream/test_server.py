@@ -16,15 +16,16 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from engine.choreographer import EngineConfig
+from engine.config import FULL_LATENCY_S
 from engine.dance import n_output_frames
+from engine.live import NodeFrames
+from engine.timeline import Timeline
 from engine.wire import Hello, Message, Pose, Status, from_wire
 from stream.clock import Clock
 from stream.dance_cli import choreograph_audio
-from stream.pipeline import Timeline
 from stream.sender import WebSocketSink
 from stream.server import ChoreoServer, ServerConfig
 from stream.sources import MicSource, ReplaySource
-from stream.worker import FULL_LATENCY_S, NodeFrames
 
 pytestmark = pytest.mark.slow
 RATE = 20.0  # the test clock runs 20x faster than real time
@@ -326,7 +327,7 @@ async def test_silence_and_sound_again_are_reported(server_loaded, server_song, 
 
 
 def test_the_server_hop_path_without_sockets_equals_the_offline_dance(server_loaded, server_song, offline):
-    from stream.worker import dance_live
+    from engine.live import dance_live
 
     world, nodes = dance_live(server_loaded.engine(EngineConfig()), server_song, FULL_LATENCY_S)
     assert np.array_equal(world, offline.world) and all(n.predicted == 0 for n in nodes)
@@ -337,7 +338,7 @@ def test_the_server_hop_path_without_sockets_equals_the_offline_dance(server_loa
 
 @pytest.mark.parametrize("latency", [0.0, FULL_LATENCY_S])
 def test_a_long_stream_drops_old_mel_without_changing_the_dance(server_loaded, server_song, latency):
-    from stream.worker import dance_live
+    from engine.live import dance_live
 
     audio = np.concatenate([server_song, server_song[::-1]])  # 24 s
     ref, _ = dance_live(server_loaded.engine(EngineConfig(k=64)), audio, latency, rebase_after_s=1e9)

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from engine.config import FULL_LATENCY_S
 from engine.errors import InputError
 from stream.serve_cli import latency_arg
 from stream.sources import MicSource, import_sounddevice, input_devices
-from stream.worker import FULL_LATENCY_S
 
 
 class RecordingSink:

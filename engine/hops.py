@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import soxr
 
-from engine.config import RATES, Rates
-from engine.errors import InputError
+from .config import RATES, Rates
+from .errors import InputError
 
 log = logging.getLogger(__name__)
 
