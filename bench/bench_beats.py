@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_beats.py                 # both songs, latency 0 and full
     .venv/bin/python bench/bench_beats.py --k 64 --cost-hops 200
 
-The beats are the stream's own: ``stream.worker.dance_live`` (the server's hops -> LiveDancer -> the
+The beats are the stream's own: ``stream.live.engine_thread.dance_live`` (the server's hops -> LiveDancer -> the
 engine, no sockets; the node for second t taken ``--lead-s`` before it is due, as the server does), each
 node's ``music_beats`` (what sets a pose's ``music_beat`` flag) put at their
 music time. The grids are the rhythm-game charts' (../shared/data/README.md): B-Happy 134 BPM from
@@ -16,7 +16,7 @@ other beat, either phase) and the best of the three is the score. Beats half a b
 any of these levels. ``on`` / ``off`` count the beats within 15 % of a beat of a grid beat / of a half-beat.
 
 Baselines in the same run: librosa's offline tracker over the whole file, on the project's onset envelope
-(``engine.features.music_beats``, what the library stores) and as ``librosa.beat.beat_track(y=...)``
+(``engine.music.features.music_beats``, what the library stores) and as ``librosa.beat.beat_track(y=...)``
 with its defaults. The music beats do not depend on the dance, so a small K is the default (the step still
 runs). The last line times one hop of beat tracking: the tracker (60 frames fed and one window's cue) against
 what each node ran before (librosa's tempo estimate on the last 8 s and its beat tracker on 9 s), medians
@@ -42,13 +42,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from engine.choreography.dance import dance_offline  # noqa: E402
+from engine.choreography.live import dance_live  # noqa: E402
 from engine.config import FULL_LATENCY_S, EngineConfig  # noqa: E402
-from engine.dance import dance_offline  # noqa: E402
-from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
-from engine.live import dance_live  # noqa: E402
-from engine.music import MelWindows, MusicTracker, beat_period_frames  # noqa: E402
-from stream.audio_io import load_audio  # noqa: E402
-from stream.loader import load_all  # noqa: E402
+from engine.music.features import LogMel, music_beats, onset_strength  # noqa: E402
+from engine.music.streaming import MelWindows, MusicTracker, beat_period_frames  # noqa: E402
+from stream.storage.audio_io import load_audio  # noqa: E402
+from stream.storage.loader import load_all  # noqa: E402
 
 MUSIC = REPO.parent / "shared" / "data" / "music"
 GRIDS = {  # file: (bpm, first beat s)
@@ -156,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         mels[name] = mel
         t0 = time.monotonic()
         _, lb = music_beats(onset_strength(mel, rates), rates)
-        print(json.dumps({"bench": "beats", "song": name, "tracker": "librosa offline (engine.features.music_beats)",
+        print(json.dumps({"bench": "beats", "song": name,
+                          "tracker": "librosa offline (engine.music.features.music_beats)",
                           **score(lb, bpm, first, dur), "seconds": round(time.monotonic() - t0, 1)}), flush=True)
         _, frames = librosa.beat.beat_track(y=audio, sr=sr)
         lb2 = librosa.frames_to_time(frames, sr=sr)

@@ -43,7 +43,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stream.subjects import pose_sent  # noqa: E402
+from stream.broker.subjects import pose_sent  # noqa: E402
 
 SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
 NATS_SERVER = shutil.which("nats-server") or "/usr/sbin/nats-server"

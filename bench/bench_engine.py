@@ -20,12 +20,12 @@ import librosa
 import numpy as np
 import soundfile as sf
 
-from engine.choreographer import EngineConfig
-from engine.dtw import STEPS, subsequence_dtw_batch
-from engine.features import LogMel
-from engine.music import MelWindows
-from stream.audio_io import load_audio
-from stream.loader import load_all
+from engine.choreography.choreographer import EngineConfig
+from engine.choreography.dtw import STEPS, subsequence_dtw_batch
+from engine.music.features import LogMel
+from engine.music.streaming import MelWindows
+from stream.storage.audio_io import load_audio
+from stream.storage.loader import load_all
 
 MUSIC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "music"
 SONGS = ["Kevin_MacLeod_-_P_I_Tchaikovsky_Dance_of_the_Sugar_Plum_Fairy.hq.ogg", "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"]

@@ -1,4 +1,4 @@
-"""Fan-out CPU per viewer-frame: the server's own fan-out path (stream.fanout) without an engine.
+"""Fan-out CPU per viewer-frame: the server's own fan-out path (stream.net.fanout) without an engine.
 
     .venv/bin/python bench/bench_fanout.py                          # 1,000 and 3,000 viewers at 30 fps
     .venv/bin/python bench/bench_fanout.py --viewers 1000 --seconds 10
@@ -56,7 +56,7 @@ async def serve(fps: int) -> None:
     from websockets.asyncio.server import serve as ws_serve
 
     from engine.wire import Hello, Pose
-    from stream.fanout import FanoutStats, Group, attend
+    from stream.net.fanout import FanoutStats, Group, attend
 
     try:
         import resource
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.serve:
-        sys.path.insert(0, os.getcwd())  # the checkout under test (its stream.fanout)
+        sys.path.insert(0, os.getcwd())  # the checkout under test (its stream.net.fanout)
         if os.environ.get("CHOREOGRAPH_EVENT_LOOP") == "uvloop":
             import uvloop
 

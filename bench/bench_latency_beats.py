@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_latency_beats.py                         # the two shared songs
     .venv/bin/python bench/bench_latency_beats.py --pairs ../shared/data/dance-with-melody --models DIR
 
-Runs the server's own hop path (stream.worker.dance_live: hops -> LiveDancer -> Choreographer, no
+Runs the server's own hop path (stream.live.engine_thread.dance_live: hops -> LiveDancer -> Choreographer, no
 sockets) on held-out music at --latency 0, 1, 2 and full, and reports motion2audio, audio2motion and
 the Beat Align Score per latency (means over the pieces), with the ratio of motion2audio to full.
 With --pairs, the held-out performances of the models' split are danced too and their real dances
@@ -23,13 +23,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from engine.choreography.live import dance_live  # noqa: E402
 from engine.config import FULL_LATENCY_S  # noqa: E402
-from engine.dance_eval import Piece, beat_scores  # noqa: E402
-from engine.features import LogMel, music_beats, onset_strength  # noqa: E402
-from engine.live import dance_live  # noqa: E402
-from stream.audio_io import load_audio  # noqa: E402
-from stream.dance_cli import engine_config  # noqa: E402
-from stream.loader import load_all  # noqa: E402
+from engine.evaluation.dance_eval import Piece, beat_scores  # noqa: E402
+from engine.music.features import LogMel, music_beats, onset_strength  # noqa: E402
+from stream.cli.dance import engine_config  # noqa: E402
+from stream.storage.audio_io import load_audio  # noqa: E402
+from stream.storage.loader import load_all  # noqa: E402
 
 MUSIC = REPO.parent / "shared" / "data" / "music"
 
@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         music.append((m.name, audio, music_beats(onset_strength(logmel.offline(audio)))[1]))
     real: list[Piece] = []
     if args.pairs:
-        from stream.eval_cli import model_split
-        from stream.importers.dwm import import_dwm
+        from stream.cli.evaluate import model_split
+        from stream.storage.importers.dwm import import_dwm
 
         held = set(model_split(loaded).held_out)
         for perf in import_dwm(args.pairs):

@@ -26,10 +26,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from engine.features import music_beats  # noqa: E402
-from engine.library import build_library  # noqa: E402
-from stream.importers.dwm import is_performance_dir, read_performance  # noqa: E402
-from stream.libfile import DEFAULT_LIBRARY, load_library, save_library  # noqa: E402
+from engine.choreography.library import build_library  # noqa: E402
+from engine.music.features import music_beats  # noqa: E402
+from stream.storage.importers.dwm import is_performance_dir, read_performance  # noqa: E402
+from stream.storage.libfile import DEFAULT_LIBRARY, load_library, save_library  # noqa: E402
 
 
 def median_load_s(path: Path, n: int) -> tuple[float, int]:

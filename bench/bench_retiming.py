@@ -3,7 +3,7 @@
 For the held-out Dance with Melody pairs of the models' split and the shared songs, dances every
 song with `choreograph` and `no-retempo` (same library, models, K and seed; the pairs' real dances
 as a reference) and prints one JSON line per song and variant with the character metrics
-(engine.dance_eval.piece_character), then one summary line per set with the set's rows and the
+(engine.evaluation.dance_eval.piece_character), then one summary line per set with the set's rows and the
 issue's "Done when" ratios of choreograph against no-retempo (each with its target and whether it
 is met). The ratios of a set are ratios of the set's rows (speed and CV: means over songs; beat RMS:
 pooled over all motion beats); the worst song's ratio is printed beside each.
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from engine.dance_eval import CHARACTER_KEYS, RELATIVE_KEYS
-from stream.eval_cli import REAL_ROW, UNWARPED, evaluate_variants, load_music, load_pairs, model_split
-from stream.loader import load_all
+from engine.evaluation.dance_eval import CHARACTER_KEYS, RELATIVE_KEYS
+from stream.cli.evaluate import REAL_ROW, UNWARPED, evaluate_variants, load_music, load_pairs, model_split
+from stream.storage.loader import load_all
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MUSIC_EXT = (".ogg", ".mp3", ".wav", ".flac")

@@ -12,7 +12,7 @@ in samples), frames lost per subscriber (seq gaps and missing frame indices) and
 (``"event": "report"``) sums it up: RSS growth after the warm-up (target < 20 MB), the largest graph against
 4K (K: clips per step), the largest drift, frames lost, wall time. Progress goes to stderr.
 
-``run_soak`` is the whole soak as a coroutine; tests/stream/test_soak.py runs it for a few minutes of music.
+``run_soak`` is the whole soak as a coroutine; tests/stream/live/test_soak.py runs it for a few minutes of music.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from engine.choreographer import Choreographer, EngineConfig, Node  # noqa: E402
-from engine.dance import n_output_frames  # noqa: E402
+from engine.choreography.choreographer import Choreographer, EngineConfig, Node  # noqa: E402
+from engine.choreography.dance import n_output_frames  # noqa: E402
 from engine.wire import Pose, Status, from_wire  # noqa: E402
 
 SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
@@ -169,8 +169,8 @@ class Counter:
 async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | None = None) -> dict[str, Any]:
     """Dance ``cfg.minutes`` of ``song`` (looped; mono at the engine rate) through a real ChoreoServer; returns
     the report (``emit`` gets each sample row as it is taken, and the report)."""
-    from stream.clock import Clock
-    from stream.server import ChoreoServer, ServerConfig
+    from stream.live.clock import Clock
+    from stream.net.server import ChoreoServer, ServerConfig
 
     sr = loaded.library.rates.sample_rate
     total = int(round(cfg.minutes * 60 * sr))
@@ -266,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=EngineConfig().k, help=f"clips per step (default {EngineConfig().k})")
     ap.add_argument("--latency", type=float, default=0.0, help="the server's latency in seconds (default 0: live)")
     args = ap.parse_args(argv)
-    from stream.audio_io import load_audio
-    from stream.loader import load_all
+    from stream.storage.audio_io import load_audio
+    from stream.storage.loader import load_all
 
     song = args.song or (SONG if SONG.is_file() else BUNDLED_SONG)
     loaded = load_all(args.library, args.models)

@@ -1,4 +1,4 @@
-"""`choreograph vmc` and `choreograph record`: the avatar-side commands (registered by stream/cli.py)."""
+"""`choreograph vmc` and `choreograph record`: the avatar-side commands (registered by stream/cli/main.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`choreograph record`: a subscription written to BVH (positions to rotations, engine/bvh.py) or NPZ."""
+"""`choreograph record`: a subscription written to BVH (positions to rotations, engine/motion/bvh.py) or NPZ."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from engine.bvh import positions_to_bvh
 from engine.errors import ConfigError, InputError
-from engine.retarget import nlerp
-from engine.skeleton import Skeleton
+from engine.motion.bvh import positions_to_bvh
+from engine.motion.retarget import nlerp
+from engine.motion.skeleton import Skeleton
 from engine.wire import Hello
 
 from .subscribe import Frame, Subscription
@@ -99,7 +99,7 @@ async def record(sub: Subscription, seconds: float | None = None, stop: asyncio.
 
 
 def save(rec: Recording, path: str | Path) -> Path:
-    """Write ``rec`` as .bvh (metres, y up; positions exact, see engine/bvh.py) or .npz (every array)."""
+    """Write ``rec`` as .bvh (metres, y up; positions exact, see engine/motion/bvh.py) or .npz (every array)."""
     out = Path(path)
     ext = out.suffix.lower()
     if ext not in FORMATS:

@@ -116,7 +116,7 @@ class EngineConfig:
     lambda_b: float = 0.1  # selection, eq. (1) beat-count term
     inertia_s: float = 0.3  # after a switch, the pose and velocity offset to the old motion decays over this time
     root_tau_s: float = 6.0  # horizontal root position decays to the origin with this time constant
-    # the tempo target (engine/beattrack.py): see TEMPO_TARGETS
+    # the tempo target (engine/music/beattrack.py): see TEMPO_TARGETS
     tempo_target: str = "fused"
     tm_domain_scale: float = 0.15  # style distance (mean to the 16 nearest clips) where T_m's confidence is exp(-1/2)
     variant: str = "choreograph"

@@ -83,15 +83,15 @@ def bvh_dir() -> Path:
 @pytest.fixture(scope="session")
 def small_library_performances(dwm_dir: Callable[[str], Path]) -> list:
     """The three imported Performances of the small library (with their audio). Do not modify."""
-    from stream.importers.dwm import read_performance
+    from stream.storage.importers.dwm import read_performance
 
     return [read_performance(dwm_dir(n)) for n in SMALL_LIBRARY_PERFORMANCES]
 
 
 @pytest.fixture(scope="session")
 def _small_library_built(small_library_performances: list, tmp_path_factory: pytest.TempPathFactory):
-    from engine.library import build_library
-    from stream.libfile import save_library
+    from engine.choreography.library import build_library
+    from stream.storage.libfile import save_library
 
     lib = build_library(small_library_performances)
     path = save_library(lib, tmp_path_factory.mktemp("small_library") / "small_library.npz")
@@ -165,7 +165,7 @@ def random_bundle(lib, seed: int = 0):
 @pytest.fixture(scope="session")
 def default_library():
     """The embedded default library (skips when the asset is missing)."""
-    from stream.libfile import DEFAULT_LIBRARY, load_library
+    from stream.storage.libfile import DEFAULT_LIBRARY, load_library
 
     return load_library(require_path(DEFAULT_LIBRARY, "the embedded default library"))
 
@@ -179,7 +179,7 @@ def tiny_library(default_library):
 @pytest.fixture(scope="session")
 def tiny_library_path(tiny_library, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny library saved once as a library file."""
-    from stream.libfile import save_library
+    from stream.storage.libfile import save_library
 
     return save_library(tiny_library, tmp_path_factory.mktemp("tiny_library") / "tiny_library.npz")
 
@@ -188,7 +188,7 @@ def tiny_library_path(tiny_library, tmp_path_factory: pytest.TempPathFactory) ->
 def random_models(tiny_library):
     """Quick-sized models with seeded random weights (fast; for shapes and mechanics, not behaviour).
 
-    Sets torch to one thread, as ``stream.loader.load_all`` does for inference: one window per hop
+    Sets torch to one thread, as ``stream.storage.loader.load_all`` does for inference: one window per hop
     is latency-bound, and two threads on a busy 2-core machine make each step ~40x slower."""
     import torch
 
@@ -199,7 +199,7 @@ def random_models(tiny_library):
 @pytest.fixture(scope="session")
 def random_models_dir(random_models, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``random_models`` saved as style.pt and tempo.pt in a temp folder (for --models)."""
-    from stream.model_io import save_models
+    from stream.storage.model_io import save_models
 
     d = tmp_path_factory.mktemp("random_models")
     save_models(random_models, d, {"note": "random weights for tests"})
@@ -209,7 +209,7 @@ def random_models_dir(random_models, tmp_path_factory: pytest.TempPathFactory) -
 @pytest.fixture(scope="session")
 def tiny_index(tiny_library, random_models):
     """The ClipIndex of the tiny library under the random models."""
-    from engine.clipindex import ClipIndex
+    from engine.choreography.clipindex import ClipIndex
 
     return ClipIndex.build(tiny_library, random_models)
 
@@ -219,12 +219,12 @@ def trained_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A folder with trained style.pt and tempo.pt: the embedded models when present, else models
     trained once per session with ``choreograph train --quick`` on the default library (about a
     minute: use only where a test needs trained behaviour, and mark it slow)."""
-    from stream.model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE
+    from stream.storage.model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE
 
     if (DEFAULT_MODELS / STYLE_FILE).is_file() and (DEFAULT_MODELS / TEMPO_FILE).is_file():
         return DEFAULT_MODELS
-    from stream.cli import main
-    from stream.libfile import DEFAULT_LIBRARY
+    from stream.cli.main import main
+    from stream.storage.libfile import DEFAULT_LIBRARY
 
     require_path(DEFAULT_LIBRARY, "the embedded default library")
     out = tmp_path_factory.mktemp("quick_models")
@@ -238,7 +238,7 @@ def trained_models(trained_models_dir: Path):
     """The ModelBundle loaded from ``trained_models_dir`` (torch set to one thread, as for ``random_models``)."""
     import torch
 
-    from stream.model_io import load_models
+    from stream.storage.model_io import load_models
 
     torch.set_num_threads(1)
     return load_models(trained_models_dir)
@@ -251,12 +251,12 @@ SERVER_SONG_SECONDS = 12.0
 
 @pytest.fixture(scope="session")
 def server_loaded(request: pytest.FixtureRequest):
-    """The default library with trained models, loaded once for the server tests (``stream.loader.Loaded``).
+    """The default library with trained models, loaded once for the server tests (``stream.storage.loader.Loaded``).
 
     ``CHOREO_TEST_MODELS=DIR`` uses the models in DIR instead of ``trained_models_dir`` (which falls
     back to quick-training when the embedded models are missing)."""
-    from stream.libfile import DEFAULT_LIBRARY
-    from stream.loader import load_all
+    from stream.storage.libfile import DEFAULT_LIBRARY
+    from stream.storage.loader import load_all
 
     env = os.environ.get("CHOREO_TEST_MODELS")
     models = Path(env) if env else request.getfixturevalue("trained_models_dir")
@@ -267,14 +267,14 @@ def server_loaded(request: pytest.FixtureRequest):
 def server_song(music_dir: Path):
     """The first 12 s of a real song, mono float32 at the engine rate (the server tests replay it)."""
     from engine.config import RATES
-    from stream.audio_io import load_audio
+    from stream.storage.audio_io import load_audio
 
     audio = load_audio(require_path(music_dir / SERVER_SONG, "the test song"), RATES.sample_rate)
     return audio[: int(SERVER_SONG_SECONDS * RATES.sample_rate)]
 
 
 def closes_observed(subscribers: Sequence[object]) -> tuple[list[int], asyncio.Event]:
-    """Watch the server closing these ``stream.fanout.Subscriber``s: returns (codes, changed), where
+    """Watch the server closing these ``stream.net.fanout.Subscriber``s: returns (codes, changed), where
     ``codes`` gets each close code as the server decides it and ``changed`` is set on every close (clear
     it before waiting again). Lets a test wait for the server's decision (a stall, say) as an event."""
     codes: list[int] = []

@@ -5,7 +5,7 @@
   ``Path.read_text/read_bytes/write_text/write_bytes``).
 - The live core (hops, the live dancer, the timeline's sampling) is engine code, defined once: stream/
   wraps it in its event loop, threads and clocks, and never defines it again.
-- clients/ never imports stream/; stream/ never imports clients/, except stream/cli.py, the one
+- clients/ never imports stream/; stream/ never imports clients/, except stream/cli/main.py, the one
   place allowed to wire the two together.
 """
 
@@ -25,7 +25,7 @@ ENGINE_FORBIDDEN_IMPORTS = frozenset({
     "time", "datetime",  # clocks: the engine counts samples; the server times its calls
 })
 FILE_IO_METHODS = frozenset({"read_text", "read_bytes", "write_text", "write_bytes"})
-STREAM_MAY_IMPORT_CLIENTS = frozenset({"stream/cli.py"})
+STREAM_MAY_IMPORT_CLIENTS = frozenset({"stream/cli/main.py"})
 
 
 def module_name(path: Path, root: Path = REPO) -> str:
@@ -143,7 +143,8 @@ ENGINE_FILES = sources("engine")
 
 def test_engine_sources_are_found():
     names = {rel(p) for p in ENGINE_FILES}
-    assert {"engine/__init__.py", "engine/config.py", "engine/features.py", "engine/library.py"} <= names
+    assert {"engine/__init__.py", "engine/config.py", "engine/music/features.py",
+            "engine/choreography/library.py"} <= names
 
 
 @pytest.mark.parametrize("path", ENGINE_FILES, ids=rel)
@@ -164,15 +165,15 @@ def test_clients_never_import_stream(path: Path):
 @pytest.mark.parametrize("path", [p for p in sources("stream") if rel(p) not in STREAM_MAY_IMPORT_CLIENTS], ids=rel)
 def test_stream_never_imports_clients(path: Path):
     bad = [f"{rel(path)}:{line}: imports {name}" for line, name in imports_of(path) if top(name) == "clients"]
-    assert not bad, "stream/ must not import clients/ (only stream/cli.py may):\n" + "\n".join(bad)
+    assert not bad, "stream/ must not import clients/ (only stream/cli/main.py may):\n" + "\n".join(bad)
 
 
 # ------------------------------------------------------------------ the live core
 
 LIVE_CORE = {
-    "engine/hops.py": {"Hop", "HopScheduler", "AudioConverter", "check_format", "engine_first_hop"},
-    "engine/live.py": {"LiveDancer", "NodeFrames", "HopResult", "dance_live", "warm_up"},
-    "engine/timeline.py": {"Timeline"},
+    "engine/choreography/hops.py": {"Hop", "HopScheduler", "AudioConverter", "check_format", "engine_first_hop"},
+    "engine/choreography/live.py": {"LiveDancer", "NodeFrames", "HopResult", "dance_live", "warm_up"},
+    "engine/choreography/timeline.py": {"Timeline"},
 }
 
 

@@ -10,7 +10,7 @@ DOC = REPO / "docs" / "reliability.md"
 
 
 def _aliases(text: str) -> dict[str, str]:
-    """The abbreviations the document defines: ``hi::`` = ``stream/test_hardening_inputs.py::``."""
+    """The abbreviations the document defines: ``hi::`` = ``stream/storage/test_hardening_inputs.py::``."""
     return dict(re.findall(r"`(\w+)::`\s+=\s+`([\w/.]+\.py)::`", text))
 
 

@@ -11,7 +11,7 @@ from torch import nn
 
 from ..config import Rates
 from ..errors import CheckpointError
-from ..skeleton import Skeleton
+from ..motion.skeleton import Skeleton
 from .config import StyleConfig, TempoConfig, config_from_dict, config_to_dict
 from .style import BeatHead, MotionStyle, MusicStyle
 from .tempo import MotionTempo, MotionTempoDecoder, MusicTempo
@@ -102,7 +102,7 @@ class ModelBundle:
 
     def motion_density(self, joints: np.ndarray, root: np.ndarray, batch: int = 256) -> np.ndarray:
         """8-s clips (N, 160, J, 3) metres root-relative, root (N, 160, 3) metres -> T_d density (N, 160)."""
-        from ..features import batch_speed
+        from ..music.features import batch_speed
 
         out = []
         with torch.inference_mode():

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..library import Library
+from ..choreography.library import Library
 
 
 @dataclass(frozen=True)

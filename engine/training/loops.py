@@ -12,12 +12,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..features import batch_speed
-from ..library import Library
+from ..choreography.library import Library
 from ..models.config import StyleConfig, TempoConfig
 from ..models.style import BeatHead, MotionStyle, MusicStyle
 from ..models.tempo import MotionTempo, MotionTempoDecoder, MusicTempo
 from ..models.warper import beat_curve, random_time_map, sample_frames
+from ..music.features import batch_speed
 from .data import Norm, Split, WindowSampler, compute_norm
 
 log = logging.getLogger(__name__)

@@ -20,12 +20,12 @@ from scipy.spatial.transform import Rotation
 from clients.record import assemble, record, save
 from clients.subscribe import Frame, Subscription, pose_url, subscribe
 from clients.vmc import VmcEncoder, osc_bundle, osc_message, run_bridge, to_unity_position, to_unity_rotation
-from engine.choreographer import EngineConfig
-from engine.retarget import BONE_NAMES, forward_kinematics, solve_rotations
+from engine.choreography.choreographer import EngineConfig
+from engine.motion.retarget import BONE_NAMES, forward_kinematics, solve_rotations
 from engine.wire import Hello
-from stream.clock import Clock
-from stream.server import ChoreoServer, ServerConfig
-from stream.sources import ReplaySource
+from stream.live.clock import Clock
+from stream.live.sources import ReplaySource
+from stream.net.server import ChoreoServer, ServerConfig
 
 RATE = 20.0
 SECONDS = 4.0
@@ -198,7 +198,7 @@ def test_vmc_handedness_on_a_known_pose(server_loaded):
     """The dancer turned to face +x with the left arm hanging down: in Unity (left-handed, x right, z forward)
     the left arm rests along -x and must end up pointing down, the facing must become -x, and each bone's
     Unity rotation must equal the mirror of the right-handed one."""
-    from stream.server import library_rig, rest_offsets
+    from stream.net.server import library_rig, rest_offsets
 
     rig = library_rig(server_loaded)
     sk = server_loaded.library.skeleton
@@ -238,7 +238,7 @@ def test_vmc_handedness_on_a_known_pose(server_loaded):
 def _read_bvh_independently(text: str) -> tuple[list[str], np.ndarray]:
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "engine" / "test_bvh.py"
+    path = Path(__file__).resolve().parents[1] / "engine" / "motion" / "test_bvh.py"
     spec = importlib.util.spec_from_file_location("bvh_reference_reader", path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
@@ -297,7 +297,7 @@ def test_vmc_target_addresses():
 
 
 def test_record_command_refuses_unknown_formats(capsys):
-    from stream.cli import main
+    from stream.cli.main import main
 
     assert main(["record", "ws://127.0.0.1:9/poses", "-o", "out.txt"]) == 2
     assert "give a .bvh or .npz" in capsys.readouterr().err

@@ -25,12 +25,12 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from engine.choreographer import EngineConfig
-from engine.retarget import BONE_NAMES, BONE_PARENTS
-from stream.clock import Clock
-from stream.server import ChoreoServer, ServerConfig
-from stream.sources import ReplaySource
-from stream.web import WEB_DIST
+from engine.choreography.choreographer import EngineConfig
+from engine.motion.retarget import BONE_NAMES, BONE_PARENTS
+from stream.live.clock import Clock
+from stream.live.sources import ReplaySource
+from stream.net.server import ChoreoServer, ServerConfig
+from stream.storage.paths import WEB_DIST
 
 pytestmark = pytest.mark.slow
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
@@ -178,7 +178,7 @@ def tiny_vrm(rest_heads: np.ndarray) -> bytes:
 
 
 def test_tiny_vrm_is_a_valid_glb(server_loaded):
-    from stream.server import library_rig
+    from stream.net.server import library_rig
 
     data = tiny_vrm(library_rig(server_loaded).rest_heads)
     magic, version, length = struct.unpack("<4sII", data[:12])
@@ -189,7 +189,7 @@ def test_tiny_vrm_is_a_valid_glb(server_loaded):
 
 
 async def test_a_dropped_vrm_avatar_is_driven_by_the_rotations(server_loaded, server_song, tmp_path, timeout):
-    from stream.server import library_rig
+    from stream.net.server import library_rig
 
     vrm = tiny_vrm(library_rig(server_loaded).rest_heads)
     (tmp_path / "tiny.vrm").write_bytes(vrm)

@@ -13,7 +13,7 @@ from engine.models.config import StyleConfig, TempoConfig
 from engine.models.style import BeatHead, MotionStyle, MusicStyle, style_cost
 from engine.models.tempo import MotionTempo, MotionTempoDecoder, MusicTempo
 from engine.models.warper import beat_curve, random_time_map, random_time_warp, sample_frames
-from engine.skeleton import DWM_SKELETON
+from engine.motion.skeleton import DWM_SKELETON
 
 J = DWM_SKELETON.n_joints
 SMALL_STYLE = StyleConfig(music_channels=(4, 4, 8, 8), motion_channels=(4, 8, 8, 8), gru_hidden=8, beat_hidden=8)
@@ -106,7 +106,7 @@ def test_bad_checkpoints_are_refused():
 
 
 def test_models_refuse_a_library_of_another_skeleton():
-    from engine.skeleton import Skeleton
+    from engine.motion.skeleton import Skeleton
 
     b = _bundle()
     other = Skeleton("other", ("a", "b"), (-1, 0))

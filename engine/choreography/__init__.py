@@ -1,0 +1,1 @@
+"""Choreography: the clip library and index, the engine step (selection, warping, graph), dances offline and live."""

@@ -1,0 +1,340 @@
+"""The step-wise ChoreoGraph engine: feed one 4-s music window per second, get one blended node back."""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..config import RATES, VARIANTS, EngineConfig, Rates
+from ..models.bundle import ModelBundle
+from ..models.warper import sample_frames
+from ..music.beattrack import BeatCue
+from .clipindex import ClipIndex
+from .dtw import subsequence_dtw_batch
+
+__all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Segment:
+    """K warped 4-s candidates inserted at second ``t``: clip ids and source positions per frame."""
+
+    t: int
+    clips: np.ndarray  # (K,) clip index
+    pos: np.ndarray  # (K, 80) fractional source frame for each warped frame
+    style: np.ndarray  # (K, 32)
+
+
+@dataclass
+class Node:
+    """The blended output for one second: 20 frames of world positions and what was chosen."""
+
+    t: int
+    world: np.ndarray  # (20, J, 3) metres, y up
+    local: np.ndarray  # (20, J, 3) root-relative, after alignment and blending
+    root: np.ndarray  # (20, 3) metres
+    beats: np.ndarray  # (b,) motion-beat frames within the node (from the warped source beats)
+    clip: int
+    segment_t: int
+    node_index: int  # which of the segment's four nodes (0..3)
+    cost: float
+    candidates: int
+    source_pos: np.ndarray  # (20,) fractional frame of the clip played at each output frame (the time map)
+
+
+@dataclass
+class _Chosen:
+    """The node last emitted and the end of its output motion (what the next switch inertializes from)."""
+
+    seg: Segment
+    k: int
+    a: int
+    yaw: float
+    last_local: np.ndarray  # (J, 3) last output frame, root-relative, after rotation and inertialization
+    last_beat: int  # last beat frame in node (0..19) or -20 when none
+    root_vel: np.ndarray  # (3,) last horizontal root step (metres per output frame)
+    last_height: float  # root height of the last frame (metres)
+    local_vel: np.ndarray  # (J, 3) last output step of the root-relative joints (metres per frame)
+    height_vel: float  # last output step of the root height (metres per frame)
+
+
+def inertial_weights(n: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decay of a switch's offset over the n frames of a node: (h0 (n,), h1 (n,)).
+
+    An offset x0 (metres) changing at v0 (metres per frame) at frame 0 is x0 h0[i] + v0 h1[i] at frame
+    i: the cubic Hermite curve from (x0, v0) to value and slope 0 at frame b (b = 0: no offset; frames
+    i >= b carry none). h0 = 2s^3 - 3s^2 + 1, h1 = b (s^3 - 2s^2 + s), s = i / b.
+    """
+    h0, h1 = np.zeros(n), np.zeros(n)
+    b = min(int(b), n)
+    if b > 0:
+        s = np.arange(b) / b
+        h0[:b] = 2 * s**3 - 3 * s**2 + 1
+        h1[:b] = b * (s**3 - 2 * s**2 + s)
+    return h0, h1
+
+
+def inertial_offset(off: np.ndarray, rate: np.ndarray, h0: np.ndarray, h1: np.ndarray) -> np.ndarray:
+    """(n, ...) offsets from a switch's offset ``off`` (...) and its rate ``rate`` (... per frame).
+
+    Per component the rate is clamped so that the offset's size never grows and never overshoots
+    zero (on the Hermite curve that means b * rate / off within [-3, 0]; b = len of the non-zero h0):
+    the old motion's momentum carries on where it heads towards the new motion, and a foot that was
+    going down fast is not driven on through the floor.
+    """
+    b = int(np.count_nonzero(h0))
+    if b == 0:
+        return np.zeros(h0.shape + off.shape)
+    m = rate * b
+    m = np.where(off > 0, np.clip(m, -3 * off, 0.0), np.clip(m, 0.0, -3 * off))
+    shape = (-1,) + (1,) * off.ndim
+    return h0.reshape(shape) * off + h1.reshape(shape) * (m / b)
+
+
+def yaw_matrix(theta: np.ndarray) -> np.ndarray:
+    """(...,) angles -> (..., 3, 3) rotations about y: x' = c x + s z, z' = -s x + c z."""
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def best_yaw(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Yaw that best maps poses p (..., J, 3) onto q (J, 3) in least squares (about the y axis)."""
+    a = (q[..., 0] * p[..., 0] + q[..., 2] * p[..., 2]).sum(-1)
+    b = (q[..., 0] * p[..., 2] - q[..., 2] * p[..., 0]).sum(-1)
+    return np.arctan2(b, a)
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def tempo_target(density: np.ndarray, cue: BeatCue | None, style_dist: np.ndarray, cfg: EngineConfig
+                 ) -> tuple[np.ndarray, float]:
+    """The warper's target for one window and the tracker's weight in it: (q (80,), w in [0, 1]).
+
+    density: T_m's (80,); cue: the tracked beats' bump curve (same convention) and confidence;
+    style_dist: (n_clips,) distances of the window's s_m to the library's clip styles. T_m's confidence
+    is how close the music is to the music it was trained with: exp(-d^2 / (2 tm_domain_scale^2)), d the
+    mean distance to the 16 nearest clips. "fused": q = (c_bt bumps + c_tm density) / (c_bt + c_tm);
+    "tm": the density (the paper); "tracker": the bumps (the density where the tracker has no beats)."""
+    d = np.asarray(density, np.float64)
+    if cue is None or cfg.tempo_target == "tm":
+        return d, 0.0
+    bumps = np.asarray(cue.bumps, np.float64)
+    if cfg.tempo_target == "tracker":
+        return (bumps, 1.0) if cue.beats.size else (d, 0.0)
+    n = min(16, style_dist.shape[0])
+    near = float(np.partition(style_dist, n - 1)[:n].mean()) if n else np.inf
+    c_tm = float(np.exp(-0.5 * (near / cfg.tm_domain_scale) ** 2))
+    c_bt = float(cue.confidence) if cue.beats.size else 0.0
+    if c_bt + c_tm <= 0.0:
+        return d, 0.0
+    w = c_bt / (c_bt + c_tm)
+    return w * bumps + (1.0 - w) * d, w
+
+
+@dataclass
+class Choreographer:
+    """Owns the Dynamic Graph and the blending state. Not thread-safe: one worker owns it."""
+
+    index: ClipIndex
+    models: ModelBundle
+    cfg: EngineConfig = EngineConfig()
+    rates: Rates = RATES
+    t: int = 0
+    segments: deque[Segment] = field(default_factory=deque)
+    _prev: _Chosen | None = None
+    _root_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _rng: np.random.Generator | None = None
+
+    def __post_init__(self) -> None:
+        self.k = min(self.cfg.k, self.index.n_clips)
+        if self.cfg.k > self.index.n_clips:
+            log.info("k=%d is larger than the library (%d clips): using all clips", self.cfg.k, self.index.n_clips)
+        self._rng = np.random.default_rng(self.cfg.seed)
+        fps = self.rates.motion_fps
+        self._leak = 1.0 - 1.0 / (self.cfg.root_tau_s * fps) if self.cfg.root_tau_s > 0 else 1.0
+        w = self.rates.window_frames
+        self._mid = self.rates.window_frames // 2 + np.arange(w, dtype=np.float64)
+
+    def reset(self) -> None:
+        self.t = 0
+        self.segments.clear()
+        self._prev = None
+        self._root_pos = np.zeros(3)
+        self._rng = np.random.default_rng(self.cfg.seed)
+
+    # ------------------------------------------------------------- the step
+    def step(self, mel_window: np.ndarray, target: np.ndarray | BeatCue | None = None) -> Node:
+        """Feed m^t (240, 96) dB, the 4-s window starting at second t; returns the node for second t.
+
+        ``target``: the beat tracker's ``BeatCue`` for the window (``engine.music.streaming.MusicTracker``), combined
+        with T_m's density as ``cfg.tempo_target`` says (``tempo_target``); an (80,) array replaces the
+        target outright; None: T_m's density alone.
+        """
+        t = self.t
+        s_m, beat_pred = self.models.music_style_and_beats(mel_window[None])
+        seg = self._insert(t, mel_window, s_m[0], float(beat_pred[0]), target)
+        self.segments.append(seg)
+        while self.segments and self.segments[0].t < t - 3:
+            self.segments.popleft()
+        node = self._choose(t, s_m[0])
+        self.t += 1
+        return node
+
+    def snapshot(self) -> tuple[Any, ...]:
+        """The state one ``step`` may change (graph, previous choice, root), for ``restore`` after a failed step."""
+        return (self.t, tuple(self.segments), self._prev, self._root_pos.copy())
+
+    def restore(self, snap: tuple[Any, ...], t: int | None = None) -> None:
+        """Put back a ``snapshot``; ``t``: the second the next step is for (default: the snapshot's)."""
+        t0, segments, prev, root = snap
+        self.segments = deque(segments)
+        self._prev = prev
+        self._root_pos = root.copy()
+        self.t = t0 if t is None else t
+
+    @property
+    def n_graph_nodes(self) -> int:
+        """Candidate nodes the Dynamic Graph holds: K per segment kept (at most 4K: segments expire after t-3)."""
+        return int(sum(seg.clips.shape[0] for seg in self.segments))
+
+    def active_segments(self) -> list[Segment]:
+        """Segments whose node for the current second is a candidate (inserted t-3..t)."""
+        ages = (0,) if self.cfg.variant == "motion-graph" else (0, 1, 2, 3)
+        return [s for s in self.segments if self.t - s.t in ages]
+
+    def _insert(self, t: int, mel: np.ndarray, s_m: np.ndarray, beat_pred: float,
+                target: np.ndarray | BeatCue | None) -> Segment:
+        ix, k = self.index, self.k
+        dist = np.linalg.norm(ix.style - s_m, axis=1)
+        if self.cfg.variant == "random":
+            assert self._rng is not None
+            clips = self._rng.choice(ix.n_clips, size=k, replace=False)
+        else:
+            cost = self.cfg.lambda_cs * dist + self.cfg.lambda_b * np.abs(beat_pred - ix.mid_beats)
+            clips = np.argpartition(cost, k - 1)[:k] if k < ix.n_clips else np.arange(ix.n_clips)
+            clips = clips[np.argsort(cost[clips], kind="stable")]
+        if self.cfg.variant in ("no-retempo", "random"):
+            pos = np.broadcast_to(self._mid, (k, self._mid.shape[0])).copy()
+        else:
+            if target is None or isinstance(target, BeatCue):
+                q, _ = tempo_target(self.models.music_density(mel[None])[0], target, dist, self.cfg)
+            else:
+                q = np.asarray(target, np.float64)
+            _, _, _, pos = subsequence_dtw_batch(q, ix.density[clips])
+        return Segment(t, clips, pos, ix.style[clips])
+
+    def _frames(self, seg: Segment, k: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Root-relative joints of candidates k (n,) at warped frames (n, f) -> (n, f, J, 3)."""
+        p = seg.pos[k[:, None], frames]
+        i0 = np.floor(p).astype(np.int64)
+        i1 = np.minimum(i0 + 1, self.rates.clip_frames - 1)
+        w = (p - i0)[..., None, None]
+        c = seg.clips[k][:, None]
+        j = self.index.joints
+        return j[c, i0] * (1 - w) + j[c, i1] * w
+
+    def _beat_masks(self, seg: Segment, k: np.ndarray, a: int) -> np.ndarray:
+        """(n_k, 20) bool: which frames of node a of candidates k carry a (warped) source motion beat."""
+        n = self.rates.motion_fps
+        lo = a * n
+        p = np.rint(seg.pos[k, lo: lo + n]).astype(np.int64)  # (n_k, 20)
+        prev = np.rint(seg.pos[k, lo - 1]).astype(np.int64) if lo > 0 else p[:, 0] - 1
+        edges = np.concatenate([prev[:, None], p], axis=1)
+        cum = self.index.beat_cum[seg.clips[k][:, None], edges + 1]
+        return np.diff(cum, axis=1) > 0
+
+    def _node_beats(self, seg: Segment, k: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """First and last beat frame (0..19) of node a of candidates k; 20 / -20 when the node has none."""
+        n = self.rates.motion_fps
+        is_beat = self._beat_masks(seg, k, a)
+        idx = np.arange(n)
+        return np.where(is_beat, idx, n).min(axis=1), np.where(is_beat, idx, -n).max(axis=1)
+
+    def _choose(self, t: int, s_m: np.ndarray) -> Node:
+        cfg, n = self.cfg, self.rates.motion_fps
+        prev = self._prev
+        best: tuple[float, Segment, int, int, float] | None = None
+        n_cand = 0
+        for seg in self.active_segments():
+            a = t - seg.t
+            ks = np.arange(seg.clips.shape[0])
+            n_cand += ks.shape[0]
+            first = self._frames(seg, ks, np.full((ks.shape[0], 1), a * n))[:, 0]  # (K, J, 3)
+            cont = prev is not None and prev.seg is seg and prev.a == a - 1
+            if prev is None:
+                yaw = np.zeros(ks.shape[0])
+                l_t = np.zeros(ks.shape[0])
+            else:
+                yaw = best_yaw(first, prev.last_local)
+                if cont:
+                    yaw[prev.k] = prev.yaw
+                rot = yaw_matrix(yaw)
+                moved = np.einsum("kij,kpj->kpi", rot, first)
+                l_t = np.linalg.norm((moved - prev.last_local).reshape(ks.shape[0], -1), axis=1)
+            if cfg.variant == "motion-graph":
+                cost = cfg.lambda_t * l_t
+            else:
+                l_s = np.linalg.norm(seg.style - s_m, axis=1)
+                l_c = np.ones(ks.shape[0])
+                if cont and prev is not None:
+                    f, _ = self._node_beats(seg, ks[prev.k: prev.k + 1], a)
+                    v = float(f[0] + n - prev.last_beat)
+                    l_c[prev.k] = float(sigmoid(np.array((n - v) / 5.0)))
+                cost = cfg.lambda_s * l_s + cfg.lambda_c * l_c + cfg.lambda_t * l_t
+            if cfg.variant == "random":
+                assert self._rng is not None
+                cost = self._rng.random(ks.shape[0])
+            k = int(np.argmin(cost))
+            if best is None or cost[k] < best[0]:
+                best = (float(cost[k]), seg, k, a, float(yaw[k]))
+        assert best is not None
+        return self._emit(t, *best, n_cand)
+
+    def _emit(self, t: int, cost: float, seg: Segment, k: int, a: int, yaw: float, n_cand: int) -> Node:
+        n, prev = self.rates.motion_fps, self._prev
+        kk = np.array([k])
+        frames = a * n + np.arange(n)
+        local = self._frames(seg, kk, frames[None])[0]  # (20, J, 3)
+        p = seg.pos[k, frames]
+        c = int(seg.clips[k])
+        src_root = sample_frames(self.index.root[c], p)
+        # the step into the node's first frame follows the warp: from the segment's previous frame
+        prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
+        before = sample_frames(self.index.root[c], np.array([max(prev_p, 0.0)]))[0]
+        vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (20, 3)
+        rot = yaw_matrix(np.array(yaw))
+        local = local @ rot.T
+        vel = vel @ rot.T
+        height = src_root[:, 1].copy()
+        cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
+        if prev is not None and not cont:
+            # inertialization: the new motion plus an offset that starts where the old motion would go
+            # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
+            h0, h1 = inertial_weights(n, int(round(self.cfg.inertia_s * self.rates.motion_fps)))
+            local = local + inertial_offset(prev.last_local + prev.local_vel - local[0],
+                                            prev.local_vel - (local[1] - local[0]), h0, h1)
+            height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
+                                              np.array(prev.height_vel - (height[1] - height[0])), h0, h1)
+            vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])
+        root = np.empty((n, 3))
+        pos = self._root_pos.copy()
+        for i in range(n):
+            pos[[0, 2]] = pos[[0, 2]] * self._leak + vel[i, [0, 2]]
+            pos[1] = height[i]
+            root[i] = pos
+        self._root_pos = pos
+        mask = self._beat_masks(seg, kk, a)[0]
+        beats = np.flatnonzero(mask)
+        last = int(beats[-1]) if beats.size else -n
+        self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]),
+                             local[-1] - local[-2], float(height[-1] - height[-2]))
+        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand, p.copy())

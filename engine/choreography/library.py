@@ -1,0 +1,289 @@
+"""Performances (recorded dances with music) and the clip library built from them, in memory."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import RATES, Rates
+from ..errors import InputError
+from ..motion.cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_motion
+from ..motion.skeleton import Skeleton
+from ..music.features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 2  # 2: floor at y = 0, glitches repaired or their clips left out, cleaning report
+DEFAULT_BEAT_CONFIG = MotionBeatConfig()
+
+
+@dataclass
+class Performance:
+    """One recorded dance at the canonical motion rate, with its music when it has some.
+
+    joints: (T, J, 3) metres, y up, relative to the root trajectory.
+    root: (T, 3) metres, y up, the root trajectory.
+    audio: (N,) float32 mono at rates.sample_rate, sample 0 at motion frame 0, or None.
+    cleaning: what :func:`clean_performance` did (None: taken as recorded).
+    """
+
+    name: str
+    skeleton: Skeleton
+    joints: np.ndarray
+    root: np.ndarray
+    audio: np.ndarray | None
+    genre: str | None
+    source: str
+    credit: str
+    cleaning: CleanReport | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.joints.shape[0])
+
+    def world(self) -> np.ndarray:
+        """(T, J, 3) world positions in metres."""
+        return self.joints + self.root[:, None, :]
+
+
+@dataclass
+class Library:
+    """The clip library: per-performance arrays plus an index of 8-second clips (1-second stride).
+
+    Per performance p (frames at rates.motion_fps, mel at rates.mel_fps):
+      joints[p]: (T_p, J, 3) float32 metres root-relative; root[p]: (T_p, 3) float32 metres;
+      mel[p]: (T_p * 3, 96) float32 dB or None; onset[p]: (T_p * 3,) float32 or None;
+      music_beats[p]: (B,) seconds; motion_beats[p]: (B',) frame indices.
+    Clips: clip_perf (C,) int, clip_start (C,) int seconds, clip_mid_beats (C,) int (motion beats in
+    the middle 4 s), clip_has_music (C,) bool. cleaning: per performance name, what import cleaning did
+    (floor, repairs) and how many clips the build left out for impossible motion.
+    """
+
+    skeleton: Skeleton
+    rates: Rates
+    names: list[str]
+    genres: list[str | None]
+    sources: list[str]
+    credits: list[str]
+    joints: list[np.ndarray]
+    root: list[np.ndarray]
+    mel: list[np.ndarray | None]
+    onset: list[np.ndarray | None]
+    tempo: list[float]
+    music_beats: list[np.ndarray]
+    motion_beats: list[np.ndarray]
+    clip_perf: np.ndarray
+    clip_start: np.ndarray
+    clip_mid_beats: np.ndarray
+    beat_config: MotionBeatConfig = field(default_factory=MotionBeatConfig)
+    cleaning: dict[str, CleanReport] = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_clips(self) -> int:
+        return int(self.clip_perf.shape[0])
+
+    @property
+    def clip_has_music(self) -> np.ndarray:
+        return np.array([self.mel[p] is not None for p in self.clip_perf], dtype=bool)
+
+    @property
+    def genre_names(self) -> list[str]:
+        return sorted({g for g in self.genres if g})
+
+    def clip_genre(self) -> list[str | None]:
+        return [self.genres[p] for p in self.clip_perf]
+
+    def minutes(self) -> float:
+        return sum(j.shape[0] for j in self.joints) / self.rates.motion_fps / 60.0
+
+    def clip_motion(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """(joints (160, J, 3), root (160, 3)) of clip c, float32 metres."""
+        p, s = int(self.clip_perf[c]), int(self.clip_start[c]) * self.rates.motion_fps
+        n = self.rates.clip_frames
+        return self.joints[p][s: s + n], self.root[p][s: s + n]
+
+    def clip_mel(self, c: int) -> np.ndarray:
+        """(480, 96) dB of clip c. Raises InputError for a clip without music."""
+        p, s = int(self.clip_perf[c]), int(self.clip_start[c]) * self.rates.mel_fps
+        mel = self.mel[p]
+        if mel is None:
+            raise InputError(f"clip {c} ({self.names[p]}) has no music")
+        return mel[s: s + self.rates.clip_mel]
+
+    def clip_motion_beats(self, c: int) -> np.ndarray:
+        """Motion beats of clip c as frame indices relative to the clip start."""
+        p, s = int(self.clip_perf[c]), int(self.clip_start[c]) * self.rates.motion_fps
+        b = self.motion_beats[p]
+        b = b[(b >= s) & (b < s + self.rates.clip_frames)]
+        return b - s
+
+    def clip_music_beats(self, c: int) -> np.ndarray:
+        """Music beats of clip c in seconds relative to the clip start."""
+        p, s = int(self.clip_perf[c]), float(self.clip_start[c])
+        b = self.music_beats[p]
+        b = b[(b >= s) & (b < s + self.rates.clip_seconds)]
+        return b - s
+
+    def _clip_frame_index(self) -> np.ndarray:
+        """(C, 160) indices of every clip frame into the performances' concatenated frames."""
+        offsets = np.concatenate([[0], np.cumsum([j.shape[0] for j in self.joints])])[:-1]
+        start = offsets[self.clip_perf] + self.clip_start * self.rates.motion_fps
+        return start[:, None] + np.arange(self.rates.clip_frames)
+
+    def all_clip_motion(self) -> np.ndarray:
+        """(C, 160, J, 3) float32 root-relative joints of every clip (one gather, a copy)."""
+        return np.concatenate(self.joints).astype(np.float32, copy=False)[self._clip_frame_index()]
+
+    def all_clip_root(self) -> np.ndarray:
+        """(C, 160, 3) float32 root trajectory of every clip."""
+        return np.concatenate(self.root).astype(np.float32, copy=False)[self._clip_frame_index()]
+
+    def fingerprint(self) -> str:
+        """Short hash of the library's content (names, clip index, motion and root), for checkpoints and caches."""
+        h = hashlib.sha256()
+        h.update(f"features-v{FEATURES_VERSION}|".encode())
+        h.update("|".join(self.names).encode())
+        h.update(self.clip_perf.tobytes())
+        h.update(self.clip_start.tobytes())
+        for j in self.joints:
+            h.update(np.ascontiguousarray(j[::97]).astype(np.float16).tobytes())
+        for r in self.root:
+            h.update(np.ascontiguousarray(r[::97]).astype(np.float16).tobytes())
+        return h.hexdigest()[:16]
+
+
+def clip_starts(n_frames: int, rates: Rates = RATES) -> np.ndarray:
+    """Start seconds of every full 8-second window with a 1-second stride in n_frames of motion."""
+    n_sec = n_frames // rates.motion_fps
+    last = n_sec - rates.clip_seconds
+    if last < 0:
+        return np.zeros(0, np.int64)
+    return np.arange(0, last + 1, rates.clip_stride_seconds, dtype=np.int64)
+
+
+def clean_performance(perf: Performance, rates: Rates = RATES, cfg: CleanConfig = DEFAULT_CLEAN) -> Performance:
+    """The performance on one floor (y = 0) with its short glitches repaired (engine.motion.cleaning); a copy
+    whose ``cleaning`` reports what was done and which frames are impossible motion left as recorded.
+    Every importer ends with this."""
+    joints, root, report = clean_motion(perf.joints, perf.root, rates.motion_fps, cfg, perf.skeleton.parents)
+    log.info("%s: floor %+.3f m (%+.3f..%+.3f), %d frames repaired, %d frames of impossible motion",
+             perf.name, report.floor_offset_m, report.floor_min_m, report.floor_max_m, report.frames_repaired,
+             report.bad_frames)
+    return dataclasses.replace(perf, joints=joints, root=root, cleaning=report)
+
+
+def clean_clip_starts(starts: np.ndarray, bad: np.ndarray, rates: Rates = RATES) -> np.ndarray:
+    """The clip starts (seconds) whose 8-s clip holds no bad frame; bad: (T,) bool per motion frame."""
+    if starts.size == 0 or not bad.any():
+        return starts
+    cum = np.concatenate([[0], np.cumsum(bad)])
+    lo = starts * rates.motion_fps
+    hi = np.minimum(lo + rates.clip_frames, bad.shape[0])
+    return starts[cum[hi] - cum[lo] == 0]
+
+
+def check_performance(perf: Performance, rates: Rates = RATES) -> None:
+    """Raise InputError (naming the performance) for NaN, wrong shapes or audio shorter than motion."""
+    j, r = perf.joints, perf.root
+    if j.ndim != 3 or j.shape[1:] != (perf.skeleton.n_joints, 3):
+        raise InputError(f"{perf.name}: joints have shape {j.shape}, expected (T, {perf.skeleton.n_joints}, 3)")
+    if r.shape != (j.shape[0], 3):
+        raise InputError(f"{perf.name}: root has shape {r.shape}, expected ({j.shape[0]}, 3)")
+    if not (np.isfinite(j).all() and np.isfinite(r).all()):
+        bad = int(np.argmax(~np.isfinite(j).all(axis=(1, 2)) | ~np.isfinite(r).all(axis=1)))
+        raise InputError(f"{perf.name}: motion has NaN/Inf values (first at frame {bad})")
+    if perf.audio is not None:
+        need = int(np.ceil(perf.n_frames / rates.motion_fps * rates.sample_rate))
+        if perf.audio.shape[0] < need:
+            raise InputError(f"{perf.name}: audio is {perf.audio.shape[0] / rates.sample_rate:.2f} s, "
+                             f"shorter than the motion ({perf.n_frames / rates.motion_fps:.2f} s)")
+        if not np.isfinite(perf.audio).all():
+            raise InputError(f"{perf.name}: audio has NaN/Inf samples")
+
+
+def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
+                  beat_config: MotionBeatConfig = DEFAULT_BEAT_CONFIG,
+                  progress: Callable[[int, int, str], None] | None = None) -> Library:
+    """Cut performances into clips and precompute their features.
+
+    All performances must share one skeleton. A performance shorter than one clip is skipped with
+    a warning; InputError if none is left. Clips holding a frame that the performance's cleaning report
+    marks as impossible motion are left out (the performance is kept, for its other clips).
+    """
+    if not perfs:
+        raise InputError("no performances to build a library from")
+    skel = perfs[0].skeleton
+    for other in perfs:
+        if other.skeleton != skel:
+            raise InputError(f"{other.name}: skeleton {other.skeleton.name} differs from {skel.name}; "
+                             "build one library per skeleton")
+    logmel = LogMel(rates)
+    lib = Library(skeleton=skel, rates=rates, names=[], genres=[], sources=[], credits=[], joints=[], root=[],
+                  mel=[], onset=[], tempo=[], music_beats=[], motion_beats=[],
+                  clip_perf=np.zeros(0, np.int64), clip_start=np.zeros(0, np.int64),
+                  clip_mid_beats=np.zeros(0, np.int64), beat_config=beat_config)
+    cp: list[np.ndarray] = []
+    cs: list[np.ndarray] = []
+    cb: list[np.ndarray] = []
+    for i, perf in enumerate(perfs):
+        if progress:
+            progress(i, len(perfs), perf.name)
+        check_performance(perf, rates)
+        starts = clip_starts(perf.n_frames, rates)
+        if starts.size == 0:
+            log.warning("%s: %.1f s is shorter than one %d-s clip; skipped", perf.name,
+                        perf.n_frames / rates.motion_fps, rates.clip_seconds)
+            continue
+        # keep whole seconds only, so mel and motion cover the same span exactly
+        n_sec = perf.n_frames // rates.motion_fps
+        t = n_sec * rates.motion_fps
+        if perf.cleaning is not None:
+            kept = clean_clip_starts(starts, perf.cleaning.bad_mask(perf.n_frames)[:t], rates)
+            if kept.size < starts.size:
+                log.warning("%s: %d of %d clips left out (impossible motion in %d frames)", perf.name,
+                            starts.size - kept.size, starts.size, perf.cleaning.bad_frames)
+            lib.cleaning[perf.name] = dataclasses.replace(perf.cleaning, clips_left_out=int(starts.size - kept.size))
+            starts = kept
+        joints = perf.joints[:t].astype(np.float32)
+        root = perf.root[:t].astype(np.float32)
+        mel = onset = None
+        tempo, mbeats = 0.0, np.zeros(0)
+        if perf.audio is not None:
+            # half a window of the audio that follows, where there is some, so the last frames see
+            # the real continuation (as a live stream would) rather than zero padding
+            audio = perf.audio[: n_sec * rates.sample_rate + rates.n_fft // 2]
+            mel = logmel.offline(audio)[: n_sec * rates.mel_fps]
+            onset = onset_strength(mel, rates)
+            tempo, mbeats = music_beats(onset, rates)
+        dbeats = motion_beats(joints + root[:, None, :], rates.motion_fps, beat_config)
+        p = len(lib.names)
+        lib.names.append(perf.name)
+        lib.genres.append(perf.genre)
+        lib.sources.append(perf.source)
+        lib.credits.append(perf.credit)
+        lib.joints.append(joints)
+        lib.root.append(root)
+        lib.mel.append(mel)
+        lib.onset.append(onset)
+        lib.tempo.append(tempo)
+        lib.music_beats.append(mbeats)
+        lib.motion_beats.append(dbeats)
+        cp.append(np.full(starts.shape, p, np.int64))
+        cs.append(starts)
+        lo = (starts + rates.window_seconds // 2) * rates.motion_fps
+        hi = lo + rates.window_frames
+        cb.append(np.searchsorted(dbeats, hi) - np.searchsorted(dbeats, lo))
+    if progress:
+        progress(len(perfs), len(perfs), "done")
+    if not cp or not sum(c.size for c in cp):
+        raise InputError("no performance is long enough for one clip (of clean motion)")
+    lib.clip_perf = np.concatenate(cp)
+    lib.clip_start = np.concatenate(cs)
+    lib.clip_mid_beats = np.concatenate(cb).astype(np.int64)
+    return lib

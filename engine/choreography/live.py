@@ -1,0 +1,290 @@
+"""The live core, sans I/O: hops -> streaming mel -> one Choreographer step per second, at a set latency.
+
+No clock, thread or socket here: the server's engine thread (``stream``) calls ``LiveDancer.begin`` and
+``LiveDancer.hop`` and times them; ``dance_live`` runs the same hops on an array."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import FULL_LATENCY_S, RATES, Rates, check_latency
+from ..motion.retarget import Retargeter, Rig
+from ..music.streaming import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
+from .choreographer import Choreographer
+from .dance import n_output_frames
+from .hops import Hop, HopScheduler, engine_first_hop
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class NodeFrames:
+    """The node for second ``t`` as the server streams it."""
+
+    t: int
+    world: np.ndarray  # (20, J, 3) float32 metres, y up
+    beats: np.ndarray  # motion-beat frames within the node (0..19)
+    predicted: int  # mel frames of its window that were predicted rather than heard
+    rotations: np.ndarray | None = None  # (20, B, 4) float32 local bone rotations (x, y, z, w), or None: no rig
+    music_beats: np.ndarray = field(default_factory=lambda: np.zeros(0))  # music beat times in [0, 1) s
+
+
+@dataclass(frozen=True)
+class HopResult:
+    """What one hop produced: the nodes that became due (the caller times the call)."""
+
+    nodes: tuple[NodeFrames, ...]
+    duration_s: float | None = None  # set on the stream's last hop
+
+
+class LiveDancer:
+    """Owns a stream's StreamingMel, MelWindows and the Choreographer. Not thread-safe: one worker runs it.
+
+    The node for second t is chosen once audio up to ``t + latency_s - lead_s`` has arrived (``lead_s``:
+    started early so that it is ready when due; the unheard part of its window is predicted anyway), from
+    ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
+    end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
+    One causal beat tracker (``engine.music.streaming.MusicTracker``) hears the music frame by frame as the nodes
+    need it; its beats are the nodes' ``music_beats``, its period carries the unheard part of a window on,
+    and its cue joins T_m's target in the step.
+
+    No second is ever lost: when the engine fails on a second (an exception, or non-finite positions) the
+    failure is logged (the traceback once per stream, then one line each), the engine's state is put back
+    as it was before that second, and the second is a *held* node: the last pose streamed, still for one
+    second (a stream that fails on its first node stands in ``rest_pose``). The next second blends from that
+    pose as from any other. A failed music-beat or rotation solve loses only that part (no beats; held
+    rotations). ``recover`` does the same for a whole hop that failed outside the engine step.
+    """
+
+    def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
+                 keep_s: int = 16, rig: Rig | None = None, lead_s: float = 0.0) -> None:
+        check_latency(latency_s)
+        if not 0 <= lead_s < rates.hop_seconds:
+            raise ValueError(f"lead must be >= 0 and shorter than a hop, got {lead_s}")
+        if keep_s < rates.window_seconds + 8:
+            raise ValueError("keep_s must cover a window and the beat-period look-back")
+        self.chor = chor
+        self.latency_s = latency_s
+        self.lead_s = lead_s
+        self.rates = rates
+        self.rebase_after = rebase_after_s * rates.mel_fps
+        self.keep = keep_s * rates.mel_fps
+        self.retarget = Retargeter(rig) if rig is not None else None
+        self.n_bones = len(rig.bone_names) if rig is not None else 0
+        self.music = MusicTracker(rates)  # the causal beat tracker: its tempo and phase carry from hop to hop
+        self.failures = 0  # seconds (or parts of them) the engine failed on, over every stream
+        self.held = 0  # held nodes streamed in their place, over every stream
+        self._stream_failures = 0
+        self._last: NodeFrames | None = None
+        self.begin()
+
+    def begin(self) -> HopResult:
+        """Start a new stream at music time 0; returns the nodes already due (node 0 at latency 0)."""
+        self.chor.reset()
+        self.music.reset()
+        if self.retarget is not None:
+            self.retarget.reset()
+        self.mel = StreamingMel(self.rates)
+        self.wins = MelWindows(self.rates)
+        self.next_t = 0
+        self.base = 0  # whole seconds of mel dropped from the front of ``wins`` (a long stream stays small)
+        self.samples = 0
+        self.ended = False
+        self._stream_failures = 0
+        self._last = None
+        nodes = self._due(0.0)
+        return HopResult(nodes)
+
+    def recover(self, hop: Hop) -> HopResult:
+        """After ``hop`` raised (outside the per-second guard): held nodes for every second now due (all the
+        remaining ones on the last hop), so the stream loses no second; the hop's audio counts as heard
+        (as silence, when the mel had not taken it), so later windows stay in time."""
+        if self.mel.samples < hop.end:
+            try:
+                self.wins.extend(self.mel.feed(np.zeros(hop.end - self.mel.samples, np.float32)))
+            except Exception:
+                log.exception("the mel could not take the failed hop's place")
+        self.samples = max(self.samples, hop.end)
+        duration = None
+        if hop.last and not self.ended:
+            self.wins.close()
+            self.ended = True
+            duration = self.samples / self.rates.sample_rate
+            n = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
+        else:
+            n = int(math.floor((self.samples / self.rates.sample_rate - self.latency_s + self.lead_s)
+                               / self.rates.hop_seconds + 1e-9)) + 1
+        nodes = []
+        while self.next_t < n:
+            nodes.append(self._hold(self.next_t, 0))
+            self.next_t += 1
+        self.chor.t = self.next_t  # the engine's next step is for the next second
+        return HopResult(tuple(nodes), duration)
+
+    def rest_pose(self) -> np.ndarray:
+        """(J, 3) float32: the pose a stream shows before its first node exists (the first frame of the
+        library's first clip, root above the origin)."""
+        ix = self.chor.index
+        pose = ix.joints[0, 0].astype(np.float64).copy()
+        pose[:, 1] += float(ix.root[0, 0, 1])
+        return pose.astype(np.float32)
+
+    def hop(self, hop: Hop) -> HopResult:
+        """Feed one hop; returns the nodes that became due (all remaining ones on the last hop)."""
+        if self.ended:
+            raise RuntimeError("hop after the end of the stream")
+        self.wins.extend(self.mel.feed(hop.samples))
+        self.samples = hop.end
+        duration = None
+        if hop.last:
+            self.wins.extend(self.mel.finish())
+            self.wins.close()
+            self.ended = True
+            duration = self.samples / self.rates.sample_rate
+            n_nodes = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
+            nodes = self._upto(n_nodes)
+        else:
+            nodes = self._due(self.samples / self.rates.sample_rate)
+        return HopResult(nodes, duration)
+
+    def _due(self, audio_s: float) -> tuple[NodeFrames, ...]:
+        hop = self.rates.hop_seconds
+        n = int(math.floor((audio_s - self.latency_s + self.lead_s) / hop + 1e-9)) + 1
+        return self._upto(n)
+
+    def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
+        out = []
+        while self.next_t < n_nodes:
+            out.append(self._node(self.next_t))
+            self.next_t += 1
+        self._rebase()
+        return tuple(out)
+
+    def _node(self, t: int) -> NodeFrames:
+        """The node for second t, or a held one when the engine fails on it."""
+        fps = self.rates.hop_seconds * self.rates.mel_fps
+        chor = self.chor
+        saved = chor.snapshot()  # what a failed step may have changed
+        predicted = 0
+        try:
+            # the tracker hears the window's frames that have arrived (at full latency all of it, as offline);
+            # its period carries the music on where the window is not heard yet, its cue joins T_m's target
+            cue = self.music.cue(self.wins, t, self.base * fps)
+            win, predicted = window_with_prediction(self.wins, t - self.base, cue.period)
+            node = chor.step(win, cue)
+            world = node.world.astype(np.float32)
+            if not np.isfinite(world).all():
+                raise FloatingPointError("the engine produced non-finite positions")
+        except Exception:
+            self._failed(t, "the engine step")
+            chor.restore(saved, t + 1)  # the next node continues from the last good one: the pose held
+            return self._hold(t, predicted)
+        try:
+            total = (self.base * fps + self.wins.n_frames) if self.wins.closed else None
+            beats = node_music_beats(cue, t, self.rates, total)
+        except Exception:
+            self._failed(t, "the music-beat tracker")
+            beats = np.zeros(0)
+        rot = None
+        if self.retarget is not None:
+            try:
+                rot = self.retarget(world)
+                if not np.isfinite(rot).all():
+                    raise FloatingPointError("non-finite rotations")
+            except Exception:
+                self._failed(t, "the rotation solve")
+                rot = self._held_rotations(world)
+        out = NodeFrames(t, world, np.asarray(node.beats, np.int64), predicted, rot, beats)
+        self._last = out
+        return out
+
+    def _failed(self, t: int, what: str) -> None:
+        self.failures += 1
+        self._stream_failures += 1
+        if self._stream_failures == 1:
+            log.exception("%s failed on second %d of the stream: holding the last pose for that second", what, t)
+        else:
+            log.error("%s failed on second %d of the stream (%d failures in this stream)", what, t,
+                      self._stream_failures)
+
+    def _hold(self, t: int, predicted: int) -> NodeFrames:
+        """A node that holds the last pose streamed (``rest_pose`` before any) still for one second."""
+        n = self.rates.motion_fps * self.rates.hop_seconds
+        last = self._last
+        pose = last.world[-1] if last is not None else self.rest_pose()
+        world = np.repeat(pose[None], n, axis=0).astype(np.float32)
+        rot = self._held_rotations(world)
+        self.held += 1
+        out = NodeFrames(t, world, np.zeros(0, np.int64), predicted, rot, np.zeros(0))
+        self._last = out
+        return out
+
+    def _held_rotations(self, world: np.ndarray) -> np.ndarray | None:
+        """(20, B, 4) rotations for a held node: the last streamed, else solved for ``world``, else identity."""
+        if self.retarget is None:
+            return None
+        n = world.shape[0]
+        last = self._last
+        if last is not None and last.rotations is not None:
+            return np.repeat(last.rotations[-1:], n, axis=0)
+        try:
+            rot = self.retarget(world)
+            if np.isfinite(rot).all():
+                return rot
+        except Exception:
+            log.exception("the rotation solve failed on the rest pose")
+        ident = np.zeros((n, self.n_bones, 4), np.float32)
+        ident[..., 3] = 1.0
+        return ident
+
+    def _rebase(self) -> None:
+        """Drop old mel once the stream is long: keep the next window and ``keep_s`` seconds of history
+        (the beat tracker keeps its own history), so every window is the same as without dropping."""
+        fps = self.rates.mel_fps * self.rates.hop_seconds
+        n = self.wins.n_frames
+        if n < self.rebase_after or self.wins.closed:
+            return
+        shift = min((self.next_t - self.base) * fps, n - self.keep) // fps
+        if shift <= 0:
+            return
+        kept = self.wins.mel[shift * fps:].copy()
+        self.wins = MelWindows(self.rates)
+        self.wins.extend(kept)
+        self.base += shift
+
+
+def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Rig | None = None) -> None:
+    """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate).
+
+    The server runs it in the engine thread before it accepts connections (and times it)."""
+    rng = np.random.default_rng(0)
+    n = rates.hop_samples
+    clicks = np.zeros(seconds * n, np.float32)
+    clicks[:: rates.sample_rate // 2] = 1.0  # 120 bpm clicks
+    audio = (clicks + 0.01 * rng.standard_normal(clicks.shape[0])).astype(np.float32)
+    for latency in (0.0, FULL_LATENCY_S):
+        d = LiveDancer(chor, latency, rates, rig=rig)
+        for i in range(seconds):
+            d.hop(Hop(i, i * n, audio[i * n:(i + 1) * n], rates.sample_rate))
+        d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))
+    chor.reset()
+
+
+def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: Rates = RATES,
+               **dancer: float) -> tuple[np.ndarray, list[NodeFrames]]:
+    """The server's 20-fps dance of mono ``audio`` at ``latency_s``, without sockets or clocks.
+
+    The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets; give the
+    server's ``lead_s``); returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes."""
+    d = LiveDancer(chor, latency_s, rates, **dancer)  # type: ignore[arg-type]
+    nodes = list(d.begin().nodes)
+    sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
+    for hop in [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]:
+        nodes += d.hop(hop).nodes
+    n = n_output_frames(audio.shape[0] / rates.sample_rate, rates.motion_fps)
+    world = np.concatenate([nd.world for nd in nodes])[:n]
+    return world, nodes

@@ -1,0 +1,170 @@
+"""Held-out evaluation of the learned modules against trivial stand-ins (the `eval models` report)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..choreography.clipindex import ClipIndex
+from ..choreography.dtw import subsequence_dtw_batch
+from ..choreography.library import Library
+from ..models.bundle import ModelBundle
+from ..models.warper import sample_frames
+from ..music.features import motion_beats
+from ..training.data import Split
+from .metrics import beat_alignment
+
+
+@dataclass
+class HeldOut:
+    """Middle-4-s windows of every held-out clip with music, and the 8-s clips themselves."""
+
+    clips: np.ndarray  # (N,) clip ids
+    mel_mid: np.ndarray  # (N, 240, 96)
+    motion_mid: np.ndarray  # (N, 80, J, 3)
+    n_beats: np.ndarray  # (N,)
+    genre: list[str | None]
+    perf: np.ndarray  # (N,)
+
+
+def held_out_windows(lib: Library, split: Split) -> HeldOut:
+    r = lib.rates
+    held = {lib.names.index(n) for n in split.held_out}
+    clips = np.array(
+        [c for c in range(lib.n_clips) if int(lib.clip_perf[c]) in held and lib.mel[lib.clip_perf[c]] is not None]
+    )
+    q = r.window_frames // 2
+    mel = np.stack([lib.clip_mel(c)[q * r.mel_per_motion : (q + r.window_frames) * r.mel_per_motion] for c in clips])
+    mot = np.stack([lib.clip_motion(c)[0][q : q + r.window_frames] for c in clips])
+    return HeldOut(
+        clips,
+        mel,
+        mot,
+        lib.clip_mid_beats[clips].astype(np.float64),
+        [lib.genres[int(lib.clip_perf[c])] for c in clips],
+        lib.clip_perf[clips],
+    )
+
+
+def retrieval(s_m: np.ndarray, s_d: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:
+    """Rank of each music window's own motion among all motion windows, by style distance,
+    against a random ranking drawn in the same run."""
+    n = s_m.shape[0]
+    d = np.linalg.norm(s_m[:, None] - s_d[None], axis=2)
+    ranks = (d < d[np.arange(n), np.arange(n)][:, None]).sum(axis=1) + 1
+    rand = np.array([int(np.flatnonzero(rng.permutation(n) == i)[0]) + 1 for i in range(n)])
+
+    def summary(r: np.ndarray) -> dict[str, float]:
+        return {
+            "recall@1": float(np.mean(r <= 1)),
+            "recall@5": float(np.mean(r <= 5)),
+            "recall@10": float(np.mean(r <= 10)),
+            "median_rank": float(np.median(r)),
+        }
+
+    return {"n": n, "model": summary(ranks), "random": summary(rand)}
+
+
+def genre_precision(
+    lib: Library,
+    bundle: ModelBundle,
+    s_m: np.ndarray,
+    beat_pred: np.ndarray,
+    genres: list[str | None],
+    train_clips: np.ndarray,
+    style_train: np.ndarray,
+    k: int = 32,
+) -> dict[str, Any]:
+    """Macro-averaged (over genres) precision of the genre of the top-k training clips by eq. (1),
+    against the genre base rates of the training clips."""
+    clip_genre = np.array([lib.genres[int(lib.clip_perf[c])] or "" for c in train_clips])
+    nb = lib.clip_mid_beats[train_clips].astype(np.float64)
+    cost = np.linalg.norm(s_m[:, None] - style_train[None], axis=2) + 0.1 * np.abs(beat_pred[:, None] - nb[None])
+    top = np.argsort(cost, axis=1)[:, :k]
+    per_genre: dict[str, list[float]] = {}
+    for i, g in enumerate(genres):
+        if g:
+            per_genre.setdefault(g, []).append(float(np.mean(clip_genre[top[i]] == g)))
+    model = {g: float(np.mean(v)) for g, v in sorted(per_genre.items())}
+    base = {g: float(np.mean(clip_genre == g)) for g in model}
+    return {
+        "k": k,
+        "model": model,
+        "base_rate": base,
+        "model_macro": float(np.mean(list(model.values()))),
+        "base_macro": float(np.mean(list(base.values()))),
+    }
+
+
+def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> dict[str, Any]:
+    """Warp each held-out 8-s motion onto T_m's density for its own middle-4-s music (subsequence
+    DTW, slope 0.5..2) and measure motion2audio against the music's beats (squared 60-fps frames),
+    against the same motion unwarped (its real middle 4 s) and against warping to a flat density."""
+    r = lib.rates
+    q = r.window_frames // 2
+    rows: dict[str, list[float]] = {"warped": [], "unwarped": [], "flat": []}
+    mels = np.stack([lib.clip_mel(c)[q * r.mel_per_motion : (q + r.window_frames) * r.mel_per_motion] for c in clips])
+    targets = bundle.music_density(mels)
+    joints = np.stack([lib.clip_motion(c)[0] for c in clips])
+    roots = np.stack([lib.clip_motion(c)[1] for c in clips])
+    dens = bundle.motion_density(joints, roots)
+    for i, c in enumerate(clips):
+        mb = lib.clip_music_beats(int(c))
+        mb = mb[(mb >= q / r.motion_fps) & (mb < (q + r.window_frames) / r.motion_fps)] - q / r.motion_fps
+        world = joints[i] + roots[i][:, None]
+        variants = {"unwarped": q + np.arange(r.window_frames, dtype=np.float64)}
+        for name, tgt in (("warped", targets[i]), ("flat", np.full(r.window_frames, float(targets[i].mean())))):
+            variants[name] = subsequence_dtw_batch(tgt, dens[i : i + 1])[3][0]
+        for name, pos in variants.items():
+            w = sample_frames(world, pos)
+            db = motion_beats(w, r.motion_fps, lib.beat_config) / r.motion_fps
+            m2a, _ = beat_alignment(db, mb)
+            if np.isfinite(m2a):
+                rows[name].append(float(m2a))
+    return {
+        "unit": "squared frames at 60 fps",
+        "n": len(rows["warped"]),
+        **{f"motion2audio_{k}": float(np.mean(v)) if v else float("nan") for k, v in rows.items()},
+        **{f"motion2audio_{k}_median": float(np.median(v)) if v else float("nan") for k, v in rows.items()},
+    }
+
+
+def evaluate_models(lib: Library, bundle: ModelBundle, split: Split, seed: int = 0, top_k: int = 32,
+                    index: ClipIndex | None = None) -> dict[str, Any]:
+    """The whole report: retrieval, genre precision, beat-count MAE, tempo-density alignment, collapse checks.
+
+    ``index`` (the clip index of this library and these models) supplies S_d and T_d of every clip,
+    which are otherwise computed here."""
+    rng = np.random.default_rng(seed)
+    ho = held_out_windows(lib, split)
+    s_m, beat_pred = bundle.music_style_and_beats(ho.mel_mid)
+    s_d = bundle.motion_style_of(ho.motion_mid)
+    held = {lib.names.index(n) for n in split.held_out}
+    train_clips = np.array([c for c in range(lib.n_clips) if int(lib.clip_perf[c]) not in held])
+    r = lib.rates
+    q = r.window_frames // 2
+    style_all, dens_all = (index.style, index.density) if index is not None else ClipIndex.learned_features(lib, bundle)
+    train_mean = float(lib.clip_mid_beats[train_clips].mean())
+    lib_mels = np.stack([lib.clip_mel(c)[q * 3 : (q + r.window_frames) * 3] for c in train_clips[::4]])
+    s_m_lib, _ = bundle.music_style_and_beats(lib_mels)
+    return {
+        "held_out_performances": list(split.held_out),
+        "held_out_windows": int(ho.clips.shape[0]),
+        "style_retrieval": retrieval(s_m, s_d, rng),
+        "genre_precision": genre_precision(
+            lib, bundle, s_m, beat_pred, ho.genre, train_clips, style_all[train_clips], top_k
+        ),
+        "beat_count_mae": {
+            "model": float(np.mean(np.abs(beat_pred - ho.n_beats))),
+            "train_mean": float(np.mean(np.abs(train_mean - ho.n_beats))),
+        },
+        "tempo_alignment": warped_alignment(lib, bundle, ho.clips),
+        "collapse": {
+            "s_m_std_per_dim": float(s_m_lib.std(0).mean()),
+            "s_d_std_per_dim": float(style_all.std(0).mean()),
+            "T_d_std_over_time": float(dens_all.std(1).mean()),
+            "T_d_std_over_clips": float(dens_all.mean(1).std()),
+        },
+    }

@@ -1,0 +1,1 @@
+"""Motion and rigs: skeletons, BVH, SMPL, resampling, cleaning at import, and bone rotations for avatars."""

@@ -1,0 +1,443 @@
+"""The relay: a stateless edge that serves /poses[/ROOM] from the broker with the server's own fan-out."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+from nats.aio.client import Client as NATS
+from nats.aio.msg import Msg
+from nats.aio.subscription import Subscription
+from nats.errors import Error as NatsError
+from nats.js.errors import KeyNotFoundError
+from nats.js.kv import KeyValue
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from engine.errors import ConfigError
+from engine.wire import POSE_FPS, WireError
+
+from ..net.fanout import CLOSE_GOING_AWAY, FanoutStats, Group, attend, query_fps, set_sndbuf
+from ..net.security import OriginPolicy, check_token, install_redaction, refusal
+from ..net.urls import DEFAULT_ROOM, check_room_name
+from ..net.web import StaticFiles, text_response
+from ..storage.paths import WEB_DIST
+from ..timings import percentiles_ms
+from .link import JS_TIMEOUT_S, connect_broker, hello_store
+from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
+
+log = logging.getLogger(__name__)
+
+CLOSE_RESTART = 1012
+"""Close code for a room's viewers when its engine restarted: reconnect to get the new engine's hello."""
+
+
+@dataclass(frozen=True)
+class RelayConfig:
+    """Where the relay listens and how it treats viewers (the same queues and stall rule as the server's)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8766  # 0: any free port
+    max_viewers: int = 5000
+    queue_frames: int = 32
+    stall_s: float = 2.0
+    write_limit: int = 2 ** 15
+    close_timeout_s: float = 2.0
+    sndbuf: int | None = None
+    join_timeout_s: float = 5.0  # how long a viewer's handshake may wait for the broker (subscribe + hello)
+    linger_s: float = 5.0  # a room's broker subscription outlives its last viewer this long (0: drop at once)
+    behind_frames: int = 8  # messages waiting in a room's broker queue beyond which poses are skipped (latest wins)
+    web_root: Path | None = field(default_factory=lambda: WEB_DIST)
+    subscriber_token: str | None = None  # when set, viewers must present it (as on the server)
+    allowed_origins: tuple[str, ...] | None = None  # browser pages allowed to connect (None: any page may watch)
+    max_viewer_message: int = 4096  # bytes per message a viewer may send (bigger: closed with 1009)
+    open_timeout_s: float = 10.0  # the handshake must arrive within this (slow clients are cut)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"port {self.port} is out of range")
+        check_token(self.subscriber_token, "the subscriber token")
+        if self.stall_s <= 0 or self.max_viewers < 1:
+            raise ConfigError("--stall must be positive and --max-viewers at least 1")
+
+
+class Feed:
+    """One room at one fps on this relay: its broker subscription, its engine's latest hello, its viewers."""
+
+    def __init__(self, room: str, fps: int) -> None:
+        self.room = room
+        self.fps = fps
+        self.group = Group(fps)
+        self.instance: str | None = None  # the engine instance whose frames go out
+        self.hello: bytes | None = None
+        self.hello_gen = 0  # inline hellos taken (a KV read started before one is older than it)
+        self.refs = 0  # viewers joined or joining
+        self.sub: Subscription | None = None
+        self.lock = asyncio.Lock()
+        self.last_seen = 0.0  # monotonic time of the engine's latest message
+        self.forwarded = 0
+        self.statuses = 0
+        self.foreign = 0  # messages of another engine instance, dropped
+        self.skipped = 0  # poses skipped because this relay fell behind the broker
+        self.restarts = 0
+        self.retired = False
+
+    def health(self) -> dict[str, Any]:
+        return {"room": self.room, "fps": self.fps, "viewers": len(self.group.subs), "instance": self.instance,
+                "engine_seen_s_ago": None if not self.last_seen else round(time.monotonic() - self.last_seen, 3),
+                "frames_forwarded": self.forwarded, "statuses_forwarded": self.statuses,
+                "foreign_dropped": self.foreign, "behind_skipped": self.skipped, "engine_restarts": self.restarts}
+
+
+class Relay:
+    """``start`` connects to the broker and listens; viewers of a room make it subscribe, the last one leaving
+    unsubscribes; every message of the room's engine is offered unchanged through the room's Group."""
+
+    def __init__(self, broker: BrokerAddress, cfg: RelayConfig | None = None) -> None:
+        self.broker = broker
+        self.cfg = cfg or RelayConfig()
+        self.origins = OriginPolicy(self.cfg.allowed_origins)
+        self.stats = FanoutStats()
+        self.feeds: dict[tuple[str, int], Feed] = {}
+        self.static = StaticFiles(self.cfg.web_root)
+        self.state = "starting"
+        self.started_at = time.monotonic()
+        self.hop_ms: deque[float] = deque(maxlen=8192)  # engine publish -> relay offer, recent frames
+        self.broker_reconnects = 0
+        self.engine_restarts = 0  # engine instances that replaced another on a feed
+        self.skipped = 0  # poses skipped because the relay fell behind the broker (all feeds)
+        self.nc: NATS | None = None
+        self._kv: KeyValue | None = None
+        self._server: Server | None = None
+        self._port: int | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._changed = asyncio.Condition()
+        self.stopped = asyncio.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    async def start(self) -> None:
+        """Connect to the broker, then listen (token values never reach the logs)."""
+        install_redaction()
+        self.nc = await connect_broker(self.broker, f"choreograph-relay-{self.cfg.host}:{self.cfg.port}",
+                                       on_reconnect=self._on_reconnect)
+        try:
+            self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
+                                       compression=None, write_limit=self.cfg.write_limit,
+                                       close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_viewer_message,
+                                       open_timeout=self.cfg.open_timeout_s, backlog=1024)
+        except OSError:
+            await self.nc.close()
+            raise
+        self._port = int(self._server.sockets[0].getsockname()[1])
+        self.state = "running"
+
+    @property
+    def port(self) -> int:
+        assert self._port is not None, "relay not started"
+        return self._port
+
+    def url(self, path: str = "/poses") -> str:
+        host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
+        return f"{'ws' if path.startswith('/poses') else 'http'}://{host}:{self.port}{path}"
+
+    async def stop(self) -> None:
+        """Close every viewer with 1001, drop the broker subscriptions and connection; idempotent."""
+        if self.state == "stopping":
+            await self.stopped.wait()
+            return
+        self.state = "stopping"
+        log.info("relay stopping: closing %d viewer(s)", self.n_viewers)
+        if self._server is not None:
+            self._server.close(close_connections=True, code=CLOSE_GOING_AWAY, reason="relay shutting down")
+            await self._server.wait_closed()
+        tasks = list(self._tasks)
+        for t in tasks:
+            t.cancel()  # nats-py may swallow it (see broker.JS_TIMEOUT_S): wait a bounded time only
+        if tasks:
+            await asyncio.wait(tasks, timeout=self.cfg.close_timeout_s)
+        if self.nc is not None:
+            await self.nc.close()
+        self.stopped.set()
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # ------------------------------------------------------------------ HTTP
+    async def _http(self, connection: ServerConnection, request: Request) -> Response | None:
+        url = urlsplit(request.path)
+        if url.path == "/healthz":
+            return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
+        if url.path == "/metrics":
+            return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
+        if url.path == "/poses" or url.path.startswith("/poses/"):
+            try:
+                room = room_of(url.path)
+            except ConfigError as exc:
+                return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
+            fps = query_fps(url.query)
+            if fps is None:
+                return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+            refused = refusal(self.origins, self.cfg.subscriber_token, request.headers, url.query, publishing=False)
+            if refused is not None:
+                return refused[1]
+            if self.state != "running":
+                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
+            if self.n_viewers >= self.cfg.max_viewers:
+                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many viewers\n")
+            feed = self._feed(room, fps)
+            feed.refs += 1  # held while the handshake waits, so the feed is not retired under it
+            try:
+                ready = await self._ready(feed)
+            finally:
+                self._release(feed)
+            if ready is not None:
+                return text_response(ready[0], ready[1])
+            return None
+        if url.path == "/audio":
+            return text_response(HTTPStatus.NOT_FOUND,
+                                 "a relay serves no audio: the engine's server does (GET /audio)\n")
+        page = self.static.response(url.path)
+        if page is not None:
+            return page
+        return text_response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /healthz or /metrics\n")
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        assert ws.request is not None
+        url = urlsplit(ws.request.path)
+        feed = self._feed(room_of(url.path), query_fps(url.query) or 20)
+        feed.refs += 1
+        try:
+            if feed.hello is None and await self._ready(feed) is not None:
+                await ws.close(1013, "the room is not available; try again later")
+                return
+            await self._serve_viewer(ws, feed)
+        finally:
+            self._release(feed)
+
+    async def _serve_viewer(self, ws: ServerConnection, feed: Feed) -> None:
+        set_sndbuf(ws, self.cfg.sndbuf)
+        instance, hello = feed.instance, feed.hello
+        assert hello is not None
+        try:
+            await ws.send(hello)
+        except ConnectionClosed:
+            return
+        if feed.instance != instance:  # the engine restarted while the hello was going out
+            await ws.close(CLOSE_RESTART, "engine restarted: reconnect")
+            return
+        await attend(ws, feed.group, self.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
+                     self._notify)
+
+    # ------------------------------------------------------------------ feeds
+    def _feed(self, room: str, fps: int) -> Feed:
+        feed = self.feeds.get((room, fps))
+        if feed is None:
+            feed = self.feeds[(room, fps)] = Feed(room, fps)
+        return feed
+
+    async def _ready(self, feed: Feed) -> tuple[HTTPStatus, str] | None:
+        """Subscribe the feed and get its hello; None when it has one, else the HTTP status and reason why not."""
+        try:
+            async with asyncio.timeout(self.cfg.join_timeout_s):
+                async with feed.lock:
+                    if feed.sub is None and not feed.retired:
+                        assert self.nc is not None
+                        feed.sub = await self.nc.subscribe(frames_filter(self.broker.namespace, feed.room, feed.fps),
+                                                           cb=functools.partial(self._on_msg, feed))
+                        # subscribed at the broker before the KV read: no hello can fall between the two
+                        await self.nc.flush(timeout=max(1, int(self.cfg.join_timeout_s)))
+                        log.info("subscribed to room %s at %d fps", feed.room, feed.fps)
+                    if feed.hello is None:
+                        await self._fetch(feed)
+        except (TimeoutError, NatsError) as exc:
+            log.warning("room %s at %d fps: broker: %s", feed.room, feed.fps, exc or type(exc).__name__)
+            return HTTPStatus.SERVICE_UNAVAILABLE, "the broker does not answer; try again later\n"
+        if feed.hello is None:
+            return HTTPStatus.NOT_FOUND, f"no engine publishes room {feed.room!r} on the broker\n"
+        return None
+
+    async def _fetch(self, feed: Feed) -> None:
+        """Read the feed's hello record from the KV bucket (the engine's latest, for a first or a late viewer)."""
+        if self._kv is None:
+            assert self.nc is not None
+            try:
+                self._kv = await hello_store(self.nc.jetstream(timeout=JS_TIMEOUT_S), self.broker, create=False)
+            except ConfigError as exc:
+                raise NatsError(str(exc)) from exc
+            if self._kv is None:
+                return  # no engine has ever published in this namespace
+        gen = feed.hello_gen
+        try:
+            entry = await self._kv.get(hello_key(feed.room, feed.fps))
+        except KeyNotFoundError:
+            return
+        if entry.value is None:
+            return
+        try:
+            rec = HelloRecord.unpack(entry.value)
+        except WireError as exc:
+            log.warning("room %s: %s", feed.room, exc)
+            return
+        if feed.hello_gen == gen or rec.instance != feed.instance:
+            self._adopt(feed, rec.instance, rec.hello)
+
+    def _adopt(self, feed: Feed, instance: str, hello: bytes) -> bool:
+        """Take a hello of ``instance``: the feed's engine, or a later-started one (its viewers then reconnect)."""
+        if feed.instance is not None and instance != feed.instance:
+            if instance < feed.instance:  # an older engine's: the later start owns the room
+                feed.foreign += 1
+                return False
+            feed.restarts += 1
+            self.engine_restarts += 1
+            log.warning("room %s at %d fps: engine %s replaced %s; %d viewer(s) reconnect", feed.room, feed.fps,
+                        instance, feed.instance, len(feed.group.subs))
+            for sub in list(feed.group.subs):
+                sub.close(CLOSE_RESTART, "engine restarted: reconnect")
+        feed.instance = instance
+        feed.hello = hello
+        feed.last_seen = time.monotonic()
+        return True
+
+    async def _on_msg(self, feed: Feed, msg: Msg) -> None:
+        subject, data = msg.subject, msg.data
+        instance = subject[subject.rfind(".") + 1:]
+        try:
+            kind = message_kind(data)
+        except WireError as exc:
+            log.warning("room %s: dropped a message that is not ours: %s", feed.room, exc)
+            return
+        if kind == "hello":
+            feed.hello_gen += 1
+            self._adopt(feed, instance, data)
+            return
+        if instance != feed.instance:
+            feed.foreign += 1
+            if feed.instance is None or instance > feed.instance:
+                self._spawn(self._resync(feed))  # its hello comes inline too; the KV may have it already
+            return
+        feed.last_seen = time.monotonic()
+        if kind == "pose":
+            sent = pose_sent(data)
+            if sent is not None:
+                self.hop_ms.append((time.time() - sent) * 1000.0)
+            sub = feed.sub
+            if sub is not None and sub.pending_msgs > self.cfg.behind_frames:  # this relay fell behind: skip to
+                feed.skipped += 1  # the newest, as a slow viewer's queue does (viewers see a seq gap)
+                self.skipped += 1
+                return
+            feed.forwarded += 1
+            feed.group.publish_bytes(data, True)
+        else:
+            feed.statuses += 1
+            feed.group.publish_bytes(data, False)
+
+    async def _resync(self, feed: Feed) -> None:
+        if feed.lock.locked() or feed.retired:
+            return
+        async with feed.lock:
+            try:
+                await self._fetch(feed)
+            except (NatsError, TimeoutError) as exc:
+                log.debug("room %s: cannot read its hello: %s", feed.room, exc)
+
+    def _on_reconnect(self) -> None:
+        """The broker came back (nats-py re-subscribed): re-read every feed's hello (an engine may have restarted)."""
+        self.broker_reconnects += 1
+        self._kv = None
+        for feed in list(self.feeds.values()):
+            self._spawn(self._resync(feed))
+
+    def _release(self, feed: Feed) -> None:
+        feed.refs -= 1
+        if feed.refs <= 0 and not feed.group.subs:
+            self._spawn(self._retire_later(feed))
+
+    async def _retire_later(self, feed: Feed) -> None:
+        if self.cfg.linger_s > 0:
+            await asyncio.sleep(self.cfg.linger_s)  # a grace period, not a synchronisation: rejoins reuse the feed
+        if feed.refs > 0 or feed.group.subs or feed.retired or self.feeds.get((feed.room, feed.fps)) is not feed:
+            return
+        feed.retired = True
+        del self.feeds[(feed.room, feed.fps)]
+        async with feed.lock:
+            if feed.sub is not None:
+                try:
+                    await feed.sub.unsubscribe()
+                except NatsError as exc:
+                    log.debug("unsubscribe room %s: %s", feed.room, exc)
+                feed.sub = None
+        log.info("unsubscribed from room %s at %d fps (no viewers)", feed.room, feed.fps)
+        await self._notify()
+
+    async def _notify(self) -> None:
+        async with self._changed:
+            self._changed.notify_all()
+
+    async def wait_for(self, predicate: Any) -> None:
+        """Wait until ``predicate(relay)`` holds (checked whenever viewers or feeds change)."""
+        async with self._changed:
+            await self._changed.wait_for(lambda: predicate(self))
+
+    # ------------------------------------------------------------------ health and metrics
+    @property
+    def n_viewers(self) -> int:
+        return sum(len(f.group.subs) for f in self.feeds.values())
+
+    def hop_percentiles(self) -> dict[str, float | None]:
+        return percentiles_ms(self.hop_ms, digits=3)
+
+    def health(self) -> dict[str, Any]:
+        nc = self.nc
+        url = nc.connected_url if nc is not None else None
+        return {"role": "relay", "state": self.state, "viewers": self.n_viewers,
+                "broker": {"servers": list(self.broker.servers), "namespace": self.broker.namespace,
+                           "connected": bool(nc and nc.is_connected), "connected_url": url.netloc if url else None,
+                           "reconnects": self.broker_reconnects},
+                "feeds": [f.health() for f in sorted(self.feeds.values(), key=lambda f: (f.room, f.fps))],
+                "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
+                "subscribers_closed_stalled": self.stats.closed_stalled, "viewers_total": self.stats.subscribers_total,
+                "engine_restarts": self.engine_restarts, "frames_skipped_behind": self.skipped,
+                "broker_hop_ms": self.hop_percentiles(), "uptime_s": round(time.monotonic() - self.started_at, 3)}
+
+    def metrics_text(self) -> str:
+        h = self.health()
+        lines = ["# HELP choreograph_relay_up 1 while the relay accepts viewers.", "# TYPE choreograph_relay_up gauge",
+                 f"choreograph_relay_up {1 if h['state'] == 'running' else 0}",
+                 "# HELP choreograph_relay_broker_connected 1 while connected to the broker.",
+                 "# TYPE choreograph_relay_broker_connected gauge",
+                 f"choreograph_relay_broker_connected {1 if h['broker']['connected'] else 0}",
+                 "# HELP choreograph_relay_viewers Connected viewers.", "# TYPE choreograph_relay_viewers gauge"]
+        lines += [f'choreograph_relay_viewers{{room="{f["room"]}",fps="{f["fps"]}"}} {f["viewers"]}'
+                  for f in h["feeds"]]
+        lines += ["# HELP choreograph_relay_broker_hop_seconds Engine publish to relay offer (recent frames).",
+                  "# TYPE choreograph_relay_broker_hop_seconds summary"]
+        for q, key in (("0.5", "p50_ms"), ("0.99", "p99_ms")):
+            v = h["broker_hop_ms"][key]
+            lines.append(f'choreograph_relay_broker_hop_seconds{{quantile="{q}"}} {"NaN" if v is None else v / 1000}')
+        counters = (("frames_sent_total", h["frames_sent"], "Pose frames written to viewers."),
+                    ("frames_dropped_total", h["frames_dropped"], "Pose frames a slow viewer missed."),
+                    ("viewers_closed_stalled_total", h["subscribers_closed_stalled"], "Viewers closed stalled."),
+                    ("frames_skipped_behind_total", h["frames_skipped_behind"], "Poses skipped: relay behind."),
+                    ("broker_reconnects_total", h["broker"]["reconnects"], "Reconnections to the broker."))
+        for name, v, help_ in counters:
+            lines += [f"# HELP choreograph_relay_{name} {help_}", f"# TYPE choreograph_relay_{name} counter",
+                      f"choreograph_relay_{name} {v}"]
+        return "\n".join(lines) + "\n"
+
+
+def room_of(path: str) -> str:
+    """The room of a /poses path: /poses is the default room, /poses/NAME the room NAME (ConfigError if bad)."""
+    rest = path[len("/poses"):].strip("/")
+    return DEFAULT_ROOM if not rest else check_room_name(rest)

@@ -1,0 +1,167 @@
+"""`choreograph dance`: a whole song in, a dance of exactly its length out (.bvh, .npz or .json)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from engine.config import VARIANTS, EngineConfig
+from engine.errors import InputError
+
+from ..storage.fileio import atomic_write_bytes
+
+if TYPE_CHECKING:  # the heavy imports (torch, librosa, numba) wait until a command runs
+    import numpy as np
+
+    from engine.choreography.dance import DanceResult
+
+    from ..storage.loader import Loaded
+
+log = logging.getLogger(__name__)
+OUTPUT_KINDS = (".bvh", ".npz", ".json")
+
+
+def add_engine_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--library", metavar="LIB", help="library file (default: the embedded default library)")
+    p.add_argument("--models", metavar="DIR", help="model folder with style.pt and tempo.pt (default: embedded)")
+    p.add_argument(
+        "--k", type=int, default=EngineConfig.k, help=f"clips selected per second (default {EngineConfig.k})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def add_parser(sub: Any) -> None:
+    d = sub.add_parser(
+        "dance",
+        help="make a dance for a music file",
+        description="Choreograph a whole music file (wav/mp3/ogg/flac, any rate and channels) "
+        "with the library and models; the output lasts exactly as long as the music.",
+    )
+    d.add_argument("music", metavar="MUSIC", help="audio file")
+    d.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .bvh, .npz or .json")
+    d.add_argument("--variant", choices=VARIANTS, default="choreograph", help="pipeline variant (default choreograph)")
+    d.add_argument("--preview", metavar="PREVIEW", help="also render a stick-figure .gif or .mp4")
+    add_engine_args(d)
+    d.set_defaults(func=run_dance)
+
+
+def engine_config(args: argparse.Namespace, variant: str | None = None) -> EngineConfig:
+    return EngineConfig(k=args.k, seed=args.seed, variant=str(variant or getattr(args, "variant", "choreograph")))
+
+
+def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
+    """Decode, analyse and dance one file."""
+    from ..storage.audio_io import load_audio
+
+    return choreograph_audio(loaded, load_audio(music, loaded.library.rates.sample_rate), cfg, str(music), progress)
+
+
+def choreograph_audio(
+    loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music", progress: bool = True
+) -> DanceResult:
+    """Analyse and dance mono audio (N,) at the library's sample rate."""
+    import numpy as np
+
+    from engine.choreography.dance import dance_offline
+    from engine.music.features import LogMel
+
+    from .progress import Progress
+
+    rates = loaded.library.rates
+    duration = audio.shape[0] / rates.sample_rate
+    if audio.shape[0] == 0:
+        raise InputError(f"{music}: no audio samples")
+    if duration < rates.window_seconds:
+        log.warning(
+            "%s is %.2f s long, shorter than one %d-s window: padding it", music, duration, rates.window_seconds
+        )
+    if not np.any(np.abs(audio) > 1e-4):
+        log.warning("%s is silent: the dancer keeps the models' default tempo", music)
+    mel = LogMel(rates).offline(audio)
+    chor = loaded.engine(cfg)
+    bar = Progress(
+        -(-int(round(duration * rates.motion_fps)) // rates.motion_fps),
+        f"dancing {Path(music).name}",
+        enabled=None if progress else False,
+    )
+    res = dance_offline(chor, mel, duration, progress=lambda i, n: bar.update(i))
+    bar.close()
+    if not np.isfinite(res.world).all():
+        raise InputError(f"{music}: the engine produced non-finite positions (please report this)")
+    return res
+
+
+def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
+    """Write by extension: .npz (positions, root, fps, joint names, nodes), .json, .bvh."""
+    import numpy as np
+
+    lib = loaded.library
+    names = [lib.names[p] for p in loaded.index.clip_perf]
+    table = res.node_table(names, loaded.index.clip_start)
+    ext = out.suffix.lower()
+    if ext == ".npz":
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(
+            buf,
+            positions=res.world,
+            root=res.root,
+            fps=np.int32(res.fps),
+            joint_names=np.array(lib.skeleton.joint_names),
+            parents=np.array(lib.skeleton.parents),
+            nodes=np.array(json.dumps(table)),
+        )
+        atomic_write_bytes(out, buf.getvalue())
+    elif ext == ".json":
+        doc = {
+            "fps": res.fps,
+            "duration_s": res.duration_s,
+            "units": "metres",
+            "up": "y",
+            "joint_names": list(lib.skeleton.joint_names),
+            "parents": list(lib.skeleton.parents),
+            "positions": np.round(res.world, 5).tolist(),
+            "root": np.round(res.root, 5).tolist(),
+            "nodes": table,
+            "credits": sorted(set(lib.credits)),
+        }
+        atomic_write_bytes(out, json.dumps(doc).encode())
+    elif ext == ".bvh":
+        from engine.motion.bvh import positions_to_bvh
+
+        atomic_write_bytes(out, positions_to_bvh(res.world, lib.skeleton, res.fps).encode())
+    else:
+        raise InputError(f"{out}: unknown output type {ext or '(none)'}; use one of {', '.join(OUTPUT_KINDS)}")
+
+
+def run_dance(args: argparse.Namespace) -> int:
+    out = Path(args.output)
+    if out.suffix.lower() not in OUTPUT_KINDS:
+        raise InputError(f"{out}: unknown output type; use one of {', '.join(OUTPUT_KINDS)}")
+    from ..storage.loader import load_all
+
+    if args.preview:
+        from ..storage.preview import check_preview_path
+
+        check_preview_path(args.preview)  # fail before the work, not after it
+    if not Path(args.music).is_file():
+        raise InputError(f"{args.music}: no such audio file")
+    t0 = time.monotonic()
+    loaded = load_all(args.library, args.models)
+    res = choreograph_file(loaded, args.music, engine_config(args))
+    write_dance(res, loaded, out)
+    print(
+        f"wrote {out}: {res.world.shape[0]} frames at {res.fps} fps ({res.duration_s:.2f} s), "
+        f"{len(res.nodes)} nodes, in {time.monotonic() - t0:.1f} s"
+    )
+    if args.preview:
+        from ..storage.preview import render_preview
+
+        render_preview(res, loaded.library.skeleton, Path(args.preview), args.music)
+        print(f"wrote preview {args.preview}")
+    return 0

@@ -1,0 +1,290 @@
+"""`choreograph serve`: listen to music (a replayed file, a microphone, publishers) and stream a dance."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from engine.config import FULL_LATENCY_S
+from engine.errors import ConfigError, InputError
+
+from ..live.clock import Clock
+from ..net.security import SUBSCRIBER_TOKEN_ENV, TOKEN_ENV
+from ..storage.paths import BUNDLED_MUSIC, DEFAULT_LIBRARY, DEFAULT_MODELS
+from .dance import add_engine_args, engine_config
+from .devices import device_arg
+from .signals import install_signals, remove_signals
+
+log = logging.getLogger(__name__)
+AUDIO_EXTS = (".ogg", ".wav", ".flac", ".mp3")
+
+
+def latency_arg(text: str) -> float:
+    """Seconds >= 0, or 'full' (the 4-s window plus one hop: identical to `choreograph dance`)."""
+    if text.strip().lower() == "full":
+        return FULL_LATENCY_S
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"latency must be seconds or 'full', got {text!r}") from exc
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"latency must be >= 0 seconds, got {text!r}")
+    return v
+
+
+def room_arg(text: str) -> tuple[str, str, str]:
+    """NAME=replay:FILE | NAME=mic[:DEVICE] | NAME=ingest -> (name, kind, argument)."""
+    from ..net.urls import DEFAULT_ROOM, ROOM_NAME
+
+    name, eq, spec = text.partition("=")
+    kind, _, arg = spec.partition(":")
+    if not eq or not ROOM_NAME.match(name) or name == DEFAULT_ROOM:
+        raise argparse.ArgumentTypeError(f"bad room {text!r}: NAME=SOURCE with NAME of 1-64 letters, digits, "
+                                         f"'-' or '_' (not {DEFAULT_ROOM!r})")
+    if kind not in ("replay", "mic", "ingest") or (kind == "replay" and not arg) or (kind == "ingest" and arg):
+        raise argparse.ArgumentTypeError(f"bad room source {spec!r}: replay:FILE, mic[:DEVICE] or ingest")
+    return name, kind, arg
+
+
+def bundled_song() -> Path | None:
+    """The song shipped in stream/assets/music (replayed by a bare `choreograph serve`), if any."""
+    if not BUNDLED_MUSIC.is_dir():
+        return None
+    songs = sorted(p for p in BUNDLED_MUSIC.iterdir() if p.suffix.lower() in AUDIO_EXTS)
+    return songs[0] if songs else None
+
+
+def add_parser(sub: Any) -> None:
+    s = sub.add_parser("serve", help="listen to music and stream a dance over WebSockets",
+                       description="Dance to music as it plays and stream the poses to every subscriber of "
+                                   "ws://HOST:PORT/poses?fps=20|30|60. Without a source option it replays the "
+                                   "bundled song in a loop.")
+    src = s.add_mutually_exclusive_group()
+    src.add_argument("--replay", metavar="FILE", help="replay an audio file as if it were live")
+    src.add_argument("--mic", nargs="?", const="", metavar="DEVICE",
+                     help="listen to an input device (index or name; default: the system's default input)")
+    src.add_argument("--ingest", action="store_true", help="take audio from a publisher on ws://HOST:PORT/ingest")
+    s.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay speed (default 1: real time)")
+    s.add_argument("--loop", action="store_true", help="replay the file over and over as one stream")
+    s.add_argument("--latency", type=latency_arg, default=0.0, metavar="S",
+                   help=f"seconds between hearing the music and sending its pose: 0 (default, live: the engine "
+                        f"predicts the coming window) up to 'full' ({FULL_LATENCY_S:g} s: the same dance as "
+                        f"`choreograph dance`)")
+    s.add_argument("--lead", type=float, default=None, metavar="S",
+                   help="the engine chooses each second's pose S seconds before it is due (default 0.3; 0: when "
+                        "due, which stalls the frames for the hop's compute time at low latency)")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    s.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port)")
+    s.add_argument("--stall", type=float, default=2.0, metavar="S",
+                   help="close a subscriber that reads nothing for S seconds (default 2)")
+    rooms = s.add_argument_group("rooms", "several performances in one server: /poses/NAME, /ingest/NAME")
+    rooms.add_argument("--room", action="append", default=[], metavar="NAME=SOURCE", type=room_arg,
+                       help="another room and its source: NAME=replay:FILE (looped), NAME=mic[:DEVICE] or "
+                            "NAME=ingest (publishers send to /ingest/NAME); repeatable")
+    rooms.add_argument("--rooms-on-demand", action="store_true",
+                       help="a publisher on /ingest/NAME creates room NAME if it does not exist")
+    rooms.add_argument("--max-rooms", type=int, default=16, metavar="N", help="rooms at most (default 16)")
+    rooms.add_argument("--room-idle", type=float, default=30.0, metavar="S",
+                       help="close a room made on demand S seconds after its publisher left (default 30)")
+    rooms.add_argument("--broker", metavar="URL",
+                       help="also publish every room's frames to this NATS broker (nats://HOST:4222) for "
+                            "`choreograph relay` edges")
+    sec = s.add_argument_group("access", "who may connect (tokens are read from the environment when not given)")
+    sec.add_argument("--token", metavar="T", default=os.environ.get(TOKEN_ENV),
+                     help=f"publishers must present 'Authorization: Bearer T' (or ?token=T) on /ingest; "
+                          f"required when --host is not loopback (default: ${TOKEN_ENV})")
+    sec.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
+                     help=f"subscribers must present this token too (browsers: ?token=T; default: "
+                          f"${SUBSCRIBER_TOKEN_ENV}, none: anyone may watch)")
+    sec.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                     help="browser pages (e.g. https://show.example) that may connect; repeatable (default: "
+                          "any page may watch, no page may publish)")
+    sec.add_argument("--max-subscribers", type=int, default=5000, metavar="N",
+                     help="subscribers over all rooms before new ones get HTTP 503 (default 5000)")
+    sec.add_argument("--open-timeout", type=float, default=10.0, metavar="S",
+                     help="a connection's handshake must arrive within S seconds (default 10; slow clients are cut)")
+    add_engine_args(s)
+    s.set_defaults(func=run_serve)
+
+
+# ---------------------------------------------------------------------------------------------- serve
+def run_serve(args: argparse.Namespace) -> int:
+    t0 = time.monotonic()
+    if args.speed <= 0:
+        raise ConfigError("--speed must be positive")
+    if args.speed != 1.0 and args.replay is None and (args.mic is not None or args.ingest):
+        raise ConfigError("--speed applies to --replay only")
+    from ..net.starting import run_event_loop
+
+    return run_event_loop(_serve(args, t0))
+
+
+async def _serve(args: argparse.Namespace, t0: float) -> int:
+    """Bind and answer /healthz (``starting``) at once; import, load and warm up behind it; then serve."""
+    from ..live.sources import MicSource, ReplaySource
+    from ..net.serverconfig import ServerConfig
+    from ..net.starting import EarlyListener, bind_socket, check_files_early
+    from .warmup import start_kernels
+
+    lead = {} if args.lead is None else {"lead_s": args.lead}
+    cfg = ServerConfig(  # checked first: a bad address or a missing token fails before anything binds or loads
+        host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall, **lead,
+        token=args.token, subscriber_token=args.subscriber_token,
+        allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
+        max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout,
+        rooms_on_demand=args.rooms_on_demand, max_rooms=args.max_rooms, room_idle_s=args.room_idle)
+    replay = args.replay
+    loop_replay = args.loop
+    if replay is None and args.mic is None and not args.ingest:
+        song = bundled_song()
+        if song is None:
+            raise InputError("no source: give --replay FILE, --mic [DEVICE] or --ingest")
+        replay, loop_replay = str(song), True
+    clock = Clock(args.speed if replay else 1.0)
+    source: Any = None
+    if replay is not None:
+        source = ReplaySource(replay, clock, loop=loop_replay)
+    elif args.mic is not None:
+        source = MicSource(device_arg(args.mic) if args.mic else None)
+    extra = [(name, _room_source(kind, arg, clock)) for name, kind, arg in args.room]
+    check_files_early(Path(args.library) if args.library else DEFAULT_LIBRARY,
+                      Path(args.models) if args.models else DEFAULT_MODELS)
+    try:
+        early = EarlyListener(bind_socket(args.host, args.port))
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    await early.start()
+    host = args.host if ":" not in args.host else f"[{args.host}]"
+    print(f"choreograph serve: starting; http://{host}:{early.port}/healthz says what it is doing",
+          file=sys.stderr, flush=True)
+    kernels = start_kernels(args.library, args.models)
+    try:
+        return await _start_and_serve(args, cfg, t0, early, kernels, (replay, loop_replay, clock, source, extra))
+    finally:
+        if kernels is not None and kernels.proc.poll() is None:
+            kernels.proc.terminate()
+        await early.close()
+        early.sock.close()
+
+
+def _import_engine() -> None:
+    """The heavy imports (torch, librosa, numba), in a worker thread so the event loop keeps answering."""
+    from ..live import sources  # noqa: F401
+    from ..net import server  # noqa: F401
+    from ..storage import loader  # noqa: F401
+
+
+def _read_library(path: str | None) -> Any:
+    """The library file, read in a second thread while the first imports torch (decompressing it mostly
+    leaves the GIL free)."""
+    from ..storage.libfile import load_library
+
+    return load_library(path)
+
+
+async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early: Any, kernels: Any,
+                           sources: tuple[Any, ...]) -> int:
+    from .progress import StepPrinter
+
+    replay, loop_replay, clock, source, extra = sources
+
+    say = StepPrinter("choreograph serve", also=early.set_phase)
+    if kernels is not None:
+        say("compiling numba kernels in a second process (first start after install; `choreograph warm-up` "
+            "does it at install time)")
+    say("importing torch, librosa and numba", "and reading the library beside it")
+    _, lib = await asyncio.gather(asyncio.to_thread(_import_engine), asyncio.to_thread(_read_library, args.library))
+    from ..net.server import ChoreoServer
+    from ..storage.loader import load_all
+
+    loaded = await asyncio.to_thread(load_all, args.library, args.models, 1, say, None if kernels is None else 1,
+                                     lib)
+    if kernels is not None:
+        say("compiling numba kernels in a second process", "waiting for it")
+        await kernels.wait()
+        say.done(f"kernels compiled in {time.monotonic() - kernels.t0:.1f} s")
+    say("preparing the rooms")
+    server = await asyncio.to_thread(ChoreoServer, loaded, engine_config(args), cfg, clock)
+    say("warming up the engine")
+    try:
+        await server.start(early)
+    except OSError as exc:
+        raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    link: Any = None
+    try:
+        for name, room_source in extra:
+            await server.add_room(name, source=room_source, ingest=room_source is None)
+        if args.broker:
+            from ..broker.link import attach_broker
+
+            link = await attach_broker(server, args.broker)
+            server.health_extras["broker"] = link.health
+    except BaseException:
+        await server.stop()
+        raise
+    stop = asyncio.Event()
+    sigs = install_signals(stop, "serve", "closing subscribers")
+    print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "
+          f"({loaded.index.n_clips} clips, k={args.k}, latency {args.latency:g} s)", flush=True)
+    built = server.static.built
+    print(f"  viewer   {server.url('/')}" + ("" if built else "   (not built: cd web && npm ci && npm run build)"),
+          flush=True)
+    print(f"  poses    {server.url('/poses?fps=20')}   (fps=20, 30 or 60)", flush=True)
+    if args.ingest:
+        print(f"  ingest   {server.url('/ingest')}   (choreograph send-audio FILE {server.url('/ingest')})")
+    print(f"  health   {server.url('/healthz')}", flush=True)
+    print(f"  metrics  {server.url('/metrics')}", flush=True)
+    if replay is not None:
+        print(f"  source   replay {replay} at {args.speed:g}x{' in a loop' if loop_replay else ''} "
+              f"(audio at {server.url('/audio')})", flush=True)
+    elif args.mic is not None:
+        print(f"  source   microphone {args.mic or '(default input)'}", flush=True)
+    for name, room_source in extra:
+        what = "ingest " + server.url(f"/ingest/{name}") if room_source is None else room_source.kind
+        print(f"  room     {name}: {server.url(f'/poses/{name}?fps=20')}   ({what})", flush=True)
+    if args.rooms_on_demand:
+        print(f"  rooms    on demand: publish to {server.url('/ingest/NAME')}, watch {server.url('/poses/NAME')}",
+              flush=True)
+    if link is not None:
+        print(f"  broker   {args.broker} (for `choreograph relay --broker {args.broker}`)", flush=True)
+    print("Ctrl-C stops.", flush=True)
+    waiters: list[asyncio.Task[Any]] = [asyncio.create_task(stop.wait())]
+    if source is not None:
+        play = server.play(source)
+        waiters.append(play)
+    try:
+        done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            if task is not waiters[0] and task.exception() is not None:
+                raise task.exception()  # type: ignore[misc]
+        if not stop.is_set() and server.pipeline.streams_started:
+            # the replay ended: let the last frames and the 'ended' status go out, unless stopped first
+            finish = asyncio.create_task(server.pipeline.wait_done(server.pipeline.streams_started))
+            await asyncio.wait([finish, waiters[0]], return_when=asyncio.FIRST_COMPLETED)
+            finish.cancel()
+    finally:
+        for w in waiters:
+            w.cancel()
+        await server.stop()
+        if link is not None:
+            await link.close()
+        remove_signals(sigs)
+    print("choreograph serve: stopped", flush=True)
+    return 0
+
+
+def _room_source(kind: str, arg: str, clock: Clock) -> Any:
+    """The source of a --room (None: the room takes publishers)."""
+    from ..live.sources import MicSource, ReplaySource
+
+    if kind == "replay":
+        return ReplaySource(arg, clock, loop=True)
+    if kind == "mic":
+        return MicSource(device_arg(arg) if arg else None)
+    return None

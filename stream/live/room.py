@@ -1,0 +1,148 @@
+"""Rooms: one named performance each (its own source, engine thread, pipeline and subscriber groups)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from engine.choreography.choreographer import Choreographer
+from engine.choreography.live import warm_up
+from engine.config import Rates
+from engine.errors import ConfigError
+from engine.motion.retarget import Rig
+from engine.motion.skeleton import Skeleton
+from engine.wire import POSE_FPS, Hello
+
+from ..net.fanout import CLOSE_GOING_AWAY, FanoutStats, Group
+from ..net.ingest import IngestGate
+from ..net.urls import DEFAULT_ROOM, check_room_name
+from ..net.web import AUDIO_PATH
+from ..timings import percentiles_ms
+from .clock import Clock
+from .engine_thread import EngineThread, timed
+from .pipeline import Pipeline
+from .sources import AudioSink
+
+log = logging.getLogger(__name__)
+
+class Source(Protocol):
+    """What ``Room.play`` accepts (ReplaySource, MicSource); a source with a ``path`` (a replayed file) has
+    that file served at the room's audio path."""
+
+    kind: str
+    overflows: int
+
+    async def run(self, sink: AudioSink) -> None: ...
+
+
+@dataclass(frozen=True)
+class Avatar:
+    """What every room's hello tells about the figure: skeleton, rest offsets and the bone rig."""
+
+    skeleton: Skeleton
+    offsets: np.ndarray  # (J, 3) metres, each joint's offset from its parent
+    rig: Rig | None
+
+
+def audio_path(name: str) -> str:
+    """Where a room's replayed file is served: /audio for the default room, /audio/NAME for others."""
+    return AUDIO_PATH if name == DEFAULT_ROOM else f"{AUDIO_PATH}/{name}"
+
+
+class Room:
+    """One named performance: its own engine thread (which owns its Choreographer), pipeline, subscriber
+    groups (one per frame rate), fan-out counters, and either a source or an ingest gate (or both idle)."""
+
+    def __init__(self, name: str, chor: Choreographer, avatar: Avatar, clock: Clock, latency_s: float,
+                 ingest: bool, rates: Rates, hop_queue: int = 8, on_demand: bool = False, lead_s: float = 0.0) -> None:
+        self.name = check_room_name(name)
+        self.avatar = avatar
+        self.latency_s = latency_s
+        self.on_demand = on_demand  # made by a publisher's first connection, not by the operator
+        self.rates = rates
+        self.engine = EngineThread()
+        self.groups = {f: Group(f) for f in POSE_FPS}
+        self.stats = FanoutStats()
+        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig, lead_s)
+        self.gate = IngestGate(self.pipeline) if ingest else None
+        self.source: Source | None = None
+        self.audio_file: Path | None = None
+        self.warm_up_s = 0.0
+        self.closed = False
+        self._source_task: asyncio.Task[None] | None = None
+
+    async def start(self, warm: bool = True) -> None:
+        """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
+        if warm:
+            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.pipeline.dancer.chor, self.rates, 3,
+                                                         self.avatar.rig)
+            log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
+        self.pipeline.start()
+
+    def play(self, source: Source) -> asyncio.Task[None]:
+        """Start feeding ``source`` (one at a time); the task ends when the source does."""
+        if self._source_task is not None and not self._source_task.done():
+            raise ConfigError(f"room {self.name}: a source is already playing")
+        self.source = source
+        path = getattr(source, "path", None)
+        self.audio_file = Path(path) if path is not None else None
+        self._source_task = asyncio.get_running_loop().create_task(source.run(self.pipeline),
+                                                                   name=f"source-{self.name}")
+        return self._source_task
+
+    @property
+    def source_kind(self) -> str:
+        return self.source.kind if self.source else ("ingest" if self.gate else "")
+
+    @property
+    def n_subscribers(self) -> int:
+        return sum(len(g.subs) for g in self.groups.values())
+
+    def hello(self, fps: int) -> Hello:
+        """The hello a subscriber at ``fps`` gets now (skeleton, bones, the current stream's id and epoch)."""
+        p = self.pipeline
+        s = p.playing or p.current
+        a, rig = self.avatar, self.avatar.rig
+        return Hello(fps=fps, joint_names=a.skeleton.joint_names, parents=a.skeleton.parents,
+                     rest_offsets=a.offsets, latency_s=self.latency_s, state=p.state, skeleton=a.skeleton.name,
+                     source=self.source_kind, stream=s.id if s else 0, epoch_t0=s.music.epoch_t0 if s else 0.0,
+                     bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
+                     bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
+                     floor_y=rig.floor_y if rig else 0.0, audio=audio_path(self.name) if self.audio_file else "")
+
+    def health(self) -> dict[str, Any]:
+        p = self.pipeline
+        s = p.playing or p.current
+        return {"state": p.state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
+                "source": self.source_kind or None, "latency_s": self.latency_s, "lead_s": p.lead_s,
+                "hop_compute_ms": self.engine.percentiles(), "hop_cpu_ms": percentiles_ms(p.hop_cpu_ms),
+                "hops": self.engine.hops,
+                "subscribers": self.n_subscribers,
+                "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},
+                "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
+                "subscribers_closed_stalled": self.stats.closed_stalled,
+                "audio_overflows": int(getattr(self.source or self.gate, "overflows", 0)),
+                "predicted_mel_frames": p.predicted_frames, "streams": p.streams_started,
+                "samples_repaired": p.repaired(), "engine_failures": p.dancer.failures, "held_nodes": p.dancer.held,
+                "device_failures": int(getattr(self.source, "failures", 0)),
+                "publishers": self.gate.publishers_total if self.gate else 0, "on_demand": self.on_demand}
+
+    async def stop(self, code: int = CLOSE_GOING_AWAY, reason: str = "room closed") -> None:
+        """Stop the source and the engine and close this room's subscribers with ``code``; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._source_task is not None:
+            self._source_task.cancel()
+            await asyncio.gather(self._source_task, return_exceptions=True)
+        if self.gate is not None and self.gate.publisher is not None:
+            await self.gate.publisher.close(code, reason)
+        await self.pipeline.stop()
+        subs = [s for g in self.groups.values() for s in g.subs]
+        await asyncio.gather(*(s.ws.close(code, reason) for s in subs), return_exceptions=True)
+        await asyncio.get_running_loop().run_in_executor(None, self.engine.shutdown)

@@ -1,0 +1,393 @@
+"""The live server: WebSocket /poses and /ingest, HTTP /healthz and /metrics, start-up and graceful shutdown."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import Callable
+from http import HTTPStatus
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from engine.choreography.choreographer import EngineConfig
+from engine.errors import ConfigError
+from engine.motion.retarget import Rig, build_rig, has_rig
+from engine.motion.skeleton import Skeleton
+from engine.wire import POSE_FPS, Hello
+
+from ..live.clock import Clock
+from ..live.engine_thread import EngineThread
+from ..live.pipeline import Pipeline
+from ..live.room import DEFAULT_ROOM, Avatar, Room, Source, check_room_name
+from ..storage.loader import Loaded
+from .fanout import CLOSE_GOING_AWAY, Group, attend, query_fps, set_sndbuf
+from .ingest import CLOSE_BUSY as CLOSE_TRY_LATER
+from .ingest import IngestGate
+from .prometheus import render_metrics
+from .security import OriginPolicy, install_redaction, refusal
+from .serverconfig import ServerConfig
+from .starting import LISTEN_BACKLOG, EarlyListener
+from .web import AUDIO_PATH, StaticFiles, audio_response, text_response
+
+log = logging.getLogger(__name__)
+
+
+def library_rig(loaded: Loaded, stride: int = 10) -> Rig | None:
+    """The bone rig of the library's skeleton (rest pose from its frames), or None when it cannot be mapped."""
+    sk = loaded.library.skeleton
+    if not has_rig(sk):
+        log.warning("skeleton %s has no Dance with Melody joint names: poses go out without bone rotations", sk.name)
+        return None
+    return build_rig(sk, np.concatenate([j[::stride] for j in loaded.library.joints]))
+
+
+def rest_offsets(loaded: Loaded, stride: int = 10) -> np.ndarray:
+    """(J, 3) metres: each joint's offset from its parent, the per-axis median over the library's frames."""
+    sk = loaded.library.skeleton
+    joints = np.concatenate([j[::stride] for j in loaded.library.joints])
+    off = np.zeros((sk.n_joints, 3), np.float32)
+    for p, c in sk.edges():
+        off[c] = np.median(joints[:, c] - joints[:, p], axis=0)
+    return off
+
+
+RoomListener = Callable[[Room, bool], None]
+"""Called with (room, True) once a room has started and (room, False) when it is being removed."""
+
+
+class ChoreoServer:
+    """Loads nothing itself: give it a Loaded library+models; ``start`` warms up, then listens.
+
+    Hosts rooms: the default one (paths without a name: /poses, /ingest, /audio) exists from the start;
+    ``add_room`` / ``remove_room`` start and stop others while the rest run (/poses/NAME, /ingest/NAME)."""
+
+    def __init__(self, loaded: Loaded, engine_cfg: EngineConfig | None = None, cfg: ServerConfig | None = None,
+                 clock: Clock | None = None) -> None:
+        self.engine_cfg = engine_cfg or EngineConfig()
+        cfg = cfg or ServerConfig()
+        self.loaded = loaded
+        self.cfg = cfg
+        self.clock = clock or Clock()
+        self.rates = loaded.library.rates
+        self.skeleton: Skeleton = loaded.library.skeleton
+        self.offsets = rest_offsets(loaded)
+        self.rig = library_rig(loaded)
+        self.avatar = Avatar(self.skeleton, self.offsets, self.rig)
+        self.origins = OriginPolicy(cfg.allowed_origins)
+        self.rooms: dict[str, Room] = {}
+        self.default = self._make_room(DEFAULT_ROOM, cfg.ingest)
+        self.rooms[DEFAULT_ROOM] = self.default
+        self.room_listeners: list[RoomListener] = []
+        self.health_extras: dict[str, Callable[[], dict[str, Any]]] = {}  # e.g. "broker": the broker link's figures
+        self.static = StaticFiles(cfg.web_root)
+        self.state = "starting"
+        self.started_at = time.monotonic()
+        self.ready_s: float | None = None
+        self.refused = {"unauthorized": 0, "origin": 0, "busy": 0}
+        self._server: Server | None = None
+        self._port: int | None = None
+        self._room_tasks: set[asyncio.Task[Any]] = set()
+        self._adding: dict[str, asyncio.Future[Room]] = {}
+        self.ready = asyncio.Event()
+        self.stopped = asyncio.Event()
+        self._subs_changed = asyncio.Condition()
+
+    def _make_room(self, name: str, ingest: bool, latency_s: float | None = None, on_demand: bool = False) -> Room:
+        return Room(name, self.loaded.engine(self.engine_cfg), self.avatar, self.clock,
+                    self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
+                    on_demand, self.cfg.lead_s)
+
+    # the default room's parts, by their old names
+    @property
+    def pipeline(self) -> Pipeline:
+        return self.default.pipeline
+
+    @property
+    def groups(self) -> dict[int, Group]:
+        return self.default.groups
+
+    @property
+    def gate(self) -> IngestGate | None:
+        return self.default.gate
+
+    @property
+    def source(self) -> Source | None:
+        return self.default.source
+
+    @property
+    def audio_file(self) -> Path | None:
+        return self.default.audio_file
+
+    @property
+    def engine(self) -> EngineThread:
+        return self.default.engine
+
+    @property
+    def warm_up_s(self) -> float:
+        return self.default.warm_up_s
+
+    def hello(self, fps: int, room: str = DEFAULT_ROOM) -> Hello:
+        return self.rooms[room].hello(fps)
+
+    # ------------------------------------------------------------------ lifecycle
+    async def start(self, early: EarlyListener | None = None) -> None:
+        """Warm up the engine (in its thread), then accept connections.
+
+        ``early``: the listener that has answered on the bound socket since start-up (``state: starting``);
+        the server takes that socket over once warm, so the port never closes in between."""
+        install_redaction()
+        if early is not None:
+            early.set_phase("warming up the engine", "one short stream through the whole hop path")
+        await self.default.start(self.cfg.warm_up)
+        where: dict[str, Any] = ({"sock": early.sock} if early is not None else
+                                 {"host": self.cfg.host, "port": self.cfg.port})
+        self._server = await serve(self._handler, process_request=self._http,
+                                   compression=None, write_limit=self.cfg.write_limit,
+                                   close_timeout=self.cfg.close_timeout_s, open_timeout=self.cfg.open_timeout_s,
+                                   # default-deny: the subscribers' small limit from the first byte; /ingest
+                                   # raises it in _check_ws (frames pipelined with a request are held to it)
+                                   max_size=self.cfg.max_subscriber_message, backlog=LISTEN_BACKLOG, **where)
+        if early is not None:
+            await early.close()
+        self._port = int(self._server.sockets[0].getsockname()[1])
+        self.state = "waiting"
+        self.ready_s = time.monotonic() - self.started_at
+        self._announce(self.default, True)
+        self.ready.set()
+
+    @property
+    def port(self) -> int:
+        """The port listened on (the one the OS chose for port 0)."""
+        assert self._port is not None, "server not started"
+        return self._port
+
+    def url(self, path: str = "/poses") -> str:
+        host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
+        scheme = "ws" if path.split("?")[0].split("/")[1] in ("poses", "ingest") else "http"
+        return f"{scheme}://{host}:{self.port}{path}"
+
+    def play(self, source: Source, room: str = DEFAULT_ROOM) -> asyncio.Task[None]:
+        """Start feeding ``source`` into ``room`` (one at a time per room); the task ends when the source does."""
+        return self.rooms[room].play(source)
+
+    async def add_room(self, name: str, source: Source | None = None, ingest: bool = False,
+                       latency_s: float | None = None, on_demand: bool = False) -> Room:
+        """Start room ``name`` (warmed up before anyone can join it) while the others run; plays ``source``."""
+        check_room_name(name)
+        if name in self.rooms:
+            raise ConfigError(f"room {name} already exists")
+        if name in self._adding:
+            return await asyncio.shield(self._adding[name])
+        if len(self.rooms) + len(self._adding) >= self.cfg.max_rooms:
+            raise ConfigError(f"this server hosts at most {self.cfg.max_rooms} rooms")
+        fut: asyncio.Future[Room] = asyncio.get_running_loop().create_future()
+        self._adding[name] = fut
+        try:
+            room = self._make_room(name, ingest, latency_s, on_demand)
+            await room.start(self.cfg.warm_up)
+            self.rooms[name] = room
+            if source is not None:
+                room.play(source)
+            log.info("room %s started (%s)", name, room.source_kind or "no source")
+            self._announce(room, True)
+            fut.set_result(room)
+            return room
+        except BaseException as exc:
+            fut.set_exception(exc)
+            fut.exception()  # retrieved: nobody else may be waiting
+            raise
+        finally:
+            del self._adding[name]
+
+    async def remove_room(self, name: str) -> None:
+        """Stop room ``name``: its source and engine stop, its subscribers are closed with 1001."""
+        if name == DEFAULT_ROOM:
+            raise ConfigError("the default room lives as long as the server")
+        room = self.rooms.pop(name, None)
+        if room is None:
+            raise ConfigError(f"no room {name}")
+        self._announce(room, False)
+        await room.stop(CLOSE_GOING_AWAY, "room closed")
+        await self._notify_subscribers()
+        log.info("room %s stopped", name)
+
+    def _announce(self, room: Room, added: bool) -> None:
+        for listener in list(self.room_listeners):
+            try:
+                listener(room, added)
+            except Exception:  # a listener's bug must not stop a room
+                log.exception("room listener failed for %s", room.name)
+
+    async def stop(self) -> None:
+        """Close every connection with 1001, stop every room's source and engine; idempotent."""
+        if self.stopped.is_set() or self.state == "stopping":
+            await self.stopped.wait()
+            return
+        self.state = "stopping"
+        log.info("stopping: closing %d subscriber(s)", self.n_subscribers)
+        for t in list(self._room_tasks):
+            t.cancel()
+        await asyncio.gather(*self._room_tasks, return_exceptions=True)
+        for room in list(self.rooms.values()):
+            self._announce(room, False)
+            await room.stop(CLOSE_GOING_AWAY, "server shutting down")
+        if self._server is not None:
+            self._server.close(close_connections=True, code=CLOSE_GOING_AWAY, reason="server shutting down")
+            await self._server.wait_closed()
+        self.stopped.set()
+
+    # ------------------------------------------------------------------ HTTP
+    def _http(self, connection: ServerConnection, request: Request) -> Response | None:
+        url = urlsplit(request.path)
+        parts = url.path.split("/")
+        head = parts[1] if len(parts) > 1 else ""
+        name = parts[2] if len(parts) == 3 else (DEFAULT_ROOM if len(parts) == 2 else None)
+        if head in ("poses", "ingest", "audio") and name is None:
+            return text_response(HTTPStatus.NOT_FOUND, f"use /{head} or /{head}/ROOM\n")
+        if head == "audio":
+            room = self.rooms.get(name or "")
+            if room is None or room.audio_file is None:
+                return text_response(HTTPStatus.NOT_FOUND, "no audio: this room is not replaying a file\n")
+            return audio_response(room.audio_file, request.headers.get("Range"))
+        if url.path == "/healthz":
+            return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
+        if url.path == "/metrics":
+            return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
+        if url.path == "/rooms":
+            return text_response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
+                             "application/json")
+        if head in ("poses", "ingest"):
+            return self._check_ws(connection, request, head, name or "", url.query)
+        page = self.static.response(url.path)
+        if page is not None:
+            return page
+        return text_response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
+                                               "/healthz or /metrics\n")
+
+    def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
+                  query: str) -> Response | None:
+        publishing = head == "ingest"
+        refused = refusal(self.origins, self.cfg.token if publishing else self.cfg.subscriber_token,
+                          request.headers, query, publishing)
+        if refused is not None:
+            self.refused[refused[0]] += 1
+            log.warning("refused %s: %s", "a publisher" if publishing else "a subscriber", refused[0])
+            return refused[1]
+        if self.state != "waiting" and self.state != "streaming":
+            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
+        room = self.rooms.get(name)
+        if publishing:
+            connection.protocol.max_message_size = self.cfg.max_ingest_message
+            if room is None and self.cfg.rooms_on_demand and (name in self._adding or
+                                                              len(self.rooms) < self.cfg.max_rooms):
+                return None  # the handler creates it
+            if room is None:
+                return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+            if room.gate is None:
+                return text_response(HTTPStatus.FORBIDDEN, "this room does not take audio (start it with --ingest)\n")
+            return None
+        if room is None:
+            return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+        if self.n_subscribers >= self.cfg.max_subscribers:
+            self.refused["busy"] += 1
+            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n",
+                             extra=[("Retry-After", "5")])
+        if query_fps(query) is None:
+            return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
+        return None
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        assert ws.request is not None
+        url = urlsplit(ws.request.path)
+        parts = url.path.split("/")
+        name = parts[2] if len(parts) == 3 else DEFAULT_ROOM
+        room = self.rooms.get(name)
+        if parts[1] == "ingest":
+            if room is None:
+                room = await self._room_on_demand(ws, name)
+                if room is None:
+                    return
+            if room.gate is not None:
+                await room.gate.handle(ws)
+                if room.on_demand and not room.closed and room.gate.publisher is None:
+                    self._track(self._retire_when_idle(room))
+        elif parts[1] == "poses" and room is not None:
+            await self._subscribe(ws, room, query_fps(url.query) or 20)
+
+    def _track(self, coro: Any) -> asyncio.Task[Any]:
+        """Run ``coro`` as a task the server keeps (and cancels on stop)."""
+        task = asyncio.get_running_loop().create_task(coro)
+        self._room_tasks.add(task)
+        task.add_done_callback(self._room_tasks.discard)
+        return task
+
+    async def _retire_when_idle(self, room: Room) -> None:
+        """Close an on-demand room once its stream has played out and no publisher came back for
+        ``room_idle_s`` (a publisher starts a room, and stopping publishing stops it)."""
+        await room.pipeline.wait_idle()
+        await asyncio.sleep(self.cfg.room_idle_s)  # a deadline for a returning publisher, not a poll
+        if (not room.closed and self.rooms.get(room.name) is room and room.gate is not None
+                and room.gate.publisher is None and room.pipeline.state == "waiting"):
+            log.info("room %s: no publisher for %g s, closing it", room.name, self.cfg.room_idle_s)
+            await self.remove_room(room.name)
+
+    async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:
+        task = self._track(self.add_room(name, ingest=True, on_demand=True))
+        try:
+            return await asyncio.shield(task)
+        except ConfigError as exc:
+            await ws.close(CLOSE_TRY_LATER, str(exc)[:120])
+            return None
+
+    async def _subscribe(self, ws: ServerConnection, room: Room, fps: int) -> None:
+        set_sndbuf(ws, self.cfg.sndbuf)
+        try:
+            await ws.send(room.hello(fps).to_wire())
+        except ConnectionClosed:
+            return
+        await attend(ws, room.groups[fps], room.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
+                     self._notify_subscribers)
+
+    async def _notify_subscribers(self) -> None:
+        async with self._subs_changed:
+            self._subs_changed.notify_all()
+
+    async def wait_subscribers(self, n: int) -> None:
+        """Wait until at least ``n`` subscribers are connected (and past their hello), over all rooms."""
+        async with self._subs_changed:
+            await self._subs_changed.wait_for(lambda: self.n_subscribers >= n)
+
+    # ------------------------------------------------------------------ health and metrics
+    @property
+    def n_subscribers(self) -> int:
+        return sum(r.n_subscribers for r in self.rooms.values())
+
+    def overflows(self) -> int:
+        return int(getattr(self.source, "overflows", 0))
+
+    def health(self) -> dict[str, Any]:
+        """The default room's state at the top level (as before rooms), totals over rooms, and each room."""
+        d = self.default.health()
+        rooms = {n: (d if r is self.default else r.health()) for n, r in self.rooms.items()}
+        state = self.state if self.state in ("starting", "stopping") else d["state"]
+        totals = {k: sum(r[k] for r in rooms.values())
+                  for k in ("subscribers", "frames_sent", "frames_dropped", "subscribers_closed_stalled")}
+        audio = self.audio_file
+        return {**d, **totals, "state": state, "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
+                "audio": None if audio is None else {
+                    "path": AUDIO_PATH, "name": audio.name, "speed": self.clock.rate,
+                    "loop": bool(getattr(self.source, "loop", False))},
+                "refused": dict(self.refused), "rooms": rooms, **{k: f() for k, f in self.health_extras.items()},
+                "uptime_s": round(time.monotonic() - self.started_at, 3)}
+
+    def metrics_text(self) -> str:
+        by_fps = {str(f): sum(len(r.groups[f].subs) for r in self.rooms.values()) for f in POSE_FPS}
+        return render_metrics(self.health(), by_fps)

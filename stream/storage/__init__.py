@@ -1,0 +1,1 @@
+"""Files: audio decoding, the library file, checkpoints, loading an engine, atomic writes, previews, importers."""

@@ -1,0 +1,113 @@
+"""Loading a library and models from disk and building an engine from them (shared by all commands)."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from engine.choreography.choreographer import Choreographer, EngineConfig
+from engine.choreography.clipindex import ClipIndex
+from engine.choreography.library import Library
+from engine.models.bundle import ModelBundle
+
+from .fileio import atomic_path, cache_dir
+from .libfile import DEFAULT_LIBRARY, load_library
+from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_models
+
+log = logging.getLogger(__name__)
+Report = Callable[[str, str, "float | None"], None]
+"""``report(phase, detail, fraction)``: what loading is doing now (fraction 0..1 when known)."""
+
+
+@dataclass
+class Loaded:
+    """A library, its models and the per-clip index computed from both."""
+
+    library: Library
+    models: ModelBundle
+    index: ClipIndex
+    library_path: Path
+    models_path: Path
+    seconds: float
+
+    def engine(self, cfg: EngineConfig) -> Choreographer:
+        return Choreographer(self.index, self.models, cfg, self.library.rates)
+
+
+def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1,
+             report: Report | None = None, build_threads: int | None = None, read: Library | None = None) -> Loaded:
+    """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
+
+    ``report`` hears each step (the clip-index cache, built once per library and models, with progress);
+    ``build_threads``: torch's threads for building it (None: torch's default; 1 when another process
+    compiles the kernels beside it: two threads on a busy core took 46 s where one took 21 s); ``read``: the
+    library already read from ``library`` (``choreograph serve`` reads it while torch imports).
+
+    The per-clip index is computed with torch's and BLAS's default threads; afterwards both use
+    ``inference_threads`` (one window per hop is latency-bound: more threads only contend; a second
+    OpenBLAS thread made the mel's (60, 1025) x (1025, 96) product 78 ms instead of 0.2 ms on a busy
+    2-core machine)."""
+    t0 = time.monotonic()
+    lp = Path(library) if library else DEFAULT_LIBRARY
+    mp = Path(models) if models else DEFAULT_MODELS
+    say: Report = report or (lambda phase, detail, fraction: None)
+    say("loading the library and models", f"{lp.name}, {mp.name}", None)
+    lib = read if read is not None else load_library(lp)
+    bundle = load_models(mp)
+    bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
+    if build_threads is not None:
+        torch.set_num_threads(build_threads)
+    index = ClipIndex.build(lib, bundle, _cached_features(lib, bundle, lp, mp, say))
+    torch.set_num_threads(inference_threads)
+    limit_blas_threads(inference_threads)
+    dt = time.monotonic() - t0
+    log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
+    return Loaded(lib, bundle, index, lp, mp, dt)
+
+
+def limit_blas_threads(n: int) -> None:
+    """Let numpy's and scipy's BLAS use ``n`` threads from now on (threadpoolctl comes with librosa's
+    scikit-learn; without it the OS's defaults stay)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - librosa depends on scikit-learn, which depends on it
+        log.debug("threadpoolctl is not installed: BLAS keeps its default threads")
+        return
+    threadpool_limits(limits=n, user_api="blas")
+
+
+def _file_key(*paths: Path) -> str:
+    """A hash of the files' contents (not their paths or times: a copied or freshly cloned tree keeps its cache)."""
+    h = hashlib.sha256()
+    for p in paths:
+        with open(p, "rb") as f:
+            h.update(hashlib.file_digest(f, "sha256").digest())
+    return h.hexdigest()[:20]
+
+
+def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path,
+                     say: Report) -> tuple[np.ndarray, np.ndarray]:
+    """S_d and T_d of every clip, from the cache when the library and model files are unchanged."""
+    path = cache_dir() / f"clipfeatures-{lib.fingerprint()}-{_file_key(lp, mp / STYLE_FILE, mp / TEMPO_FILE)}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return z["style"], z["density"]
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
+    what = "building the clip-index cache (once per library and models)"
+    say(what, f"0/{lib.n_clips} clips", 0.0)
+    style, density = ClipIndex.learned_features(lib, bundle, lambda done, n: say(what, f"{done}/{n} clips", done / n))
+    try:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, style=style, density=density)
+    except OSError as exc:
+        log.warning("could not write the feature cache %s (%s)", path, exc)
+    return style, density

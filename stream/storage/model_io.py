@@ -1,0 +1,54 @@
+"""Reading and writing model checkpoint files (torch.save / torch.load(weights_only=True))."""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from engine.errors import CheckpointError
+from engine.models.bundle import ModelBundle
+
+from .fileio import atomic_path
+from .paths import DEFAULT_MODELS
+
+STYLE_FILE = "style.pt"
+TEMPO_FILE = "tempo.pt"
+
+
+def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
+    """torch.save atomically (temporary file, then rename)."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"{p}: no such checkpoint file")
+    try:
+        obj = torch.load(str(p), map_location="cpu", weights_only=True)
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        raise CheckpointError(f"{p}: corrupt or unreadable checkpoint ({exc.__class__.__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{p}: not a ChoreoGraph checkpoint")
+    return obj
+
+
+def save_models(bundle: ModelBundle, out_dir: str | Path, meta: dict[str, Any]) -> list[Path]:
+    cks = bundle.to_checkpoints(meta)
+    d = Path(out_dir)
+    return [save_checkpoint(cks["style"], d / STYLE_FILE), save_checkpoint(cks["tempo"], d / TEMPO_FILE)]
+
+
+def load_models(model_dir: str | Path | None = None) -> ModelBundle:
+    """Load style.pt and tempo.pt from a folder (the embedded default models when None)."""
+    d = Path(model_dir) if model_dir is not None else DEFAULT_MODELS
+    if not d.is_dir():
+        raise CheckpointError(f"{d}: no such model folder")
+    return ModelBundle.from_checkpoints(load_checkpoint(d / STYLE_FILE), load_checkpoint(d / TEMPO_FILE), str(d))
