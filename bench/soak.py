@@ -72,7 +72,10 @@ class LoopSource:
     announces its length (so every subscriber gets exactly round(D * fps) frames) and counts what it fed."""
 
     kind = "replay"
+    path = None  # nothing to serve at the room's audio path
+    loop = False
     overflows = 0
+    failures = 0
 
     def __init__(self, song: np.ndarray, total: int, sample_rate: int, block: int) -> None:
         self.song = np.asarray(song, np.float32).reshape(-1)
@@ -170,20 +173,21 @@ async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | 
     """Dance ``cfg.minutes`` of ``song`` (looped; mono at the engine rate) through a real ChoreoServer; returns
     the report (``emit`` gets each sample row as it is taken, and the report)."""
     from stream.live.clock import Clock
-    from stream.net.server import ChoreoServer, ServerConfig
+    from stream.net.config import ServerConfig
+    from stream.net.server import ChoreoServer
 
     sr = loaded.library.rates.sample_rate
     total = int(round(cfg.minutes * 60 * sr))
     server = ChoreoServer(loaded, cfg.engine, ServerConfig(port=0, latency_s=cfg.latency_s), Clock(1.0))
     await server.start()
-    probe = GraphProbe(server.pipeline.dancer.chor)
+    probe = GraphProbe(server.default.chor)
     source = LoopSource(song, total, sr, max(1, int(round(cfg.block_s * sr))))
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     next_at = [cfg.sample_every_s]
 
     def sample(music_s: float, event: str = "sample") -> dict[str, Any]:
-        p = server.pipeline
+        p = server.default.pipeline
         s = p.current or p.playing
         drift = 0
         if s is not None and p.current is s:  # still being fed: what the server counted vs what was fed
@@ -213,7 +217,7 @@ async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | 
         end = subs[0].final
         duration = end.duration_s if end is not None and end.duration_s is not None else float("nan")
         sample(duration, "final")
-        dancer = server.pipeline.dancer
+        dancer = server.default.pipeline.dancer
         end_drift = max(abs(round(duration * sr) - source.fed), abs(dancer.samples - source.fed),
                         abs(source.fed - total))
         expected = {c.fps: n_output_frames(duration, c.fps) for c in subs}

@@ -8,9 +8,7 @@ import json
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from http import HTTPStatus
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -22,57 +20,27 @@ from nats.js.errors import KeyNotFoundError
 from nats.js.kv import KeyValue
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from engine.errors import ConfigError
 from engine.wire import POSE_FPS, WireError
 
-from ..net.fanout import CLOSE_GOING_AWAY, FanoutStats, Group, attend, query_fps, set_sndbuf
-from ..net.security import OriginPolicy, check_token, install_redaction, refusal
-from ..net.urls import DEFAULT_ROOM, check_room_name
+from ..net.config import RelayConfig
+from ..net.fanout import FanoutStats, Group, attend, query_fps, set_sndbuf
+from ..net.prometheus import relay_text
+from ..net.security import OriginPolicy, install_redaction, refusal
+from ..net.urls import address, check_room_name, room_path
 from ..net.web import StaticFiles, text_response
-from ..storage.paths import WEB_DIST
 from ..timings import percentiles_ms
 from .link import JS_TIMEOUT_S, connect_broker, hello_store
 from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
 
 log = logging.getLogger(__name__)
 
-CLOSE_RESTART = 1012
-"""Close code for a room's viewers when its engine restarted: reconnect to get the new engine's hello."""
-
-
-@dataclass(frozen=True)
-class RelayConfig:
-    """Where the relay listens and how it treats viewers (the same queues and stall rule as the server's)."""
-
-    host: str = "127.0.0.1"
-    port: int = 8766  # 0: any free port
-    max_viewers: int = 5000
-    queue_frames: int = 32
-    stall_s: float = 2.0
-    write_limit: int = 2 ** 15
-    close_timeout_s: float = 2.0
-    sndbuf: int | None = None
-    join_timeout_s: float = 5.0  # how long a viewer's handshake may wait for the broker (subscribe + hello)
-    linger_s: float = 5.0  # a room's broker subscription outlives its last viewer this long (0: drop at once)
-    behind_frames: int = 8  # messages waiting in a room's broker queue beyond which poses are skipped (latest wins)
-    web_root: Path | None = field(default_factory=lambda: WEB_DIST)
-    subscriber_token: str | None = None  # when set, viewers must present it (as on the server)
-    allowed_origins: tuple[str, ...] | None = None  # browser pages allowed to connect (None: any page may watch)
-    max_viewer_message: int = 4096  # bytes per message a viewer may send (bigger: closed with 1009)
-    open_timeout_s: float = 10.0  # the handshake must arrive within this (slow clients are cut)
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.port <= 65535:
-            raise ConfigError(f"port {self.port} is out of range")
-        check_token(self.subscriber_token, "the subscriber token")
-        if self.stall_s <= 0 or self.max_viewers < 1:
-            raise ConfigError("--stall must be positive and --max-viewers at least 1")
-
 
 class Feed:
-    """One room at one fps on this relay: its broker subscription, its engine's latest hello, its viewers."""
+    """One room at one fps on this relay: its broker subscription, its engine's latest hello, its subscribers."""
 
     def __init__(self, room: str, fps: int) -> None:
         self.room = room
@@ -81,7 +49,7 @@ class Feed:
         self.instance: str | None = None  # the engine instance whose frames go out
         self.hello: bytes | None = None
         self.hello_gen = 0  # inline hellos taken (a KV read started before one is older than it)
-        self.refs = 0  # viewers joined or joining
+        self.refs = 0  # subscribers joined or joining
         self.sub: Subscription | None = None
         self.lock = asyncio.Lock()
         self.last_seen = 0.0  # monotonic time of the engine's latest message
@@ -100,8 +68,10 @@ class Feed:
 
 
 class Relay:
-    """``start`` connects to the broker and listens; viewers of a room make it subscribe, the last one leaving
-    unsubscribes; every message of the room's engine is offered unchanged through the room's Group."""
+    """``start`` connects to the broker and listens; subscribers of a room make it subscribe, the last one leaving
+    unsubscribes; every message of the room's engine is offered unchanged through the room's Group.
+
+    ``/healthz`` and ``/metrics`` call the subscribers "viewers" (their published names)."""
 
     def __init__(self, broker: BrokerAddress, cfg: RelayConfig | None = None) -> None:
         self.broker = broker
@@ -133,7 +103,7 @@ class Relay:
         try:
             self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                        compression=None, write_limit=self.cfg.write_limit,
-                                       close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_viewer_message,
+                                       close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_subscriber_message,
                                        open_timeout=self.cfg.open_timeout_s, backlog=1024)
         except OSError:
             await self.nc.close()
@@ -147,18 +117,17 @@ class Relay:
         return self._port
 
     def url(self, path: str = "/poses") -> str:
-        host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
-        return f"{'ws' if path.startswith('/poses') else 'http'}://{host}:{self.port}{path}"
+        return address(self.cfg.host, self.port, path)
 
     async def stop(self) -> None:
-        """Close every viewer with 1001, drop the broker subscriptions and connection; idempotent."""
+        """Close every subscriber with 1001, drop the broker subscriptions and connection; idempotent."""
         if self.state == "stopping":
             await self.stopped.wait()
             return
         self.state = "stopping"
-        log.info("relay stopping: closing %d viewer(s)", self.n_viewers)
+        log.info("relay stopping: closing %d subscriber(s)", self.n_subscribers)
         if self._server is not None:
-            self._server.close(close_connections=True, code=CLOSE_GOING_AWAY, reason="relay shutting down")
+            self._server.close(close_connections=True, code=CloseCode.GOING_AWAY, reason="relay shutting down")
             await self._server.wait_closed()
         tasks = list(self._tasks)
         for t in tasks:
@@ -177,13 +146,16 @@ class Relay:
     # ------------------------------------------------------------------ HTTP
     async def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
+        head, name = room_path(url.path)
         if url.path == "/healthz":
             return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
             return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
-        if url.path == "/poses" or url.path.startswith("/poses/"):
+        if head == "poses":
+            if name is None:
+                return text_response(HTTPStatus.BAD_REQUEST, "use /poses or /poses/ROOM\n")
             try:
-                room = room_of(url.path)
+                room = check_room_name(name)
             except ConfigError as exc:
                 return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
             fps = query_fps(url.query)
@@ -194,8 +166,8 @@ class Relay:
                 return refused[1]
             if self.state != "running":
                 return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
-            if self.n_viewers >= self.cfg.max_viewers:
-                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many viewers\n")
+            if self.n_subscribers >= self.cfg.max_subscribers:
+                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n")
             feed = self._feed(room, fps)
             feed.refs += 1  # held while the handshake waits, so the feed is not retired under it
             try:
@@ -205,7 +177,7 @@ class Relay:
             if ready is not None:
                 return text_response(ready[0], ready[1])
             return None
-        if url.path == "/audio":
+        if head == "audio":
             return text_response(HTTPStatus.NOT_FOUND,
                                  "a relay serves no audio: the engine's server does (GET /audio)\n")
         page = self.static.response(url.path)
@@ -216,17 +188,19 @@ class Relay:
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
         url = urlsplit(ws.request.path)
-        feed = self._feed(room_of(url.path), query_fps(url.query) or 20)
+        room = room_path(url.path)[1]
+        assert room is not None  # _http lets only /poses and /poses/ROOM through
+        feed = self._feed(room, query_fps(url.query) or 20)
         feed.refs += 1
         try:
             if feed.hello is None and await self._ready(feed) is not None:
-                await ws.close(1013, "the room is not available; try again later")
+                await ws.close(CloseCode.TRY_AGAIN_LATER, "the room is not available; try again later")
                 return
-            await self._serve_viewer(ws, feed)
+            await self._serve_subscriber(ws, feed)
         finally:
             self._release(feed)
 
-    async def _serve_viewer(self, ws: ServerConnection, feed: Feed) -> None:
+    async def _serve_subscriber(self, ws: ServerConnection, feed: Feed) -> None:
         set_sndbuf(ws, self.cfg.sndbuf)
         instance, hello = feed.instance, feed.hello
         assert hello is not None
@@ -235,10 +209,9 @@ class Relay:
         except ConnectionClosed:
             return
         if feed.instance != instance:  # the engine restarted while the hello was going out
-            await ws.close(CLOSE_RESTART, "engine restarted: reconnect")
+            await ws.close(CloseCode.SERVICE_RESTART, "engine restarted: reconnect")
             return
-        await attend(ws, feed.group, self.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
-                     self._notify)
+        await attend(ws, feed.group, self.stats, self.cfg, self._notify)
 
     # ------------------------------------------------------------------ feeds
     def _feed(self, room: str, fps: int) -> Feed:
@@ -269,7 +242,7 @@ class Relay:
         return None
 
     async def _fetch(self, feed: Feed) -> None:
-        """Read the feed's hello record from the KV bucket (the engine's latest, for a first or a late viewer)."""
+        """Read the feed's hello record from the KV bucket (the engine's latest, for a first or a late subscriber)."""
         if self._kv is None:
             assert self.nc is not None
             try:
@@ -294,17 +267,18 @@ class Relay:
             self._adopt(feed, rec.instance, rec.hello)
 
     def _adopt(self, feed: Feed, instance: str, hello: bytes) -> bool:
-        """Take a hello of ``instance``: the feed's engine, or a later-started one (its viewers then reconnect)."""
+        """Take a hello of ``instance``: the feed's engine, or a later-started one (its subscribers then reconnect
+        with 1012: they get the new engine's hello)."""
         if feed.instance is not None and instance != feed.instance:
             if instance < feed.instance:  # an older engine's: the later start owns the room
                 feed.foreign += 1
                 return False
             feed.restarts += 1
             self.engine_restarts += 1
-            log.warning("room %s at %d fps: engine %s replaced %s; %d viewer(s) reconnect", feed.room, feed.fps,
+            log.warning("room %s at %d fps: engine %s replaced %s; %d subscriber(s) reconnect", feed.room, feed.fps,
                         instance, feed.instance, len(feed.group.subs))
             for sub in list(feed.group.subs):
-                sub.close(CLOSE_RESTART, "engine restarted: reconnect")
+                sub.close(CloseCode.SERVICE_RESTART, "engine restarted: reconnect")
         feed.instance = instance
         feed.hello = hello
         feed.last_seen = time.monotonic()
@@ -334,7 +308,7 @@ class Relay:
                 self.hop_ms.append((time.time() - sent) * 1000.0)
             sub = feed.sub
             if sub is not None and sub.pending_msgs > self.cfg.behind_frames:  # this relay fell behind: skip to
-                feed.skipped += 1  # the newest, as a slow viewer's queue does (viewers see a seq gap)
+                feed.skipped += 1  # the newest, as a slow subscriber's queue does (they see a seq gap)
                 self.skipped += 1
                 return
             feed.forwarded += 1
@@ -378,7 +352,7 @@ class Relay:
                 except NatsError as exc:
                     log.debug("unsubscribe room %s: %s", feed.room, exc)
                 feed.sub = None
-        log.info("unsubscribed from room %s at %d fps (no viewers)", feed.room, feed.fps)
+        log.info("unsubscribed from room %s at %d fps (no subscribers)", feed.room, feed.fps)
         await self._notify()
 
     async def _notify(self) -> None:
@@ -386,13 +360,13 @@ class Relay:
             self._changed.notify_all()
 
     async def wait_for(self, predicate: Any) -> None:
-        """Wait until ``predicate(relay)`` holds (checked whenever viewers or feeds change)."""
+        """Wait until ``predicate(relay)`` holds (checked whenever subscribers or feeds change)."""
         async with self._changed:
             await self._changed.wait_for(lambda: predicate(self))
 
     # ------------------------------------------------------------------ health and metrics
     @property
-    def n_viewers(self) -> int:
+    def n_subscribers(self) -> int:
         return sum(len(f.group.subs) for f in self.feeds.values())
 
     def hop_percentiles(self) -> dict[str, float | None]:
@@ -401,7 +375,7 @@ class Relay:
     def health(self) -> dict[str, Any]:
         nc = self.nc
         url = nc.connected_url if nc is not None else None
-        return {"role": "relay", "state": self.state, "viewers": self.n_viewers,
+        return {"role": "relay", "state": self.state, "viewers": self.n_subscribers,
                 "broker": {"servers": list(self.broker.servers), "namespace": self.broker.namespace,
                            "connected": bool(nc and nc.is_connected), "connected_url": url.netloc if url else None,
                            "reconnects": self.broker_reconnects},
@@ -412,32 +386,4 @@ class Relay:
                 "broker_hop_ms": self.hop_percentiles(), "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:
-        h = self.health()
-        lines = ["# HELP choreograph_relay_up 1 while the relay accepts viewers.", "# TYPE choreograph_relay_up gauge",
-                 f"choreograph_relay_up {1 if h['state'] == 'running' else 0}",
-                 "# HELP choreograph_relay_broker_connected 1 while connected to the broker.",
-                 "# TYPE choreograph_relay_broker_connected gauge",
-                 f"choreograph_relay_broker_connected {1 if h['broker']['connected'] else 0}",
-                 "# HELP choreograph_relay_viewers Connected viewers.", "# TYPE choreograph_relay_viewers gauge"]
-        lines += [f'choreograph_relay_viewers{{room="{f["room"]}",fps="{f["fps"]}"}} {f["viewers"]}'
-                  for f in h["feeds"]]
-        lines += ["# HELP choreograph_relay_broker_hop_seconds Engine publish to relay offer (recent frames).",
-                  "# TYPE choreograph_relay_broker_hop_seconds summary"]
-        for q, key in (("0.5", "p50_ms"), ("0.99", "p99_ms")):
-            v = h["broker_hop_ms"][key]
-            lines.append(f'choreograph_relay_broker_hop_seconds{{quantile="{q}"}} {"NaN" if v is None else v / 1000}')
-        counters = (("frames_sent_total", h["frames_sent"], "Pose frames written to viewers."),
-                    ("frames_dropped_total", h["frames_dropped"], "Pose frames a slow viewer missed."),
-                    ("viewers_closed_stalled_total", h["subscribers_closed_stalled"], "Viewers closed stalled."),
-                    ("frames_skipped_behind_total", h["frames_skipped_behind"], "Poses skipped: relay behind."),
-                    ("broker_reconnects_total", h["broker"]["reconnects"], "Reconnections to the broker."))
-        for name, v, help_ in counters:
-            lines += [f"# HELP choreograph_relay_{name} {help_}", f"# TYPE choreograph_relay_{name} counter",
-                      f"choreograph_relay_{name} {v}"]
-        return "\n".join(lines) + "\n"
-
-
-def room_of(path: str) -> str:
-    """The room of a /poses path: /poses is the default room, /poses/NAME the room NAME (ConfigError if bad)."""
-    rest = path[len("/poses"):].strip("/")
-    return DEFAULT_ROOM if not rest else check_room_name(rest)
+        return relay_text(self.health())

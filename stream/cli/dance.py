@@ -31,7 +31,7 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--k", type=int, default=EngineConfig.k, help=f"clips selected per second (default {EngineConfig.k})"
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=EngineConfig.seed, help=f"random seed (default {EngineConfig.seed})")
 
 
 def add_parser(sub: Any) -> None:
@@ -43,14 +43,16 @@ def add_parser(sub: Any) -> None:
     )
     d.add_argument("music", metavar="MUSIC", help="audio file")
     d.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .bvh, .npz or .json")
-    d.add_argument("--variant", choices=VARIANTS, default="choreograph", help="pipeline variant (default choreograph)")
+    d.add_argument("--variant", choices=VARIANTS, default=EngineConfig.variant,
+                   help=f"pipeline variant (default {EngineConfig.variant})")
     d.add_argument("--preview", metavar="PREVIEW", help="also render a stick-figure .gif or .mp4")
     add_engine_args(d)
     d.set_defaults(func=run_dance)
 
 
 def engine_config(args: argparse.Namespace, variant: str | None = None) -> EngineConfig:
-    return EngineConfig(k=args.k, seed=args.seed, variant=str(variant or getattr(args, "variant", "choreograph")))
+    variant = variant or getattr(args, "variant", EngineConfig.variant)  # serve and eval have no --variant
+    return EngineConfig(k=args.k, seed=args.seed, variant=str(variant))
 
 
 def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:

@@ -5,20 +5,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-import os
 import time
 from typing import Any
 
 from engine.errors import ConfigError
 
 from ..broker.subjects import DEFAULT_BROKER, DEFAULT_NAMESPACE
-from ..net.security import SUBSCRIBER_TOKEN_ENV
+from ..net.config import RelayConfig
+from .serve import add_edge_args, edge_settings
 from .signals import install_signals, remove_signals
 
 log = logging.getLogger(__name__)
 
 
 def add_parser(sub: Any) -> None:
+    d = RelayConfig  # the defaults
     r = sub.add_parser(
         "relay", help="serve viewers from a broker (scale-out edge; no engine)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -37,21 +38,10 @@ def add_parser(sub: Any) -> None:
                         f"JetStream must be on: nats-server -js)")
     r.add_argument("--namespace", default=None, metavar="NS",
                    help=f"subject and bucket prefix shared with the engines (default {DEFAULT_NAMESPACE})")
-    r.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    r.add_argument("--port", type=int, default=8766, help="port (default 8766; 0: any free port)")
-    r.add_argument("--max-viewers", type=int, default=5000, metavar="N",
-                   help="refuse viewers beyond N with HTTP 503 (default 5000)")
-    r.add_argument("--stall", type=float, default=2.0, metavar="S",
-                   help="close a viewer that reads nothing for S seconds while frames wait (default 2)")
-    r.add_argument("--linger", type=float, default=5.0, metavar="S",
-                   help="keep a room's broker subscription S seconds after its last viewer left (default 5)")
-    r.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
-                   help=f"viewers must present this token (browsers: ?token=T; default: ${SUBSCRIBER_TOKEN_ENV}, "
-                        f"none: anyone may watch)")
-    r.add_argument("--allow-origin", action="append", metavar="ORIGIN",
-                   help="browser pages that may connect; repeatable (default: any page may watch)")
-    r.add_argument("--open-timeout", type=float, default=10.0, metavar="S",
-                   help="a connection's handshake must arrive within S seconds (default 10)")
+    add_edge_args(r, r, d, "--max-viewers")
+    r.add_argument("--linger", type=float, default=d.linger_s, metavar="S",
+                   help=f"keep a room's broker subscription S seconds after its last subscriber left (default "
+                        f"{d.linger_s:g})")
     r.set_defaults(func=run_relay)
 
 
@@ -62,15 +52,12 @@ def run_relay(args: argparse.Namespace) -> int:
 
 
 async def _relay(args: argparse.Namespace, t0: float) -> int:
-    from ..broker.relay import Relay, RelayConfig
+    from ..broker.relay import Relay
     from ..broker.subjects import BrokerAddress
 
     addr = BrokerAddress.parse(args.broker, args.namespace)
-    _raise_fd_limit(args.max_viewers + 256)
-    cfg = RelayConfig(host=args.host, port=args.port, max_viewers=args.max_viewers, stall_s=args.stall,
-                      linger_s=max(0.0, args.linger), subscriber_token=args.subscriber_token,
-                      allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
-                      open_timeout_s=args.open_timeout)
+    _raise_fd_limit(args.max_subscribers + 256)
+    cfg = RelayConfig(**edge_settings(args), linger_s=max(0.0, args.linger))
     relay = Relay(addr, cfg)
     try:
         await relay.start()

@@ -9,17 +9,22 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from engine.config import FULL_LATENCY_S
+from engine.config import FULL_LATENCY_S, check_latency
 from engine.errors import ConfigError, InputError
 
 from ..live.clock import Clock
+from ..net.config import RelayConfig, ServerConfig
 from ..net.security import SUBSCRIBER_TOKEN_ENV, TOKEN_ENV
+from ..net.urls import DEFAULT_ROOM, ROOM_NAME, address
 from ..storage.paths import BUNDLED_MUSIC, DEFAULT_LIBRARY, DEFAULT_MODELS
 from .dance import add_engine_args, engine_config
 from .devices import device_arg
 from .signals import install_signals, remove_signals
+
+if TYPE_CHECKING:  # numpy, soundfile and soxr wait until the port answers
+    from ..live.sources import Source
 
 log = logging.getLogger(__name__)
 AUDIO_EXTS = (".ogg", ".wav", ".flac", ".mp3")
@@ -30,18 +35,15 @@ def latency_arg(text: str) -> float:
     if text.strip().lower() == "full":
         return FULL_LATENCY_S
     try:
-        v = float(text)
+        return check_latency(float(text))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"latency must be seconds or 'full', got {text!r}") from exc
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"latency must be >= 0 seconds, got {text!r}")
-    return v
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def room_arg(text: str) -> tuple[str, str, str]:
     """NAME=replay:FILE | NAME=mic[:DEVICE] | NAME=ingest -> (name, kind, argument)."""
-    from ..net.urls import DEFAULT_ROOM, ROOM_NAME
-
     name, eq, spec = text.partition("=")
     kind, _, arg = spec.partition(":")
     if not eq or not ROOM_NAME.match(name) or name == DEFAULT_ROOM:
@@ -60,7 +62,37 @@ def bundled_song() -> Path | None:
     return songs[0] if songs else None
 
 
+def add_edge_args(p: Any, access: Any, d: type[ServerConfig | RelayConfig], max_flag: str) -> None:
+    """The flags a server and a relay share, defaults from their config class ``d``: where to listen (on ``p``),
+    and how subscribers are treated (on ``access``; ``max_flag`` names the subscriber limit's flag)."""
+    p.add_argument("--host", default=d.host, help=f"address to bind (default {d.host}: this machine only)")
+    p.add_argument("--port", type=int, default=d.port, help=f"port (default {d.port}; 0: any free port)")
+    p.add_argument("--stall", type=float, default=d.stall_s, metavar="S",
+                   help=f"close a subscriber that reads nothing for S seconds while frames wait "
+                        f"(default {d.stall_s:g})")
+    access.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
+                        help=f"subscribers must present this token (browsers: ?token=T; default: "
+                             f"${SUBSCRIBER_TOKEN_ENV}, none: anyone may watch)")
+    access.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                        help="browser pages (e.g. https://show.example) that may connect; repeatable (default: "
+                             "any page may watch, no page may publish)")
+    access.add_argument(max_flag, dest="max_subscribers", type=int, default=d.max_subscribers, metavar="N",
+                        help=f"subscribers (over all rooms) before new ones get HTTP 503 "
+                             f"(default {d.max_subscribers})")
+    access.add_argument("--open-timeout", type=float, default=d.open_timeout_s, metavar="S",
+                        help=f"a connection's handshake must arrive within S seconds (default {d.open_timeout_s:g}; "
+                             f"slow clients are cut)")
+
+
+def edge_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields ``add_edge_args``' flags give (for ServerConfig or RelayConfig)."""
+    return dict(host=args.host, port=args.port, stall_s=args.stall, subscriber_token=args.subscriber_token,
+                allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
+                max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout)
+
+
 def add_parser(sub: Any) -> None:
+    d = ServerConfig  # the defaults
     s = sub.add_parser("serve", help="listen to music and stream a dance over WebSockets",
                        description="Dance to music as it plays and stream the poses to every subscriber of "
                                    "ws://HOST:PORT/poses?fps=20|30|60. Without a source option it replays the "
@@ -72,26 +104,24 @@ def add_parser(sub: Any) -> None:
     src.add_argument("--ingest", action="store_true", help="take audio from a publisher on ws://HOST:PORT/ingest")
     s.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay speed (default 1: real time)")
     s.add_argument("--loop", action="store_true", help="replay the file over and over as one stream")
-    s.add_argument("--latency", type=latency_arg, default=0.0, metavar="S",
-                   help=f"seconds between hearing the music and sending its pose: 0 (default, live: the engine "
-                        f"predicts the coming window) up to 'full' ({FULL_LATENCY_S:g} s: the same dance as "
+    s.add_argument("--latency", type=latency_arg, default=d.latency_s, metavar="S",
+                   help=f"seconds between hearing the music and sending its pose: {d.latency_s:g} (default, live: the "
+                        f"engine predicts the coming window) up to 'full' ({FULL_LATENCY_S:g} s: the same dance as "
                         f"`choreograph dance`)")
-    s.add_argument("--lead", type=float, default=None, metavar="S",
-                   help="the engine chooses each second's pose S seconds before it is due (default 0.3; 0: when "
-                        "due, which stalls the frames for the hop's compute time at low latency)")
-    s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    s.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port)")
-    s.add_argument("--stall", type=float, default=2.0, metavar="S",
-                   help="close a subscriber that reads nothing for S seconds (default 2)")
+    s.add_argument("--lead", type=float, default=d.lead_s, metavar="S",
+                   help=f"the engine chooses each second's pose S seconds before it is due (default {d.lead_s:g}; "
+                        f"0: when due, which stalls the frames for the hop's compute time at low latency)")
     rooms = s.add_argument_group("rooms", "several performances in one server: /poses/NAME, /ingest/NAME")
     rooms.add_argument("--room", action="append", default=[], metavar="NAME=SOURCE", type=room_arg,
                        help="another room and its source: NAME=replay:FILE (looped), NAME=mic[:DEVICE] or "
                             "NAME=ingest (publishers send to /ingest/NAME); repeatable")
     rooms.add_argument("--rooms-on-demand", action="store_true",
                        help="a publisher on /ingest/NAME creates room NAME if it does not exist")
-    rooms.add_argument("--max-rooms", type=int, default=16, metavar="N", help="rooms at most (default 16)")
-    rooms.add_argument("--room-idle", type=float, default=30.0, metavar="S",
-                       help="close a room made on demand S seconds after its publisher left (default 30)")
+    rooms.add_argument("--max-rooms", type=int, default=d.max_rooms, metavar="N",
+                       help=f"rooms at most (default {d.max_rooms})")
+    rooms.add_argument("--room-idle", type=float, default=d.room_idle_s, metavar="S",
+                       help=f"close a room made on demand S seconds after its publisher left "
+                            f"(default {d.room_idle_s:g})")
     rooms.add_argument("--broker", metavar="URL",
                        help="also publish every room's frames to this NATS broker (nats://HOST:4222) for "
                             "`choreograph relay` edges")
@@ -99,16 +129,7 @@ def add_parser(sub: Any) -> None:
     sec.add_argument("--token", metavar="T", default=os.environ.get(TOKEN_ENV),
                      help=f"publishers must present 'Authorization: Bearer T' (or ?token=T) on /ingest; "
                           f"required when --host is not loopback (default: ${TOKEN_ENV})")
-    sec.add_argument("--subscriber-token", metavar="T", default=os.environ.get(SUBSCRIBER_TOKEN_ENV),
-                     help=f"subscribers must present this token too (browsers: ?token=T; default: "
-                          f"${SUBSCRIBER_TOKEN_ENV}, none: anyone may watch)")
-    sec.add_argument("--allow-origin", action="append", metavar="ORIGIN",
-                     help="browser pages (e.g. https://show.example) that may connect; repeatable (default: "
-                          "any page may watch, no page may publish)")
-    sec.add_argument("--max-subscribers", type=int, default=5000, metavar="N",
-                     help="subscribers over all rooms before new ones get HTTP 503 (default 5000)")
-    sec.add_argument("--open-timeout", type=float, default=10.0, metavar="S",
-                     help="a connection's handshake must arrive within S seconds (default 10; slow clients are cut)")
+    add_edge_args(s, sec, d, "--max-subscribers")
     add_engine_args(s)
     s.set_defaults(func=run_serve)
 
@@ -128,16 +149,11 @@ def run_serve(args: argparse.Namespace) -> int:
 async def _serve(args: argparse.Namespace, t0: float) -> int:
     """Bind and answer /healthz (``starting``) at once; import, load and warm up behind it; then serve."""
     from ..live.sources import MicSource, ReplaySource
-    from ..net.serverconfig import ServerConfig
     from ..net.starting import EarlyListener, bind_socket, check_files_early
     from .warmup import start_kernels
 
-    lead = {} if args.lead is None else {"lead_s": args.lead}
     cfg = ServerConfig(  # checked first: a bad address or a missing token fails before anything binds or loads
-        host=args.host, port=args.port, latency_s=args.latency, ingest=args.ingest, stall_s=args.stall, **lead,
-        token=args.token, subscriber_token=args.subscriber_token,
-        allowed_origins=tuple(args.allow_origin) if args.allow_origin else None,
-        max_subscribers=args.max_subscribers, open_timeout_s=args.open_timeout,
+        **edge_settings(args), latency_s=args.latency, lead_s=args.lead, ingest=args.ingest, token=args.token,
         rooms_on_demand=args.rooms_on_demand, max_rooms=args.max_rooms, room_idle_s=args.room_idle)
     replay = args.replay
     loop_replay = args.loop
@@ -147,7 +163,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
             raise InputError("no source: give --replay FILE, --mic [DEVICE] or --ingest")
         replay, loop_replay = str(song), True
     clock = Clock(args.speed if replay else 1.0)
-    source: Any = None
+    source: Source | None = None
     if replay is not None:
         source = ReplaySource(replay, clock, loop=loop_replay)
     elif args.mic is not None:
@@ -160,8 +176,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
     await early.start()
-    host = args.host if ":" not in args.host else f"[{args.host}]"
-    print(f"choreograph serve: starting; http://{host}:{early.port}/healthz says what it is doing",
+    print(f"choreograph serve: starting; {address(args.host, early.port, '/healthz')} says what it is doing",
           file=sys.stderr, flush=True)
     kernels = start_kernels(args.library, args.models)
     try:
@@ -263,9 +278,10 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
         for task in done:
             if task is not waiters[0] and task.exception() is not None:
                 raise task.exception()  # type: ignore[misc]
-        if not stop.is_set() and server.pipeline.streams_started:
+        pipeline = server.default.pipeline
+        if not stop.is_set() and pipeline.streams_started:
             # the replay ended: let the last frames and the 'ended' status go out, unless stopped first
-            finish = asyncio.create_task(server.pipeline.wait_done(server.pipeline.streams_started))
+            finish = asyncio.create_task(pipeline.wait_done(pipeline.streams_started))
             await asyncio.wait([finish, waiters[0]], return_when=asyncio.FIRST_COMPLETED)
             finish.cancel()
     finally:
@@ -279,7 +295,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     return 0
 
 
-def _room_source(kind: str, arg: str, clock: Clock) -> Any:
+def _room_source(kind: str, arg: str, clock: Clock) -> Source | None:
     """The source of a --room (None: the room takes publishers)."""
     from ..live.sources import MicSource, ReplaySource
 

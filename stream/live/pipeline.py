@@ -62,7 +62,7 @@ class StreamInfo:
     name: str
 
 
-class Stream:
+class LiveStream:
     """One continuous piece of music from sample 0: its schedulers, music clock, timeline and pacers.
 
     Two cuts of the same samples: ``scheduler`` into whole seconds from 0 (silence and its status), and
@@ -91,17 +91,17 @@ class Stream:
 
 @dataclass(frozen=True)
 class _Begin:
-    stream: Stream
+    stream: LiveStream
 
 
 @dataclass(frozen=True)
 class _End:
-    stream: Stream
+    stream: LiveStream
     lost: bool
     detail: str
 
 
-_Job = _Begin | tuple[Stream, Hop] | _End
+_Job = _Begin | tuple[LiveStream, Hop] | _End
 
 
 class Pipeline:
@@ -125,15 +125,15 @@ class Pipeline:
         self.dancer = LiveDancer(chor, latency_s, rates, rig=rig, lead_s=lead_s)
         self.groups = groups
         self.jobs: asyncio.Queue[_Job] = asyncio.Queue(maxsize=hop_queue)
-        self.current: Stream | None = None  # the stream being fed
-        self.playing: Stream | None = None  # the stream being danced (may lag behind ``current``)
+        self.current: LiveStream | None = None  # the stream being fed
+        self.playing: LiveStream | None = None  # the stream being danced (may lag behind ``current``)
         self.streams_started = 0
         self.predicted_frames = 0
         self.samples_repaired = 0  # NaN/Inf or overloaded input samples replaced, over every stream
         self.hop_cpu_ms: deque[float] = deque(maxlen=2048)  # the engine thread's CPU time per hop (recent)
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
-        self._streams: dict[int, Stream] = {}
+        self._streams: dict[int, LiveStream] = {}
         self.stopped = False  # after ``stop`` the sink ignores everything
 
     # ------------------------------------------------------------------ the sink
@@ -149,7 +149,7 @@ class Pipeline:
             await self.end(detail="replaced by a new stream")
         self.streams_started += 1
         info = StreamInfo(self.streams_started, kind, name)
-        self.current = Stream(info, self.clock, sample_rate, channels, self.rates,
+        self.current = LiveStream(info, self.clock, sample_rate, channels, self.rates,
                               engine_first_hop(self.latency_s, self.lead_s, self.rates))
         self._streams[info.id] = self.current
         if expected_s is not None:
@@ -195,7 +195,7 @@ class Pipeline:
             await self.jobs.put((s, hop))
         await self.jobs.put(_End(s, lost, detail))
 
-    def _silence(self, s: Stream, hop: Hop) -> None:
+    def _silence(self, s: LiveStream, hop: Hop) -> None:
         if hop.silent != s.silent:
             s.silent = hop.silent
             self.status(s, "silent" if hop.silent else "playing", hop.t1)
@@ -238,7 +238,7 @@ class Pipeline:
             s, hop = job
             self._take(s, *await self.engine.run(timed, self.dancer.hop, hop))
 
-    def _take(self, s: Stream, res: HopResult, wall_s: float, cpu_s: float | None = None) -> None:
+    def _take(self, s: LiveStream, res: HopResult, wall_s: float, cpu_s: float | None = None) -> None:
         self.engine.record(wall_s)
         if cpu_s is not None:
             self.hop_cpu_ms.append(cpu_s * 1000.0)
@@ -260,7 +260,7 @@ class Pipeline:
         if self.playing is s:
             self.playing = None
 
-    async def _pace(self, s: Stream, group: Group) -> None:
+    async def _pace(self, s: LiveStream, group: Group) -> None:
         """Send frame i (music time i / fps) once its node exists and the music has reached i / fps + latency.
 
         While nobody takes the group's frames (no subscriber, no tap) the pacer sleeps instead of counting
@@ -293,7 +293,7 @@ class Pipeline:
             i += 1
             self._progress(s, fps, t)
 
-    async def _idle(self, s: Stream, group: Group, i: int) -> int:
+    async def _idle(self, s: LiveStream, group: Group, i: int) -> int:
         """Wait while ``group`` has no taker; returns the frame a pacer that counted every frame would be at."""
         while True:
             j = self._reached(s, group.fps, i)
@@ -310,11 +310,11 @@ class Pipeline:
             else:
                 await group.wait_change(s.timeline.changed().wait())
 
-    def _has_node(self, s: Stream, fps: int, i: int) -> bool:
+    def _has_node(self, s: LiveStream, fps: int, i: int) -> bool:
         n = self.rates.motion_fps
         return (i * n // fps) // n in s.timeline.nodes
 
-    def _reached(self, s: Stream, fps: int, i: int) -> int:
+    def _reached(self, s: LiveStream, fps: int, i: int) -> int:
         """The first frame from ``i`` on that a counting pacer would not have passed yet: not due (music
         before its time + latency), or its node not chosen, or past the stream's end."""
         pos = s.music.position()
@@ -330,7 +330,7 @@ class Pipeline:
         total = s.timeline.n_frames(fps)
         return max(i, j if total is None else min(j, total))
 
-    def _progress(self, s: Stream, fps: int, t: int) -> None:
+    def _progress(self, s: LiveStream, fps: int, t: int) -> None:
         """Pacer ``fps`` needs no node before ``t`` any more: drop those every pacer has passed."""
         if s.progress.get(fps) != t:
             s.progress[fps] = t
@@ -338,7 +338,8 @@ class Pipeline:
                 s.timeline.trim(min(s.progress.values()))
 
     # ------------------------------------------------------------------ status
-    def status(self, s: Stream | None, state: str, t: float, duration_s: float | None = None, detail: str = "") -> None:
+    def status(self, s: LiveStream | None, state: str, t: float, duration_s: float | None = None,
+               detail: str = "") -> None:
         msg = Status(state=state, t=t, sent=time.time(), stream=s.id if s else 0,
                      epoch_t0=s.music.epoch_t0 if s else 0.0, duration_s=duration_s, detail=detail)
         for g in self.groups.values():

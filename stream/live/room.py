@@ -6,9 +6,10 @@ import asyncio
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
+from websockets.frames import CloseCode
 
 from engine.choreography.choreographer import Choreographer
 from engine.choreography.live import warm_up
@@ -18,26 +19,16 @@ from engine.motion.retarget import Rig
 from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
-from ..net.fanout import CLOSE_GOING_AWAY, FanoutStats, Group
+from ..net.fanout import FanoutStats, Group
 from ..net.ingest import IngestGate
-from ..net.urls import DEFAULT_ROOM, check_room_name
-from ..net.web import AUDIO_PATH
+from ..net.urls import audio_path, check_room_name
 from ..timings import percentiles_ms
 from .clock import Clock
 from .engine_thread import EngineThread, timed
 from .pipeline import Pipeline
-from .sources import AudioSink
+from .sources import Source
 
 log = logging.getLogger(__name__)
-
-class Source(Protocol):
-    """What ``Room.play`` accepts (ReplaySource, MicSource); a source with a ``path`` (a replayed file) has
-    that file served at the room's audio path."""
-
-    kind: str
-    overflows: int
-
-    async def run(self, sink: AudioSink) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -47,11 +38,6 @@ class Avatar:
     skeleton: Skeleton
     offsets: np.ndarray  # (J, 3) metres, each joint's offset from its parent
     rig: Rig | None
-
-
-def audio_path(name: str) -> str:
-    """Where a room's replayed file is served: /audio for the default room, /audio/NAME for others."""
-    return AUDIO_PATH if name == DEFAULT_ROOM else f"{AUDIO_PATH}/{name}"
 
 
 class Room:
@@ -65,6 +51,7 @@ class Room:
         self.latency_s = latency_s
         self.on_demand = on_demand  # made by a publisher's first connection, not by the operator
         self.rates = rates
+        self.chor = chor  # owned by the engine thread: only ``engine.run`` calls touch it
         self.engine = EngineThread()
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
@@ -79,8 +66,7 @@ class Room:
     async def start(self, warm: bool = True) -> None:
         """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
         if warm:
-            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.pipeline.dancer.chor, self.rates, 3,
-                                                         self.avatar.rig)
+            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.chor, self.rates, 3, self.avatar.rig)
             log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
         self.pipeline.start()
 
@@ -89,8 +75,7 @@ class Room:
         if self._source_task is not None and not self._source_task.done():
             raise ConfigError(f"room {self.name}: a source is already playing")
         self.source = source
-        path = getattr(source, "path", None)
-        self.audio_file = Path(path) if path is not None else None
+        self.audio_file = source.path
         self._source_task = asyncio.get_running_loop().create_task(source.run(self.pipeline),
                                                                    name=f"source-{self.name}")
         return self._source_task
@@ -126,13 +111,13 @@ class Room:
                 "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},
                 "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
                 "subscribers_closed_stalled": self.stats.closed_stalled,
-                "audio_overflows": int(getattr(self.source or self.gate, "overflows", 0)),
+                "audio_overflows": self.source.overflows if self.source else self.gate.overflows if self.gate else 0,
                 "predicted_mel_frames": p.predicted_frames, "streams": p.streams_started,
                 "samples_repaired": p.repaired(), "engine_failures": p.dancer.failures, "held_nodes": p.dancer.held,
-                "device_failures": int(getattr(self.source, "failures", 0)),
+                "device_failures": self.source.failures if self.source else 0,
                 "publishers": self.gate.publishers_total if self.gate else 0, "on_demand": self.on_demand}
 
-    async def stop(self, code: int = CLOSE_GOING_AWAY, reason: str = "room closed") -> None:
+    async def stop(self, code: int = CloseCode.GOING_AWAY, reason: str = "room closed") -> None:
         """Stop the source and the engine and close this room's subscribers with ``code``; idempotent."""
         if self.closed:
             return

@@ -36,6 +36,27 @@ class AudioSink(Protocol):
     async def end(self, lost: bool = False, detail: str = "") -> None: ...
 
 
+class Source(Protocol):
+    """What a room plays (ReplaySource, MicSource): audio fed to an AudioSink until the source ends."""
+
+    @property
+    def kind(self) -> str: ...  # "replay", "mic"
+
+    @property
+    def path(self) -> Path | None: ...  # the file replayed (served at the room's audio path); None: live input
+
+    @property
+    def loop(self) -> bool: ...  # the file plays over and over as one stream
+
+    @property
+    def overflows(self) -> int: ...  # audio blocks lost on input
+
+    @property
+    def failures(self) -> int: ...  # device opens that failed, and devices that went quiet
+
+    async def run(self, sink: AudioSink) -> None: ...
+
+
 class ReplaySource:
     """A file (decoded block by block as it plays: constant memory) or an in-memory array, fed in blocks at
     real-time pace on ``clock`` (a faster clock replays faster). ``loop`` replays it over and over as one
@@ -69,6 +90,7 @@ class ReplaySource:
         self.block = max(1, int(round(block_s * sr)))
         self.name = name
         self.overflows = 0
+        self.failures = 0  # a file has no device to fail
         self.passes = 0  # passes over the music begun (more than one only with ``loop``)
 
     async def blocks(self) -> AsyncGenerator[np.ndarray, None]:
@@ -165,6 +187,8 @@ class MicSource:
     """
 
     kind = "mic"
+    path: Path | None = None  # a live input: nothing to serve at the room's audio path
+    loop = False
 
     def __init__(self, device: int | str | None = None, sample_rate: int | None = None, channels: int = 1,
                  block_s: float = 0.05, queue_blocks: int = 64, lost_after_s: float = 2.0,

@@ -14,15 +14,14 @@ from urllib.parse import parse_qs
 
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
-from websockets.frames import Frame, Opcode
+from websockets.frames import CloseCode, Frame, Opcode
 from websockets.protocol import State
 
 from engine.wire import POSE_FPS, Message, to_wire
 
-log = logging.getLogger(__name__)
+from .config import SubscriberConfig
 
-CLOSE_STALLED = 1008
-CLOSE_GOING_AWAY = 1001
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -98,7 +97,7 @@ class Subscriber:
         self.queue.append(data)
         self._wake.set()
         if now - max(self._progress_at, self._queued_at) > self.stall_s:
-            self.close(CLOSE_STALLED, "stalled: not reading")
+            self.close(CloseCode.POLICY_VIOLATION, "stalled: not reading")
         return False
 
     def _count(self, is_frame: bool) -> None:
@@ -131,7 +130,7 @@ class Subscriber:
             return
         self.closing = True
         self.queue.clear()
-        if code == CLOSE_STALLED:
+        if code == CloseCode.POLICY_VIOLATION:
             self.stats.closed_stalled += 1
             log.warning("closing stalled subscriber %s (%d frames dropped)", self.ws.remote_address, self.dropped)
         self._close_task = asyncio.get_running_loop().create_task(self.ws.close(code, reason))
@@ -169,12 +168,12 @@ def set_sndbuf(ws: ServerConnection, nbytes: int | None) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, nbytes)
 
 
-async def attend(ws: ServerConnection, group: Group, stats: FanoutStats, queue_frames: int, stall_s: float,
-                 write_limit: int, on_change: Callable[[], Awaitable[None]]) -> None:
-    """Serve one viewer whose hello went out: its Subscriber joins ``group`` until the connection closes
-    (reading it notices the close and enforces the size limit; viewers send nothing we need).
-    ``on_change`` is awaited after it joins and after it left."""
-    sub = Subscriber(ws, group.fps, stats, queue_frames, stall_s, write_limit)
+async def attend(ws: ServerConnection, group: Group, stats: FanoutStats, cfg: SubscriberConfig,
+                 on_change: Callable[[], Awaitable[None]]) -> None:
+    """Serve one subscriber whose hello went out: its Subscriber joins ``group`` until the connection closes
+    (reading it notices the close and enforces the size limit; subscribers send nothing we need), with the
+    queue, stall rule and write limit of ``cfg``. ``on_change`` is awaited after it joins and after it left."""
+    sub = Subscriber(ws, group.fps, stats, cfg.queue_frames, cfg.stall_s, cfg.write_limit)
     sub.start()
     group.subs.add(sub)
     stats.subscribers_total += 1

@@ -7,6 +7,7 @@ import logging
 
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 
 from engine.choreography.hops import check_format
 from engine.errors import InputError
@@ -15,10 +16,6 @@ from engine.wire import AudioBlock, AudioEnd, AudioFormat, Status, WireError, fr
 from ..live.sources import AudioSink
 
 log = logging.getLogger(__name__)
-
-
-CLOSE_BUSY = 1013
-CLOSE_PROTOCOL = 1002
 
 
 class IngestGate:
@@ -39,7 +36,7 @@ class IngestGate:
 
     async def handle(self, ws: ServerConnection) -> None:
         if self.publisher is not None:
-            await ws.close(CLOSE_BUSY, "another publisher is connected")
+            await ws.close(CloseCode.TRY_AGAIN_LATER, "another publisher is connected")
             return
         self.publisher = ws
         self.publishers_total += 1
@@ -56,13 +53,13 @@ class IngestGate:
                 raise WireError(f"the first message must be a format header, got {fmt.TYPE}")
         except (TimeoutError, WireError, ConnectionClosed) as exc:
             log.warning("publisher %s rejected: %s", ws.remote_address, exc or "no format header in time")
-            await ws.close(CLOSE_PROTOCOL, str(exc)[:120] or "no format header")
+            await ws.close(CloseCode.PROTOCOL_ERROR, str(exc)[:120] or "no format header")
             return
         try:
             check_format(fmt.sample_rate, fmt.channels, f"publisher {fmt.name or ws.remote_address}")
         except InputError as exc:
             log.warning("publisher %s rejected: %s", ws.remote_address, exc)
-            await ws.close(CLOSE_PROTOCOL, str(exc)[:120])
+            await ws.close(CloseCode.PROTOCOL_ERROR, str(exc)[:120])
             return
         sid = await self.sink.begin(self.kind, fmt.sample_rate, fmt.channels, fmt.name, fmt.duration_s)
         lost, detail = True, "publisher disconnected"
@@ -79,10 +76,10 @@ class IngestGate:
                     raise WireError(f"unexpected {msg.TYPE} message from a publisher")
         except WireError as exc:
             detail = f"bad message: {exc}"
-            await ws.close(CLOSE_PROTOCOL, str(exc)[:120])
+            await ws.close(CloseCode.PROTOCOL_ERROR, str(exc)[:120])
         except ConnectionClosed:
             pass
         finally:
             await asyncio.shield(self.sink.end(lost=lost, detail=detail))
         if not lost:
-            await ws.close(1000, "stream ended")
+            await ws.close(CloseCode.NORMAL_CLOSURE, "stream ended")

@@ -1,27 +1,35 @@
-"""The Prometheus text of /metrics, rendered from the server's /healthz figures."""
+"""The Prometheus text of /metrics (the server's and the relay's), rendered from their /healthz figures."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 
-def render_metrics(h: dict[str, Any], by_fps: dict[str, int]) -> str:
+def _metric(name: str, kind: str, help_: str | None, samples: Iterable[tuple[str, Any]]) -> list[str]:
+    """One metric: its HELP line (unless None) and TYPE line, then ``name{labels} value`` for each sample."""
+    head = [f"# HELP {name} {help_}"] if help_ is not None else []
+    return head + [f"# TYPE {name} {kind}"] + [f"{name}{labels} {value}" for labels, value in samples]
+
+
+def _quantiles(name: str, help_: str, ms: dict[str, float | None]) -> list[str]:
+    """A summary in seconds from recent timings (``percentiles_ms``): its p50 and p99, NaN before any."""
+    samples = []
+    for q, key in (("0.5", "p50_ms"), ("0.99", "p99_ms")):
+        v = ms[key]
+        samples.append((f'{{quantile="{q}"}}', "NaN" if v is None else v / 1000.0))
+    return _metric(name, "summary", help_, samples)
+
+
+def server_text(h: dict[str, Any], by_fps: dict[str, int]) -> str:
     """``h``: ``ChoreoServer.health()``; ``by_fps``: subscribers per frame rate over all rooms."""
-    q = h["hop_compute_ms"]
-    lines = [
-        "# HELP choreograph_up 1 while the server accepts connections.", "# TYPE choreograph_up gauge",
-        f"choreograph_up {1 if h['state'] in ('waiting', 'streaming') else 0}",
-        "# HELP choreograph_streaming 1 while a stream is being danced.", "# TYPE choreograph_streaming gauge",
-        f"choreograph_streaming {1 if h['state'] == 'streaming' else 0}",
-        "# HELP choreograph_music_time_seconds Music time of the current stream.",
-        "# TYPE choreograph_music_time_seconds gauge", f"choreograph_music_time_seconds {h['music_time_s']}",
-        "# HELP choreograph_hop_compute_seconds Engine time per hop (recent hops).",
-        "# TYPE choreograph_hop_compute_seconds summary",
-    ]
-    for name, key in (("0.5", "p50_ms"), ("0.99", "p99_ms")):
-        v = q[key]
-        lines.append(f'choreograph_hop_compute_seconds{{quantile="{name}"}} '
-                     f"{'NaN' if v is None else v / 1000.0}")
+    lines = _metric("choreograph_up", "gauge", "1 while the server accepts connections.",
+                    [("", 1 if h["state"] in ("waiting", "streaming") else 0)])
+    lines += _metric("choreograph_streaming", "gauge", "1 while a stream is being danced.",
+                     [("", 1 if h["state"] == "streaming" else 0)])
+    lines += _metric("choreograph_music_time_seconds", "gauge", "Music time of the current stream.",
+                     [("", h["music_time_s"])])
+    lines += _quantiles("choreograph_hop_compute_seconds", "Engine time per hop (recent hops).", h["hop_compute_ms"])
     lines.append(f"choreograph_hop_compute_seconds_count {h['hops']}")
     counters = (("hops_total", "hops", "Hops the engine processed."),
                 ("frames_sent_total", "frames_sent", "Pose frames written to subscribers."),
@@ -36,26 +44,41 @@ def render_metrics(h: dict[str, Any], by_fps: dict[str, int]) -> str:
                 ("held_nodes_total", "held_nodes", "Seconds streamed as a held pose after a failure."),
                 ("device_failures_total", "device_failures", "Audio device opens that failed or went quiet."))
     for name, key, help_ in counters:
-        lines += [f"# HELP choreograph_{name} {help_}", f"# TYPE choreograph_{name} counter",
-                  f"choreograph_{name} {h[key]}"]
-    lines += ["# HELP choreograph_subscribers Connected pose subscribers.", "# TYPE choreograph_subscribers gauge"]
-    lines += [f'choreograph_subscribers{{fps="{f}"}} {n}' for f, n in by_fps.items()]
-    lines += ["# HELP choreograph_room_subscribers Connected pose subscribers of each room.",
-              "# TYPE choreograph_room_subscribers gauge"]
-    lines += [f'choreograph_room_subscribers{{room="{r}",fps="{f}"}} {n}'
-              for r, rh in h["rooms"].items() for f, n in rh["subscribers_by_fps"].items()]
-    lines += ["# HELP choreograph_room_music_time_seconds Music time of each room's stream.",
-              "# TYPE choreograph_room_music_time_seconds gauge"]
-    lines += [f'choreograph_room_music_time_seconds{{room="{r}"}} {rh["music_time_s"]}'
-              for r, rh in h["rooms"].items()]
-    lines += ["# HELP choreograph_refused_total Connections refused, by reason.",
-              "# TYPE choreograph_refused_total counter"]
-    lines += [f'choreograph_refused_total{{reason="{k}"}} {v}' for k, v in h["refused"].items()]
+        lines += _metric(f"choreograph_{name}", "counter", help_, [("", h[key])])
+    lines += _metric("choreograph_subscribers", "gauge", "Connected pose subscribers.",
+                     [(f'{{fps="{f}"}}', n) for f, n in by_fps.items()])
+    lines += _metric("choreograph_room_subscribers", "gauge", "Connected pose subscribers of each room.",
+                     [(f'{{room="{r}",fps="{f}"}}', n)
+                      for r, rh in h["rooms"].items() for f, n in rh["subscribers_by_fps"].items()])
+    lines += _metric("choreograph_room_music_time_seconds", "gauge", "Music time of each room's stream.",
+                     [(f'{{room="{r}"}}', rh["music_time_s"]) for r, rh in h["rooms"].items()])
+    lines += _metric("choreograph_refused_total", "counter", "Connections refused, by reason.",
+                     [(f'{{reason="{k}"}}', v) for k, v in h["refused"].items()])
     b = h.get("broker")
     if isinstance(b, dict):
-        lines += ["# HELP choreograph_broker_connected 1 while the broker link is up.",
-                  "# TYPE choreograph_broker_connected gauge", f"choreograph_broker_connected {int(b['connected'])}"]
+        lines += _metric("choreograph_broker_connected", "gauge", "1 while the broker link is up.",
+                         [("", int(b["connected"]))])
         for key in ("published", "dropped_outbox", "dropped_disconnected", "reconnects"):
             if isinstance(b.get(key), int):
-                lines += [f"# TYPE choreograph_broker_{key}_total counter", f"choreograph_broker_{key}_total {b[key]}"]
+                lines += _metric(f"choreograph_broker_{key}_total", "counter", None, [("", b[key])])
+    return "\n".join(lines) + "\n"
+
+
+def relay_text(h: dict[str, Any]) -> str:
+    """``h``: ``Relay.health()``."""
+    lines = _metric("choreograph_relay_up", "gauge", "1 while the relay accepts viewers.",
+                    [("", 1 if h["state"] == "running" else 0)])
+    lines += _metric("choreograph_relay_broker_connected", "gauge", "1 while connected to the broker.",
+                     [("", 1 if h["broker"]["connected"] else 0)])
+    lines += _metric("choreograph_relay_viewers", "gauge", "Connected viewers.",
+                     [(f'{{room="{f["room"]}",fps="{f["fps"]}"}}', f["viewers"]) for f in h["feeds"]])
+    lines += _quantiles("choreograph_relay_broker_hop_seconds", "Engine publish to relay offer (recent frames).",
+                        h["broker_hop_ms"])
+    counters = (("frames_sent_total", h["frames_sent"], "Pose frames written to viewers."),
+                ("frames_dropped_total", h["frames_dropped"], "Pose frames a slow viewer missed."),
+                ("viewers_closed_stalled_total", h["subscribers_closed_stalled"], "Viewers closed stalled."),
+                ("frames_skipped_behind_total", h["frames_skipped_behind"], "Poses skipped: relay behind."),
+                ("broker_reconnects_total", h["broker"]["reconnects"], "Reconnections to the broker."))
+    for name, v, help_ in counters:
+        lines += _metric(f"choreograph_relay_{name}", "counter", help_, [("", v)])
     return "\n".join(lines) + "\n"

@@ -1,4 +1,4 @@
-"""`choreograph send-audio`: a publisher for a server's /ingest (a file replayed at real-time pace, or a mic)."""
+"""A publisher for a server's /ingest: the AudioSink that `choreograph send-audio` feeds (one connection per stream)."""
 
 from __future__ import annotations
 

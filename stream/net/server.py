@@ -8,13 +8,13 @@ import logging
 import time
 from collections.abc import Callable
 from http import HTTPStatus
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from engine.choreography.choreographer import EngineConfig
@@ -24,18 +24,16 @@ from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
 from ..live.clock import Clock
-from ..live.engine_thread import EngineThread
-from ..live.pipeline import Pipeline
-from ..live.room import DEFAULT_ROOM, Avatar, Room, Source, check_room_name
+from ..live.room import Avatar, Room
+from ..live.sources import Source
 from ..storage.loader import Loaded
-from .fanout import CLOSE_GOING_AWAY, Group, attend, query_fps, set_sndbuf
-from .ingest import CLOSE_BUSY as CLOSE_TRY_LATER
-from .ingest import IngestGate
-from .prometheus import render_metrics
+from .config import ServerConfig
+from .fanout import attend, query_fps, set_sndbuf
+from .prometheus import server_text
 from .security import OriginPolicy, install_redaction, refusal
-from .serverconfig import ServerConfig
 from .starting import LISTEN_BACKLOG, EarlyListener
-from .web import AUDIO_PATH, StaticFiles, audio_response, text_response
+from .urls import AUDIO_PATH, DEFAULT_ROOM, address, check_room_name, room_path
+from .web import StaticFiles, audio_response, text_response
 
 log = logging.getLogger(__name__)
 
@@ -105,35 +103,6 @@ class ChoreoServer:
                     self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
                     on_demand, self.cfg.lead_s)
 
-    # the default room's parts, by their old names
-    @property
-    def pipeline(self) -> Pipeline:
-        return self.default.pipeline
-
-    @property
-    def groups(self) -> dict[int, Group]:
-        return self.default.groups
-
-    @property
-    def gate(self) -> IngestGate | None:
-        return self.default.gate
-
-    @property
-    def source(self) -> Source | None:
-        return self.default.source
-
-    @property
-    def audio_file(self) -> Path | None:
-        return self.default.audio_file
-
-    @property
-    def engine(self) -> EngineThread:
-        return self.default.engine
-
-    @property
-    def warm_up_s(self) -> float:
-        return self.default.warm_up_s
-
     def hello(self, fps: int, room: str = DEFAULT_ROOM) -> Hello:
         return self.rooms[room].hello(fps)
 
@@ -170,9 +139,7 @@ class ChoreoServer:
         return self._port
 
     def url(self, path: str = "/poses") -> str:
-        host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
-        scheme = "ws" if path.split("?")[0].split("/")[1] in ("poses", "ingest") else "http"
-        return f"{scheme}://{host}:{self.port}{path}"
+        return address(self.cfg.host, self.port, path)
 
     def play(self, source: Source, room: str = DEFAULT_ROOM) -> asyncio.Task[None]:
         """Start feeding ``source`` into ``room`` (one at a time per room); the task ends when the source does."""
@@ -215,7 +182,7 @@ class ChoreoServer:
         if room is None:
             raise ConfigError(f"no room {name}")
         self._announce(room, False)
-        await room.stop(CLOSE_GOING_AWAY, "room closed")
+        await room.stop(CloseCode.GOING_AWAY, "room closed")
         await self._notify_subscribers()
         log.info("room %s stopped", name)
 
@@ -238,18 +205,16 @@ class ChoreoServer:
         await asyncio.gather(*self._room_tasks, return_exceptions=True)
         for room in list(self.rooms.values()):
             self._announce(room, False)
-            await room.stop(CLOSE_GOING_AWAY, "server shutting down")
+            await room.stop(CloseCode.GOING_AWAY, "server shutting down")
         if self._server is not None:
-            self._server.close(close_connections=True, code=CLOSE_GOING_AWAY, reason="server shutting down")
+            self._server.close(close_connections=True, code=CloseCode.GOING_AWAY, reason="server shutting down")
             await self._server.wait_closed()
         self.stopped.set()
 
     # ------------------------------------------------------------------ HTTP
     def _http(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
-        parts = url.path.split("/")
-        head = parts[1] if len(parts) > 1 else ""
-        name = parts[2] if len(parts) == 3 else (DEFAULT_ROOM if len(parts) == 2 else None)
+        head, name = room_path(url.path)
         if head in ("poses", "ingest", "audio") and name is None:
             return text_response(HTTPStatus.NOT_FOUND, f"use /{head} or /{head}/ROOM\n")
         if head == "audio":
@@ -307,10 +272,10 @@ class ChoreoServer:
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
         url = urlsplit(ws.request.path)
-        parts = url.path.split("/")
-        name = parts[2] if len(parts) == 3 else DEFAULT_ROOM
+        head, name = room_path(url.path)
+        assert name is not None  # _http lets only /poses[/ROOM] and /ingest[/ROOM] through
         room = self.rooms.get(name)
-        if parts[1] == "ingest":
+        if head == "ingest":
             if room is None:
                 room = await self._room_on_demand(ws, name)
                 if room is None:
@@ -319,7 +284,7 @@ class ChoreoServer:
                 await room.gate.handle(ws)
                 if room.on_demand and not room.closed and room.gate.publisher is None:
                     self._track(self._retire_when_idle(room))
-        elif parts[1] == "poses" and room is not None:
+        elif head == "poses" and room is not None:
             await self._subscribe(ws, room, query_fps(url.query) or 20)
 
     def _track(self, coro: Any) -> asyncio.Task[Any]:
@@ -344,7 +309,7 @@ class ChoreoServer:
         try:
             return await asyncio.shield(task)
         except ConfigError as exc:
-            await ws.close(CLOSE_TRY_LATER, str(exc)[:120])
+            await ws.close(CloseCode.TRY_AGAIN_LATER, str(exc)[:120])
             return None
 
     async def _subscribe(self, ws: ServerConnection, room: Room, fps: int) -> None:
@@ -353,8 +318,7 @@ class ChoreoServer:
             await ws.send(room.hello(fps).to_wire())
         except ConnectionClosed:
             return
-        await attend(ws, room.groups[fps], room.stats, self.cfg.queue_frames, self.cfg.stall_s, self.cfg.write_limit,
-                     self._notify_subscribers)
+        await attend(ws, room.groups[fps], room.stats, self.cfg, self._notify_subscribers)
 
     async def _notify_subscribers(self) -> None:
         async with self._subs_changed:
@@ -370,9 +334,6 @@ class ChoreoServer:
     def n_subscribers(self) -> int:
         return sum(r.n_subscribers for r in self.rooms.values())
 
-    def overflows(self) -> int:
-        return int(getattr(self.source, "overflows", 0))
-
     def health(self) -> dict[str, Any]:
         """The default room's state at the top level (as before rooms), totals over rooms, and each room."""
         d = self.default.health()
@@ -380,14 +341,14 @@ class ChoreoServer:
         state = self.state if self.state in ("starting", "stopping") else d["state"]
         totals = {k: sum(r[k] for r in rooms.values())
                   for k in ("subscribers", "frames_sent", "frames_dropped", "subscribers_closed_stalled")}
-        audio = self.audio_file
+        audio, source = self.default.audio_file, self.default.source
         return {**d, **totals, "state": state, "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
                 "audio": None if audio is None else {
                     "path": AUDIO_PATH, "name": audio.name, "speed": self.clock.rate,
-                    "loop": bool(getattr(self.source, "loop", False))},
+                    "loop": source is not None and source.loop},
                 "refused": dict(self.refused), "rooms": rooms, **{k: f() for k, f in self.health_extras.items()},
                 "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:
         by_fps = {str(f): sum(len(r.groups[f].subs) for r in self.rooms.values()) for f in POSE_FPS}
-        return render_metrics(self.health(), by_fps)
+        return server_text(self.health(), by_fps)

@@ -25,7 +25,8 @@ from engine.motion.retarget import BONE_NAMES, forward_kinematics, solve_rotatio
 from engine.wire import Hello
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer
 
 RATE = 20.0
 SECONDS = 4.0
@@ -91,7 +92,7 @@ async def test_missed_frames_are_counted_and_the_client_reconnects(server_loaded
         sub = subscribe(server.url("/poses"), 60, backoff_s=(0.01, 0.05))
         got: list[Frame] = []
         reconnected = asyncio.Event()
-        group = server.groups[60]
+        group = server.default.groups[60]
         gone: list[int] = []  # seq of every frame the group published while we were disconnected
         three_gone = asyncio.Event()
 

@@ -29,7 +29,8 @@ from engine.choreography.choreographer import EngineConfig
 from engine.motion.retarget import BONE_NAMES, BONE_PARENTS
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer
 from stream.storage.paths import WEB_DIST
 
 pytestmark = pytest.mark.slow

@@ -35,8 +35,9 @@ from clients.subscribe import Frame, Subscription
 from engine.errors import ConfigError
 from engine.wire import Hello, Pose, Status, WireError, from_wire
 from stream.broker.link import BrokerLink, attach_broker, connect_broker, hello_store
-from stream.broker.relay import Relay, RelayConfig
+from stream.broker.relay import Relay
 from stream.broker.subjects import BrokerAddress, HelloRecord, frames_filter, message_kind, pose_sent
+from stream.net.config import RelayConfig
 from stream.net.fanout import Group
 
 pytestmark = pytest.mark.slow
@@ -584,7 +585,7 @@ async def test_relay_http_answers(broker: str, timeout: float):
         async with connect(r.url("/poses?fps=20"), compression=None) as ws:
             hello = from_wire(await asyncio.wait_for(ws.recv(), timeout))
             assert isinstance(hello, Hello) and hello.fps == 20
-            await asyncio.wait_for(r.wait_for(lambda rl: rl.n_viewers == 1), timeout)
+            await asyncio.wait_for(r.wait_for(lambda rl: rl.n_subscribers == 1), timeout)
             server.rooms["default"].groups[20].publish(pose(0))
             got = from_wire(await asyncio.wait_for(ws.recv(), timeout))
             assert isinstance(got, Pose) and got.seq == 0

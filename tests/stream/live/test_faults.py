@@ -31,7 +31,8 @@ from engine.motion.retarget import Retargeter
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import MicSource, ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig, library_rig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer, library_rig
 
 REPO = Path(__file__).resolve().parents[3]
 SR = 24_000
@@ -196,7 +197,7 @@ async def test_the_server_loses_no_second_when_a_step_or_a_whole_hop_fails(serve
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
         server.play(ReplaySource(server_song, clock))
         msgs = await asyncio.wait_for(client, 3 * timeout)
-        dancer = server.pipeline.dancer
+        dancer = server.default.pipeline.dancer
     finally:
         await server.stop()
     ps = [m for m in msgs if isinstance(m, Pose)]

@@ -17,7 +17,8 @@ from engine.choreography.live import LiveDancer
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer
 from stream.net.starting import EarlyListener, bind_socket
 
 pytestmark = pytest.mark.slow
@@ -128,7 +129,7 @@ async def test_a_pacer_without_subscribers_sleeps_and_a_late_viewer_gets_the_fra
 
 async def _until_node(server: ChoreoServer, t: int) -> None:
     """Wait until the default room's stream has its node for second t (woken by the timeline's changes)."""
-    p = server.pipeline
+    p = server.default.pipeline
     while p.playing is None:
         await asyncio.sleep(0.01)  # the engine task takes the stream's start from its queue
     tl = p.playing.timeline

@@ -23,8 +23,9 @@ from engine.choreography.choreographer import EngineConfig
 from engine.wire import PROTOCOL_VERSION, AudioBlock, AudioEnd, AudioFormat, Hello, Message, Pose, Status, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
+from stream.net.config import ServerConfig
 from stream.net.publisher import WebSocketSink
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.server import ChoreoServer
 
 pytestmark = pytest.mark.slow
 RATE = 20.0  # the clock runs 20x faster than real time
@@ -273,7 +274,7 @@ async def test_ingest_junk_closes_the_publisher_and_ends_the_stream_as_lost(serv
                 for m in msgs:
                     await ws.send(m)
                 assert await closed_code(ws, timeout) == code, case
-        assert server.pipeline.streams_started == 0 and not watcher.statuses()
+        assert server.default.pipeline.streams_started == 0 and not watcher.statuses()
         for i, (case, (junk, code)) in enumerate(AFTER_HEADER.items()):
             async with connect(server.url("/ingest"), compression=None) as ws:
                 await ws.send(FORMAT)
@@ -311,7 +312,7 @@ async def test_clients_that_never_read_are_closed_1008_and_the_others_miss_nothi
             sock.connect(("127.0.0.1", server.port))
             stalled.append(await connect(server.url(f"/poses?fps={fps}"), sock=sock, max_queue=1, compression=None))
         await wait_subscribers(server, lambda n: n == 4, timeout)
-        closes, changed = closes_observed([s for g in server.groups.values() for s in g.subs])
+        closes, changed = closes_observed([s for g in server.default.groups.values() for s in g.subs])
         live = [await Watcher(server.url(f"/poses?fps={f}")).start(timeout) for f in (20, 60)]
         await wait_subscribers(server, lambda n: n == 6, timeout)
         server.play(ReplaySource(server_song, server.clock, loop=True))
@@ -460,7 +461,7 @@ async def test_a_publisher_that_vanishes_while_the_engine_is_busy_still_ends_its
     async with running(server_loaded, ingest=True, hop_queue=2) as server:
         watcher = await Watcher(server.url("/poses?fps=20")).start(timeout)
         hold = threading.Event()
-        held = asyncio.create_task(server.engine.run(hold.wait))
+        held = asyncio.create_task(server.default.engine.run(hold.wait))
         try:
             first = WebSocketSink(server.url("/ingest"))
             await first.begin("first", SR, 1)
@@ -469,8 +470,8 @@ async def test_a_publisher_that_vanishes_while_the_engine_is_busy_still_ends_its
             await second.send(FORMAT)
             await asyncio.wait_for(await second.ping(), timeout)  # the server has the header (begin waits)
             reset(second)
-            assert server.gate is not None and server.gate.publisher is not None
-            await asyncio.wait_for(server.gate.publisher.wait_closed(), timeout)  # the server saw the reset
+            assert server.default.gate is not None and server.default.gate.publisher is not None
+            await asyncio.wait_for(server.default.gate.publisher.wait_closed(), timeout)  # the server saw the reset
         finally:
             hold.set()
             await held
@@ -478,7 +479,7 @@ async def test_a_publisher_that_vanishes_while_the_engine_is_busy_still_ends_its
         await watcher.wait(lambda: len(watcher.statuses("lost")) == 1, timeout)
         await watcher.stop()
         await settle(server, timeout)
-        assert server.pipeline.current is None and server.health()["state"] == "waiting"
+        assert server.default.pipeline.current is None and server.health()["state"] == "waiting"
     assert [s.state for s in watcher.statuses()] == ["started", "ended", "started", "lost"]
 
 

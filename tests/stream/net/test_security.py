@@ -16,9 +16,9 @@ from engine.errors import ConfigError
 from engine.wire import Hello, Status, from_wire
 from stream.cli.main import main
 from stream.live.clock import Clock
+from stream.net.config import ServerConfig
 from stream.net.publisher import WebSocketSink
 from stream.net.security import OriginPolicy, is_loopback, redact
-from stream.net.server import ServerConfig
 
 TOKEN = secrets.token_urlsafe(24)
 SUB_TOKEN = secrets.token_urlsafe(24)

@@ -24,8 +24,9 @@ from engine.wire import Hello, Message, Pose, Status, from_wire
 from stream.cli.dance import choreograph_audio
 from stream.live.clock import Clock
 from stream.live.sources import MicSource, ReplaySource
+from stream.net.config import ServerConfig
 from stream.net.publisher import WebSocketSink
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.server import ChoreoServer
 
 pytestmark = pytest.mark.slow
 RATE = 20.0  # the test clock runs 20x faster than real time
@@ -261,7 +262,7 @@ async def test_ingest_end_to_end(server_loaded, server_song, offline, timeout):
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1013
         await asyncio.wait_for(publisher, 3 * timeout)
         msgs = await asyncio.wait_for(client, 3 * timeout)
-        assert server.gate is not None and server.gate.publishers_total == 1
+        assert server.default.gate is not None and server.default.gate.publishers_total == 1
     ps = check_stream(msgs, 20, server_song.shape[0] / 24_000, FULL_LATENCY_S, RATE, fed_from)
     assert np.array_equal(np.stack([p.positions for p in ps]), offline.world)
 

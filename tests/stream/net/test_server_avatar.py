@@ -16,7 +16,8 @@ from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics,
 from engine.wire import Hello, Pose, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer
 from stream.net.web import StaticFiles, safe_relative
 
 RATE = 20.0

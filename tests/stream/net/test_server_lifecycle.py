@@ -20,7 +20,8 @@ from engine.choreography.choreographer import EngineConfig
 from engine.wire import Hello, Pose, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
-from stream.net.server import ChoreoServer, ServerConfig
+from stream.net.config import ServerConfig
+from stream.net.server import ChoreoServer
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[3]
@@ -43,7 +44,7 @@ async def test_a_stalled_subscriber_is_dropped_and_never_slows_a_live_one(server
         sock.connect(("127.0.0.1", server.port))
         stalled = await connect(server.url("/poses?fps=60"), sock=sock, max_queue=1, compression=None)
         await asyncio.wait_for(server.wait_subscribers(1), timeout)
-        codes, dropped = closes_observed(list(server.groups[60].subs))
+        codes, dropped = closes_observed(list(server.default.groups[60].subs))
         live: list = []
 
         async def live_client() -> None:

@@ -431,7 +431,8 @@ async def test_a_nasty_file_and_minutes_of_silence_through_a_real_server(server_
     """8 kHz, 3 channels, NaN/Inf bursts, clipping; then 60 s of silence, music, 30 s of DC offset, music
     (with the same offset):
     every frame finite, the status silent/playing at the right seconds, and the server serves on."""
-    from stream.net.server import ChoreoServer, ServerConfig
+    from stream.net.config import ServerConfig
+    from stream.net.server import ChoreoServer
 
     rate, ch = 8_000, 3
     fade = 0.5 - 0.5 * np.cos(np.pi * np.arange(400) / 400)  # 50 ms: a hard edge rings through the resampler
@@ -480,7 +481,8 @@ async def test_the_bundled_song_replayed_from_its_file_is_exactly_choreograph_da
     """The block decoder feeds the server the samples `choreograph dance` decodes: at full latency the stream
     replayed from the file (never loaded whole) is the offline dance, bit for bit."""
     from stream.cli.dance import choreograph_file
-    from stream.net.server import ChoreoServer, ServerConfig
+    from stream.net.config import ServerConfig
+    from stream.net.server import ChoreoServer
 
     cfg = EngineConfig(k=64)
     offline = choreograph_file(server_loaded, BUNDLED_SONG, cfg, progress=False)
