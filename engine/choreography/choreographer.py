@@ -14,7 +14,7 @@ from ..models.bundle import ModelBundle
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
 from .clipindex import ClipIndex
-from .dtw import subsequence_dtw_batch
+from .dtw import warp_batch
 
 __all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
 
@@ -229,7 +229,7 @@ class Choreographer:
                 q, _ = tempo_target(self.models.music_density(mel[None])[0], target, dist, self.cfg)
             else:
                 q = np.asarray(target, np.float64)
-            _, _, _, pos = subsequence_dtw_batch(q, ix.density[clips])
+            _, _, _, pos = warp_batch(q, ix.density[clips], self.cfg)
         return Segment(t, clips, pos, ix.style[clips])
 
     def _frames(self, seg: Segment, k: np.ndarray, frames: np.ndarray) -> np.ndarray:
