@@ -38,15 +38,15 @@ from typing import Any
 import librosa
 import numpy as np
 
-import engine.choreographer as choreographer_mod
-from engine.choreographer import EngineConfig, Node
-from engine.dance import n_output_frames
-from engine.dtw import density_peaks, warp_batch
-from engine.features import LogMel, motion_beats
+import engine.choreography.choreographer as choreographer_mod
+from engine.choreography.choreographer import EngineConfig, Node
+from engine.choreography.dance import n_output_frames
+from engine.choreography.dtw import density_peaks, warp_batch
 from engine.models.warper import beat_curve
-from engine.music import MelWindows, MusicTracker
-from stream.audio_io import load_audio
-from stream.loader import Loaded, load_all
+from engine.music.features import LogMel, motion_beats
+from engine.music.streaming import MelWindows, MusicTracker
+from stream.storage.audio_io import load_audio
+from stream.storage.loader import Loaded, load_all
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SONGS = {

@@ -12,7 +12,7 @@ in samples), frames lost per subscriber (seq gaps and missing frame indices) and
 (``"event": "report"``) sums it up: RSS growth after the warm-up (target < 20 MB), the largest graph against
 4K (K: clips per step), the largest drift, frames lost, wall time. Progress goes to stderr.
 
-``run_soak`` is the whole soak as a coroutine; tests/stream/test_soak.py runs it for a few minutes of music.
+``run_soak`` is the whole soak as a coroutine; tests/stream/live/test_soak.py runs it for a few minutes of music.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from engine.choreographer import Choreographer, EngineConfig, Node  # noqa: E402
-from engine.dance import n_output_frames  # noqa: E402
+from engine.choreography.choreographer import Choreographer, EngineConfig, Node  # noqa: E402
+from engine.choreography.dance import n_output_frames  # noqa: E402
 from engine.wire import Pose, Status, from_wire  # noqa: E402
 
 SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
@@ -72,7 +72,10 @@ class LoopSource:
     announces its length (so every subscriber gets exactly round(D * fps) frames) and counts what it fed."""
 
     kind = "replay"
+    path = None  # nothing to serve at the room's audio path
+    loop = False
     overflows = 0
+    failures = 0
 
     def __init__(self, song: np.ndarray, total: int, sample_rate: int, block: int) -> None:
         self.song = np.asarray(song, np.float32).reshape(-1)
@@ -169,21 +172,22 @@ class Counter:
 async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | None = None) -> dict[str, Any]:
     """Dance ``cfg.minutes`` of ``song`` (looped; mono at the engine rate) through a real ChoreoServer; returns
     the report (``emit`` gets each sample row as it is taken, and the report)."""
-    from stream.clock import Clock
-    from stream.server import ChoreoServer, ServerConfig
+    from stream.live.clock import Clock
+    from stream.net.config import ServerConfig
+    from stream.net.server import ChoreoServer
 
     sr = loaded.library.rates.sample_rate
     total = int(round(cfg.minutes * 60 * sr))
     server = ChoreoServer(loaded, cfg.engine, ServerConfig(port=0, latency_s=cfg.latency_s), Clock(1.0))
     await server.start()
-    probe = GraphProbe(server.pipeline.dancer.chor)
+    probe = GraphProbe(server.default.chor)
     source = LoopSource(song, total, sr, max(1, int(round(cfg.block_s * sr))))
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     next_at = [cfg.sample_every_s]
 
     def sample(music_s: float, event: str = "sample") -> dict[str, Any]:
-        p = server.pipeline
+        p = server.default.pipeline
         s = p.current or p.playing
         drift = 0
         if s is not None and p.current is s:  # still being fed: what the server counted vs what was fed
@@ -213,7 +217,7 @@ async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | 
         end = subs[0].final
         duration = end.duration_s if end is not None and end.duration_s is not None else float("nan")
         sample(duration, "final")
-        dancer = server.pipeline.dancer
+        dancer = server.default.pipeline.dancer
         end_drift = max(abs(round(duration * sr) - source.fed), abs(dancer.samples - source.fed),
                         abs(source.fed - total))
         expected = {c.fps: n_output_frames(duration, c.fps) for c in subs}
@@ -266,8 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=EngineConfig().k, help=f"clips per step (default {EngineConfig().k})")
     ap.add_argument("--latency", type=float, default=0.0, help="the server's latency in seconds (default 0: live)")
     args = ap.parse_args(argv)
-    from stream.audio_io import load_audio
-    from stream.loader import load_all
+    from stream.storage.audio_io import load_audio
+    from stream.storage.loader import load_all
 
     song = args.song or (SONG if SONG.is_file() else BUNDLED_SONG)
     loaded = load_all(args.library, args.models)
