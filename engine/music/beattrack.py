@@ -10,8 +10,9 @@ from numba import njit
 
 from ..config import RATES, Rates
 from ..errors import ConfigError
+from ..models.warper import beat_curve
 
-__all__ = ["BeatCue", "BeatTrackConfig", "BeatTracker", "beat_bumps", "window_beats", "window_cue"]
+__all__ = ["BeatCue", "BeatTrackConfig", "BeatTracker", "window_beats", "window_cue"]
 
 
 @dataclass(frozen=True)
@@ -311,21 +312,13 @@ class BeatTracker:
         return out[(out >= start) & (out < end)]
 
 
-def beat_bumps(beats_frames: np.ndarray, n: int, sigma: float = 3.0) -> np.ndarray:
-    """(n,) sum of unit Gaussian bumps (``sigma`` frames) at fractional frame positions: the convention of
-    T_m's density (``engine.models.warper.beat_curve``), here for the tracked beats."""
-    f = np.arange(n, dtype=np.float64)[:, None]
-    b = np.asarray(beats_frames, np.float64)[None, :]
-    return np.exp(-0.5 * ((f - b) / sigma) ** 2).sum(axis=1) if b.size else np.zeros(n)
-
-
 @dataclass(frozen=True)
 class BeatCue:
     """What the tracker says about one 4-s window: the beats (absolute mel frames, those not yet heard
     carried on at the tracked period), their bump curve at the motion rate and the tracker's confidence."""
 
     beats: np.ndarray  # (b,) float64 absolute mel frames within the window
-    bumps: np.ndarray  # (window_frames,) float64: unit Gaussian bumps (sigma 3 motion frames) at the beats
+    bumps: np.ndarray  # (window_frames,) float64: unit Gaussian bumps (sigma 3 motion frames) at the beats (beat_curve)
     confidence: float  # in [0, 1]
     period: float  # beat period, mel frames
 
@@ -355,5 +348,5 @@ def window_cue(tracker: BeatTracker, t: int, rates: Rates = RATES, total: int | 
     """The ``BeatCue`` of the window m^t (mel frames [60 t, 60 t + 240)), from what ``tracker`` has heard."""
     start = t * rates.hop_seconds * rates.mel_fps
     beats = window_beats(tracker, start, start + rates.window_mel, total)
-    bumps = beat_bumps((beats - start) / rates.mel_per_motion, rates.window_frames)
+    bumps = beat_curve((beats - start) / rates.mel_per_motion, rates.window_frames)
     return BeatCue(beats, bumps, tracker.confidence, tracker.period)

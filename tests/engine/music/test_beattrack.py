@@ -10,7 +10,7 @@ from engine.choreography.choreographer import EngineConfig, tempo_target
 from engine.config import RATES
 from engine.errors import ConfigError
 from engine.models.warper import beat_curve
-from engine.music.beattrack import BeatCue, BeatTrackConfig, BeatTracker, beat_bumps, window_beats, window_cue
+from engine.music.beattrack import BeatCue, BeatTrackConfig, BeatTracker, window_beats, window_cue
 from engine.music.features import LogMel
 from engine.music.streaming import MelWindows, MusicTracker, node_music_beats
 
@@ -151,11 +151,6 @@ def test_config_is_checked() -> None:
         BeatTrackConfig(alpha=1.0)
 
 
-def test_bumps_follow_the_warper_convention() -> None:
-    b = np.array([3.0, 12.5, 40.0])
-    assert np.allclose(beat_bumps(b, 80), beat_curve(b, 80))
-
-
 def test_past_the_end_the_beats_are_mirrored_like_the_music() -> None:
     y, _ = clicks(10.0, 120.0)
     mel = mel_of(y)
@@ -181,7 +176,7 @@ def test_the_window_cue_and_the_node_beats() -> None:
     cue = music.cue(wins, 5)  # window [5, 9) s: all heard
     assert music.tracker.n_frames == 9 * FPS
     assert cue.bumps.shape == (80,) and cue.period == pytest.approx(30.0, rel=0.01)
-    assert np.allclose(cue.bumps, beat_bumps((cue.beats - 5 * FPS) / 3, 80))
+    assert np.allclose(cue.bumps, beat_curve((cue.beats - 5 * FPS) / 3, 80))
     s = node_music_beats(cue, 5, RATES)
     assert s.size == 2 and ((s >= 0) & (s < 1)).all()
     assert phase_errors(5 * FPS + s * FPS, times).max() < 0.05
@@ -194,7 +189,7 @@ def test_the_window_cue_and_the_node_beats() -> None:
 
 def test_tempo_target_weights_each_source_by_its_confidence() -> None:
     d = np.linspace(0.2, 0.9, 80)
-    bumps = beat_bumps(np.arange(5.0, 80.0, 10.0), 80)
+    bumps = beat_curve(np.arange(5.0, 80.0, 10.0), 80)
     cue = BeatCue(np.arange(5.0, 80.0, 10.0) * 3, bumps, 1.0, 30.0)
     near, far = np.full(100, 0.05), np.full(100, 1.0)  # music like the training songs / unlike them
     q, w = tempo_target(d, cue, far, EngineConfig())
