@@ -289,3 +289,43 @@ def closes_observed(subscribers: Sequence[object]) -> tuple[list[int], asyncio.E
 
         sub.close = close_and_tell  # type: ignore[attr-defined]
     return codes, changed
+
+
+async def collect(url: str, until: tuple[str, ...] = ("ended", "lost")) -> list:
+    """Every message (``engine.wire``) of a subscription to ``url`` until a Status whose state is in ``until``
+    (or the server's clean close; an abnormal close raises)."""
+    from websockets.asyncio.client import connect
+
+    from engine.wire import Status, from_wire
+
+    out: list = []
+    async with connect(url, compression=None, max_size=None) as ws:
+        async for data in ws:
+            out.append(from_wire(data))
+            if isinstance(out[-1], Status) and out[-1].state in until:
+                break
+    return out
+
+
+async def http_get(port: int, path: str) -> tuple[int, dict[str, str], str]:
+    """GET ``path`` from 127.0.0.1:``port`` over a bare connection: (status code, headers lower-cased, body)."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
+    await writer.drain()
+    raw = await reader.read()
+    writer.close()
+    head, _, body = raw.decode().partition("\r\n\r\n")
+    lines = head.split("\r\n")
+    headers = dict(line.split(": ", 1) for line in lines[1:])
+    return int(lines[0].split()[1]), {k.lower(): v for k, v in headers.items()}, body
+
+
+async def serve_poses_url(stdout: asyncio.StreamReader, timeout: float) -> tuple[list[str], str]:
+    """Read a ``choreograph serve`` subprocess's stdout up to its ``poses ws://...`` line: (the lines so far,
+    that URL). Fails when the process exits first; each line may take ``timeout``."""
+    lines: list[str] = []
+    while not any(line.strip().startswith("poses") for line in lines):
+        line = (await asyncio.wait_for(stdout.readline(), timeout)).decode()
+        assert line, "serve exited before it was ready"
+        lines.append(line)
+    return lines, next(line.split()[1] for line in lines if line.strip().startswith("poses"))

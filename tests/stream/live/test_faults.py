@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 import soundfile as sf
+from conftest import collect, serve_poses_url
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
@@ -164,16 +165,6 @@ def test_a_failing_beat_tracker_or_rotation_solve_loses_only_that_part(server_lo
     assert nodes[6].rotations is not None and nodes[5].rotations is not None
     assert np.all(nodes[6].rotations == nodes[5].rotations[-1])  # held rotations for that second
     assert dancer.failures == 2 and dancer.held == 0
-
-
-async def collect(url: str) -> list[Any]:
-    out: list[Any] = []
-    async with connect(url, compression=None, max_size=None) as ws:
-        async for data in ws:
-            out.append(from_wire(data))
-            if isinstance(out[-1], Status) and out[-1].state in ("ended", "lost"):
-                break
-    return out
 
 
 @pytest.mark.slow
@@ -458,12 +449,7 @@ async def test_sigterm_while_the_engine_works_closes_subscribers_with_1001_and_e
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     assert proc.stdout is not None and proc.stderr is not None
     try:
-        lines: list[str] = []
-        while not any(line.strip().startswith("poses") for line in lines):
-            line = (await asyncio.wait_for(proc.stdout.readline(), 6 * timeout)).decode()
-            assert line, "serve exited before it was ready"
-            lines.append(line)
-        url = next(line.split()[1] for line in lines if line.strip().startswith("poses"))
+        _, url = await serve_poses_url(proc.stdout, 6 * timeout)
         async with connect(url, compression=None) as ws:
             assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)
             n = 0

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import http_get
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
@@ -24,22 +25,12 @@ from stream.net.starting import EarlyListener, bind_socket
 pytestmark = pytest.mark.slow
 
 
-async def _get(port: int, path: str) -> tuple[int, str]:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
-    await writer.drain()
-    raw = await reader.read()
-    writer.close()
-    head, _, body = raw.decode().partition("\r\n\r\n")
-    return int(head.split()[1]), body
-
-
 async def test_the_port_answers_starting_until_the_server_takes_over_the_same_socket(server_loaded, timeout):
     early = EarlyListener(bind_socket("127.0.0.1", 0))
     await early.start()
     port = early.port
     early.set_phase("building the clip-index cache", "256/2268 clips", 256 / 2268)
-    code, body = await asyncio.wait_for(_get(port, "/healthz"), timeout)
+    code, _, body = await asyncio.wait_for(http_get(port, "/healthz"), timeout)
     h = json.loads(body)
     assert code == 200 and h["state"] == "starting" and h["phase"] == "building the clip-index cache"
     assert h["progress"] == round(256 / 2268, 3) and h["detail"] == "256/2268 clips"
@@ -50,7 +41,7 @@ async def test_the_port_answers_starting_until_the_server_takes_over_the_same_so
     await server.start(early)
     try:
         assert server.port == port  # the same socket: the port never closed
-        code, body = await asyncio.wait_for(_get(port, "/healthz"), timeout)
+        code, _, body = await asyncio.wait_for(http_get(port, "/healthz"), timeout)
         assert code == 200 and json.loads(body)["state"] == "waiting"
         async with connect(server.url("/poses"), compression=None) as ws:
             assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)

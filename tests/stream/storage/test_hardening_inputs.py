@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 import soxr
+from conftest import collect
 
 from engine.choreography.choreographer import EngineConfig
 from engine.choreography.dance import n_output_frames
@@ -411,21 +412,6 @@ async def test_an_hour_long_file_decodes_and_replays_in_constant_memory(tmp_path
 
 
 # ----------------------------------------------------------------------------- through a real server
-async def collect(url: str) -> list[Any]:
-    """Every message of a subscription until the stream ends."""
-    from websockets.asyncio.client import connect
-
-    from engine.wire import from_wire
-
-    out: list[Any] = []
-    async with connect(url, compression=None, max_size=None) as ws:
-        async for data in ws:
-            out.append(from_wire(data))
-            if isinstance(out[-1], Status) and out[-1].state in ("ended", "lost"):
-                break
-    return out
-
-
 @pytest.mark.slow
 async def test_a_nasty_file_and_minutes_of_silence_through_a_real_server(server_loaded, tmp_path, timeout):
     """8 kHz, 3 channels, NaN/Inf bursts, clipping; then 60 s of silence, music, 30 s of DC offset, music
