@@ -30,6 +30,7 @@ from ..net.config import RelayConfig
 from ..net.fanout import FanoutStats, Group, attend, query_fps, set_sndbuf
 from ..net.prometheus import relay_text
 from ..net.security import OriginPolicy, install_redaction, refusal
+from ..net.starting import LISTEN_BACKLOG
 from ..net.urls import address, check_room_name, room_path
 from ..net.web import StaticFiles, text_response
 from ..timings import percentiles_ms
@@ -104,7 +105,7 @@ class Relay:
             self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
                                        compression=None, write_limit=self.cfg.write_limit,
                                        close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_subscriber_message,
-                                       open_timeout=self.cfg.open_timeout_s, backlog=1024)
+                                       open_timeout=self.cfg.open_timeout_s, backlog=LISTEN_BACKLOG)
         except OSError:
             await self.nc.close()
             raise
