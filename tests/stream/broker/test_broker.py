@@ -9,6 +9,7 @@ free port, so the system broker is never disturbed. Every test uses its own subj
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import queue
@@ -20,7 +21,7 @@ import sys
 import threading
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -571,13 +572,26 @@ async def test_the_engine_tap_never_waits_drops_only_frames_and_keeps_the_order(
         await _drop_bucket(url)
 
 
-async def test_relay_http_answers(broker: str, timeout: float):
-    url = _broker_url(_namespace("http"), broker)
+@contextlib.asynccontextmanager
+async def fake_engine_and_relay(broker: str, tag: str, **relay_cfg: Any) -> AsyncIterator[tuple[FakeServer, Relay]]:
+    """A FakeServer room "default" linked to the broker in its own namespace, and a Relay (port 0) reading it."""
+    url = _broker_url(_namespace(tag), broker)
     server = FakeServer("default")
     link = await attach_broker(server, url)
-    r = Relay(BrokerAddress.parse(url), RelayConfig(port=0, linger_s=0, web_root=None))
-    await r.start()
     try:
+        r = Relay(BrokerAddress.parse(url), RelayConfig(port=0, linger_s=0, web_root=None, **relay_cfg))
+        await r.start()
+        try:
+            yield server, r
+        finally:
+            await r.stop()
+    finally:
+        await link.close()
+        await _drop_bucket(url)
+
+
+async def test_relay_http_answers(broker: str, timeout: float):
+    async with fake_engine_and_relay(broker, "http") as (server, r):
         for path, code in (("/poses/bad.name", 400), ("/poses?fps=25", 400), ("/poses/nobody", 404), ("/x", 404)):
             with pytest.raises(InvalidStatus) as refused:
                 await connect(r.url(path).replace("http://", "ws://"), open_timeout=timeout)
@@ -593,21 +607,12 @@ async def test_relay_http_answers(broker: str, timeout: float):
         h = r.health()
         assert h["viewers"] == 0 and h["viewers_total"] == 1 and h["frames_sent"] == 1
         assert "choreograph_relay_up 1" in r.metrics_text()
-    finally:
-        await r.stop()
-        await link.close()
-        await _drop_bucket(url)
 
 
 async def test_a_relay_checks_viewer_tokens_and_origins_like_the_server(broker: str, timeout: float):
-    url = _broker_url(_namespace("access"), broker)
-    server = FakeServer("default")
-    link = await attach_broker(server, url)
     token = "t" * 8 + "0123456789abcdef"
-    r = Relay(BrokerAddress.parse(url), RelayConfig(port=0, linger_s=0, web_root=None, subscriber_token=token,
-                                                    allowed_origins=("https://show.example",)))
-    await r.start()
-    try:
+    async with fake_engine_and_relay(broker, "access", subscriber_token=token,
+                                     allowed_origins=("https://show.example",)) as (_, r):
         poses = r.url("/poses?fps=20").replace("http://", "ws://")
         good = {"Authorization": f"Bearer {token}"}
         for kw, code in (({}, 401), ({"additional_headers": {"Authorization": "Bearer " + "x" * 24}}, 401),
@@ -617,10 +622,6 @@ async def test_a_relay_checks_viewer_tokens_and_origins_like_the_server(broker: 
             assert refused.value.response.status_code == code, kw
         async with connect(f"{poses}&token={token}", compression=None, origin="https://show.example") as ws:
             assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)
-    finally:
-        await r.stop()
-        await link.close()
-        await _drop_bucket(url)
 
 
 async def test_the_browser_viewer_moves_to_the_next_relay_when_its_relay_dies(cluster: Cluster, tmp_path: Path,
