@@ -114,10 +114,9 @@ class LiveDancer:
             self.wins.close()
             self.ended = True
             duration = self.samples / self.rates.sample_rate
-            n = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
+            n = self._n_nodes(duration)
         else:
-            n = int(math.floor((self.samples / self.rates.sample_rate - self.latency_s + self.lead_s)
-                               / self.rates.hop_seconds + 1e-9)) + 1
+            n = self._n_due(self.samples / self.rates.sample_rate)
         nodes = []
         while self.next_t < n:
             nodes.append(self._hold(self.next_t, 0))
@@ -145,16 +144,21 @@ class LiveDancer:
             self.wins.close()
             self.ended = True
             duration = self.samples / self.rates.sample_rate
-            n_nodes = -(-n_output_frames(duration, self.rates.motion_fps) // self.rates.motion_fps)
-            nodes = self._upto(n_nodes)
+            nodes = self._upto(self._n_nodes(duration))
         else:
             nodes = self._due(self.samples / self.rates.sample_rate)
         return HopResult(nodes, duration)
 
+    def _n_due(self, audio_s: float) -> int:
+        """How many nodes are due once ``audio_s`` seconds of audio have arrived."""
+        return int(math.floor((audio_s - self.latency_s + self.lead_s) / self.rates.hop_seconds + 1e-9)) + 1
+
+    def _n_nodes(self, duration_s: float) -> int:
+        """How many nodes a stream of ``duration_s`` seconds has in all."""
+        return -(-n_output_frames(duration_s, self.rates.motion_fps) // self.rates.motion_fps)
+
     def _due(self, audio_s: float) -> tuple[NodeFrames, ...]:
-        hop = self.rates.hop_seconds
-        n = int(math.floor((audio_s - self.latency_s + self.lead_s) / hop + 1e-9)) + 1
-        return self._upto(n)
+        return self._upto(self._n_due(audio_s))
 
     def _upto(self, n_nodes: int) -> tuple[NodeFrames, ...]:
         out = []
