@@ -163,6 +163,7 @@ class Choreographer:
         self._leak = 1.0 - 1.0 / (self.cfg.root_tau_s * fps) if self.cfg.root_tau_s > 0 else 1.0
         w = self.rates.window_frames
         self._mid = self.rates.window_frames // 2 + np.arange(w, dtype=np.float64)
+        self._inertia = inertial_weights(fps, int(round(self.cfg.inertia_s * fps)))  # (h0, h1) of a switch
 
     def reset(self) -> None:
         self.t = 0
@@ -319,7 +320,7 @@ class Choreographer:
         if prev is not None and not cont:
             # inertialization: the new motion plus an offset that starts where the old motion would go
             # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
-            h0, h1 = inertial_weights(n, int(round(self.cfg.inertia_s * self.rates.motion_fps)))
+            h0, h1 = self._inertia
             local = local + inertial_offset(prev.last_local + prev.local_vel - local[0],
                                             prev.local_vel - (local[1] - local[0]), h0, h1)
             height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
