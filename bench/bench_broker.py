@@ -39,29 +39,18 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
+from common import REPO, SONG, cpu_s, emit, logger  # bench/common.py (bench/ is the script's folder)
 
-REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stream.broker.subjects import pose_sent  # noqa: E402
 
-SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
 NATS_SERVER = shutil.which("nats-server") or "/usr/sbin/nats-server"
 MAX_MS = 5000  # lateness histogram: 1-ms bins up to this, the rest in the last bin
 _SEQ = b"\xa3seq"
 
 
-def emit(**row: Any) -> None:
-    print(json.dumps(row), flush=True)
-
-
-def log(msg: str) -> None:
-    print(f"[bench_broker] {msg}", file=sys.stderr, flush=True)
-
-
-def cpu_s(pid: int) -> float:
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+log = logger("bench_broker")
 
 
 def machine_busy() -> tuple[float, float]:

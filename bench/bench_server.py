@@ -30,32 +30,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import REPO, SONG, cpu_s, emit, logger  # bench/common.py (bench/ is the script's folder)
 
-REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from engine.wire import Hello, Pose, Status, from_wire  # noqa: E402
 
-SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
-
-
-def emit(**row: Any) -> None:
-    print(json.dumps(row), flush=True)
-
-
-def log(msg: str) -> None:
-    print(f"[bench_server] {msg}", file=sys.stderr, flush=True)
+log = logger("bench_server")
 
 
 def rss_mb(pid: int) -> float:
     m = re.search(r"VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text())
     return round(int(m.group(1)) / 1024, 1) if m else float("nan")
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far."""
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pct(a: np.ndarray, q: float) -> float:
