@@ -9,7 +9,8 @@ import secrets
 
 import numpy as np
 import pytest
-from test_server import RATE, _http_get, collect, poses, running, states
+from conftest import http_get
+from test_server import RATE, collect, poses, running, states
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -61,7 +62,7 @@ async def test_two_rooms_dance_apart_and_one_stops_while_the_other_runs(server_l
             msg = from_wire(await asyncio.wait_for(b_ws.recv(), timeout))
             if isinstance(msg, Pose):
                 b_frames.append(msg)
-        code, _, body = await _http_get(server.port, "/rooms")
+        code, _, body = await http_get(server.port, "/rooms")
         listing = json.loads(body)
         assert code == 200 and set(listing) == {DEFAULT_ROOM, "stage-b"}
         assert listing["stage-b"]["subscribers"] == 1 and listing["stage-b"]["state"] == "streaming"
@@ -93,7 +94,7 @@ async def test_unknown_rooms_and_paths_are_refused(server_loaded, timeout):
                 async with connect(server.url(path)):
                     pass
             assert refused.value.response.status_code == code, path
-        code, _, _ = await _http_get(server.port, "/audio/nope")
+        code, _, _ = await http_get(server.port, "/audio/nope")
         assert code == 404
 
 

@@ -8,7 +8,8 @@ import logging
 import secrets
 
 import pytest
-from test_server import RATE, _http_get, running
+from conftest import http_get
+from test_server import RATE, running
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
@@ -136,8 +137,8 @@ async def test_no_path_leaves_the_web_root(server_loaded, tmp_path, timeout):
     (tmp_path / "secret.txt").write_text("root:x:0:0")
     async with running(server_loaded, Clock(RATE), warm_up=False, web_root=root) as server:
         for path in TRAVERSALS + ("/../secret.txt", "/%2e%2e/secret.txt"):
-            code, _, body = await asyncio.wait_for(_http_get(server.port, path), timeout)
+            code, _, body = await asyncio.wait_for(http_get(server.port, path), timeout)
             assert code in (400, 404), path
             assert "root:" not in body, path
-        code, _, body = await asyncio.wait_for(_http_get(server.port, "/"), timeout)
+        code, _, body = await asyncio.wait_for(http_get(server.port, "/"), timeout)
         assert code == 200 and "viewer" in body

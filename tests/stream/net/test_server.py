@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import http_get
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -124,22 +125,10 @@ async def test_full_latency_replay_streams_exactly_the_offline_dance(server_load
     assert health["frames_dropped"] == 0 and health["predicted_mel_frames"] == 0 and health["hops"] >= 12
 
 
-async def _http_get(port: int, path: str) -> tuple[int, dict[str, str], str]:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(f"GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
-    await writer.drain()
-    raw = await reader.read()
-    writer.close()
-    head, _, body = raw.decode().partition("\r\n\r\n")
-    lines = head.split("\r\n")
-    headers = dict(line.split(": ", 1) for line in lines[1:])
-    return int(lines[0].split()[1]), {k.lower(): v for k, v in headers.items()}, body
-
-
 async def test_latency_zero_replay_with_health_and_metrics(server_loaded, server_song, timeout):
     clock = Clock(RATE)
     async with running(server_loaded, clock, latency_s=0.0) as server:
-        code, headers, body = await _http_get(server.port, "/healthz")
+        code, headers, body = await http_get(server.port, "/healthz")
         assert code == 200 and headers["content-type"] == "application/json"
         assert json.loads(body)["state"] == "waiting"
         client = asyncio.create_task(collect(server.url("/poses?fps=30")))
@@ -148,12 +137,12 @@ async def test_latency_zero_replay_with_health_and_metrics(server_loaded, server
         play = server.play(ReplaySource(server_song, clock))
         msgs = await asyncio.wait_for(client, 3 * timeout)
         await play
-        code, _, body = await _http_get(server.port, "/healthz")
+        code, _, body = await http_get(server.port, "/healthz")
         health = json.loads(body)
-        code_m, headers_m, metrics = await _http_get(server.port, "/metrics")
-        assert (await _http_get(server.port, "/poses?fps=25"))[0] == 400
-        assert (await _http_get(server.port, "/nothing"))[0] == 404
-        assert (await _http_get(server.port, "/ingest"))[0] == 403  # not started with ingest
+        code_m, headers_m, metrics = await http_get(server.port, "/metrics")
+        assert (await http_get(server.port, "/poses?fps=25"))[0] == 400
+        assert (await http_get(server.port, "/nothing"))[0] == 404
+        assert (await http_get(server.port, "/ingest"))[0] == 403  # not started with ingest
     check_stream(msgs, 30, server_song.shape[0] / 24_000, 0.0, RATE, fed_from)
     assert code == 200 and health["state"] == "waiting" and health["streams"] == 1
     assert health["hop_compute_ms"]["p50_ms"] > 0 and health["hop_compute_ms"]["p99_ms"] >= health["hop_compute_ms"][

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-from conftest import closes_observed
+from conftest import closes_observed, serve_poses_url
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
@@ -110,13 +110,8 @@ async def test_serve_command_prints_where_to_connect_and_exits_cleanly_on_sigint
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     assert proc.stdout is not None
     try:
-        lines: list[str] = []
-        while not any(line.strip().startswith("poses") for line in lines):
-            line = (await asyncio.wait_for(proc.stdout.readline(), 6 * timeout)).decode()
-            assert line, "serve exited before it was ready"
-            lines.append(line)
+        lines, url = await serve_poses_url(proc.stdout, 6 * timeout)
         assert lines[0].startswith("choreograph serve: ready")
-        url = next(line.split()[1] for line in lines if line.strip().startswith("poses"))
         assert url.startswith("ws://127.0.0.1:") and url.endswith("/poses?fps=20")
         async with connect(url, compression=None) as ws:
             assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)
