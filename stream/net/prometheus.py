@@ -21,10 +21,14 @@ def _quantiles(name: str, help_: str, ms: dict[str, float | None]) -> list[str]:
     return _metric(name, "summary", help_, samples)
 
 
+def up_lines(up: bool) -> list[str]:
+    """The ``choreograph_up`` gauge (also what the start-up listener answers on /metrics, with 0)."""
+    return _metric("choreograph_up", "gauge", "1 while the server accepts connections.", [("", int(up))])
+
+
 def server_text(h: dict[str, Any], by_fps: dict[str, int]) -> str:
     """``h``: ``ChoreoServer.health()``; ``by_fps``: subscribers per frame rate over all rooms."""
-    lines = _metric("choreograph_up", "gauge", "1 while the server accepts connections.",
-                    [("", 1 if h["state"] in ("waiting", "streaming") else 0)])
+    lines = up_lines(h["state"] in ("waiting", "streaming"))
     lines += _metric("choreograph_streaming", "gauge", "1 while a stream is being danced.",
                      [("", 1 if h["state"] == "streaming" else 0)])
     lines += _metric("choreograph_music_time_seconds", "gauge", "Music time of the current stream.",

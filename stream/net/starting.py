@@ -1,7 +1,8 @@
 """The port answered at once: /healthz says `starting` (and what is being done) until the server takes over.
 
-Imports only the standard library, so `choreograph serve` binds its port and answers before torch, librosa
-and the library load; ``ChoreoServer.start(early=...)`` then serves on the very same socket."""
+Imports only the standard library (and ``prometheus``, which does too), so `choreograph serve` binds its
+port and answers before torch, librosa and the library load; ``ChoreoServer.start(early=...)`` then serves
+on the very same socket."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ import zipfile
 from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
+
+from .prometheus import up_lines
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -127,8 +130,7 @@ class EarlyListener:
         if path == "/healthz":
             return _http(200, "OK", json.dumps(self.health()).encode(), "application/json")
         if path == "/metrics":
-            body = (b"# HELP choreograph_up 1 while the server accepts connections.\n# TYPE choreograph_up gauge\n"
-                    b"choreograph_up 0\n")
+            body = ("\n".join(up_lines(False)) + "\n").encode()
             return _http(200, "OK", body, "text/plain; version=0.0.4")
         return _http(503, "Service Unavailable", f"server is starting ({self.phase})\n".encode(), "text/plain",
                      "Retry-After: 1\r\n")
