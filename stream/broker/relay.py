@@ -24,13 +24,13 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from engine.errors import ConfigError
-from engine.wire import POSE_FPS, WireError
+from engine.wire import WireError
 
+from ..net.admission import Admission, fps_refusal
 from ..net.config import RelayConfig
 from ..net.fanout import FanoutStats, Group, attend, query_fps, set_sndbuf
 from ..net.prometheus import relay_text
-from ..net.security import OriginPolicy, install_redaction, refusal
-from ..net.starting import LISTEN_BACKLOG
+from ..net.security import install_redaction
 from ..net.urls import address, check_room_name, room_path
 from ..net.web import StaticFiles, text_response
 from ..timings import percentiles_ms
@@ -77,7 +77,7 @@ class Relay:
     def __init__(self, broker: BrokerAddress, cfg: RelayConfig | None = None) -> None:
         self.broker = broker
         self.cfg = cfg or RelayConfig()
-        self.origins = OriginPolicy(self.cfg.allowed_origins)
+        self.admission = Admission(self.cfg, "relay")
         self.stats = FanoutStats()
         self.feeds: dict[tuple[str, int], Feed] = {}
         self.static = StaticFiles(self.cfg.web_root)
@@ -103,9 +103,7 @@ class Relay:
                                        on_reconnect=self._on_reconnect)
         try:
             self._server = await serve(self._handler, self.cfg.host, self.cfg.port, process_request=self._http,
-                                       compression=None, write_limit=self.cfg.write_limit,
-                                       close_timeout=self.cfg.close_timeout_s, max_size=self.cfg.max_subscriber_message,
-                                       open_timeout=self.cfg.open_timeout_s, backlog=LISTEN_BACKLOG)
+                                       **self.admission.serve_options())
         except OSError:
             await self.nc.close()
             raise
@@ -155,21 +153,18 @@ class Relay:
         if head == "poses":
             if name is None:
                 return text_response(HTTPStatus.BAD_REQUEST, "use /poses or /poses/ROOM\n")
+            refused = self.admission.subscriber(request.headers, url.query, self.state, self.state == "running",
+                                                self.n_subscribers)
+            if refused is not None:
+                return refused
             try:
                 room = check_room_name(name)
             except ConfigError as exc:
                 return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
-            fps = query_fps(url.query)
-            if fps is None:
-                return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
-            refused = refusal(self.origins, self.cfg.subscriber_token, request.headers, url.query, publishing=False)
+            refused = fps_refusal(url.query)
             if refused is not None:
-                return refused[1]
-            if self.state != "running":
-                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"relay is {self.state}\n")
-            if self.n_subscribers >= self.cfg.max_subscribers:
-                return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n")
-            feed = self._feed(room, fps)
+                return refused
+            feed = self._feed(room, query_fps(url.query) or 20)
             feed.refs += 1  # held while the handshake waits, so the feed is not retired under it
             try:
                 ready = await self._ready(feed)
@@ -384,6 +379,7 @@ class Relay:
                 "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
                 "subscribers_closed_stalled": self.stats.closed_stalled, "viewers_total": self.stats.subscribers_total,
                 "engine_restarts": self.engine_restarts, "frames_skipped_behind": self.skipped,
+                "refused": dict(self.admission.refused),
                 "broker_hop_ms": self.hop_percentiles(), "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:

@@ -21,6 +21,13 @@ def _quantiles(name: str, help_: str, ms: dict[str, float | None]) -> list[str]:
     return _metric(name, "summary", help_, samples)
 
 
+def refused_lines(name: str, refused: dict[str, int]) -> list[str]:
+    """The counter of connections an edge refused, by reason (its /healthz ``refused``): the server's and a
+    relay's are the same but for the name."""
+    return _metric(name, "counter", "Connections refused, by reason.",
+                   [(f'{{reason="{k}"}}', v) for k, v in refused.items()])
+
+
 def up_lines(up: bool) -> list[str]:
     """The ``choreograph_up`` gauge (also what the start-up listener answers on /metrics, with 0)."""
     return _metric("choreograph_up", "gauge", "1 while the server accepts connections.", [("", int(up))])
@@ -56,8 +63,7 @@ def server_text(h: dict[str, Any], by_fps: dict[str, int]) -> str:
                       for r, rh in h["rooms"].items() for f, n in rh["subscribers_by_fps"].items()])
     lines += _metric("choreograph_room_music_time_seconds", "gauge", "Music time of each room's stream.",
                      [(f'{{room="{r}"}}', rh["music_time_s"]) for r, rh in h["rooms"].items()])
-    lines += _metric("choreograph_refused_total", "counter", "Connections refused, by reason.",
-                     [(f'{{reason="{k}"}}', v) for k, v in h["refused"].items()])
+    lines += refused_lines("choreograph_refused_total", h["refused"])
     b = h.get("broker")
     if isinstance(b, dict):
         lines += _metric("choreograph_broker_connected", "gauge", "1 while the broker link is up.",
@@ -85,4 +91,5 @@ def relay_text(h: dict[str, Any]) -> str:
                 ("broker_reconnects_total", h["broker"]["reconnects"], "Reconnections to the broker."))
     for name, v, help_ in counters:
         lines += _metric(f"choreograph_relay_{name}", "counter", help_, [("", v)])
+    lines += refused_lines("choreograph_relay_refused_total", h["refused"])
     return "\n".join(lines) + "\n"

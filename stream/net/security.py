@@ -84,16 +84,21 @@ class OriginPolicy:
         return origin.rstrip("/").lower() in {o.rstrip("/").lower() for o in self.allowed}
 
 
+def unauthorized() -> Response:
+    """HTTP 401 for a request without the token it needs, saying how to present one."""
+    return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
+                         extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+
+
 def refusal(origins: OriginPolicy, expected_token: str | None, headers: Headers, query: str,
             publishing: bool) -> tuple[str, Response] | None:
     """Why a WebSocket request may not connect, and the HTTP answer: ("origin", 403) for a browser page the
-    policy refuses, ("unauthorized", 401) without the token; None: it may. The server and relays both ask."""
+    policy refuses, ("unauthorized", 401) without the token; None: it may. ``admission.Admission`` asks it
+    for the server and relays alike."""
     if not origins.allows(headers.get("Origin"), publishing):
         return "origin", text_response(HTTPStatus.FORBIDDEN, "this page's origin may not connect here\n")
     if not token_ok(expected_token, headers, query):
-        return "unauthorized", text_response(HTTPStatus.UNAUTHORIZED,
-                                             "a valid token is needed (Authorization: Bearer T)\n",
-                                             extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+        return "unauthorized", unauthorized()
     return None
 
 

@@ -28,11 +28,12 @@ from ..live.clock import Clock
 from ..live.room import Avatar, Room
 from ..live.sources import Source
 from ..storage.loader import Loaded
+from .admission import Admission, fps_refusal
 from .config import ServerConfig
 from .fanout import attend, query_fps, set_sndbuf
 from .prometheus import server_text
-from .security import OriginPolicy, install_redaction, refusal, token_ok
-from .starting import LISTEN_BACKLOG, EarlyListener
+from .security import install_redaction
+from .starting import EarlyListener
 from .urls import AUDIO_PATH, DEFAULT_ROOM, address, check_room_name, room_path
 from .web import StaticFiles, audio_response, text_response
 
@@ -76,7 +77,7 @@ class ChoreoServer:
         self.offsets = rest_offsets(loaded)
         self.rig = library_rig(loaded)
         self.avatar = Avatar(self.skeleton, self.offsets, self.rig)
-        self.origins = OriginPolicy(cfg.allowed_origins)
+        self.admission = Admission(cfg, "server", cfg.token, cfg.max_ingest_message)
         self.rooms: dict[str, Room] = {}
         self.default = self._make_room(DEFAULT_ROOM, cfg.ingest)
         self.rooms[DEFAULT_ROOM] = self.default
@@ -86,7 +87,6 @@ class ChoreoServer:
         self.state = "starting"
         self.started_at = time.monotonic()
         self.ready_s: float | None = None
-        self.refused = {"unauthorized": 0, "origin": 0, "busy": 0}
         self._server: Server | None = None
         self._port: int | None = None
         self._room_tasks: set[asyncio.Task[Any]] = set()
@@ -117,12 +117,8 @@ class ChoreoServer:
         await self.default.start(self.cfg.warm_up)
         where: dict[str, Any] = ({"sock": early.sock} if early is not None else
                                  {"host": self.cfg.host, "port": self.cfg.port})
-        self._server = await serve(self._handler, process_request=self._http,
-                                   compression=None, write_limit=self.cfg.write_limit,
-                                   close_timeout=self.cfg.close_timeout_s, open_timeout=self.cfg.open_timeout_s,
-                                   # default-deny: the subscribers' small limit from the first byte; /ingest
-                                   # raises it in _check_ws (frames pipelined with a request are held to it)
-                                   max_size=self.cfg.max_subscriber_message, backlog=LISTEN_BACKLOG, **where)
+        self._server = await serve(self._handler, process_request=self._http, **self.admission.serve_options(),
+                                   **where)
         if early is not None:
             await early.close()
         self._port = int(self._server.sockets[0].getsockname()[1])
@@ -246,11 +242,9 @@ class ChoreoServer:
         if room is None:
             return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
         if request.method == "POST":
-            if not token_ok(self.cfg.token, request.headers, query):
-                self.refused["unauthorized"] += 1
-                log.warning("refused a style change for room %s: unauthorized", name)
-                return text_response(HTTPStatus.UNAUTHORIZED, "a valid token is needed (Authorization: Bearer T)\n",
-                                     extra=[("WWW-Authenticate", 'Bearer realm="choreograph"')])
+            refused = self.admission.authorize(request.headers, query, f"a style change for room {name}")
+            if refused is not None:
+                return refused
             want = parse_qs(query).get("style")
             if not want:
                 return text_response(HTTPStatus.BAD_REQUEST, "give the style: POST /rooms/ROOM/style?style=S\n")
@@ -264,18 +258,12 @@ class ChoreoServer:
 
     def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
                   query: str) -> Response | None:
-        publishing = head == "ingest"
-        refused = refusal(self.origins, self.cfg.token if publishing else self.cfg.subscriber_token,
-                          request.headers, query, publishing)
-        if refused is not None:
-            self.refused[refused[0]] += 1
-            log.warning("refused %s: %s", "a publisher" if publishing else "a subscriber", refused[0])
-            return refused[1]
-        if self.state != "waiting" and self.state != "streaming":
-            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, f"server is {self.state}\n")
+        ready = self.state in ("waiting", "streaming")
         room = self.rooms.get(name)
-        if publishing:
-            connection.protocol.max_message_size = self.cfg.max_ingest_message
+        if head == "ingest":
+            refused = self.admission.publisher(connection, request.headers, query, self.state, ready)
+            if refused is not None:
+                return refused
             if room is None and self.cfg.rooms_on_demand and (name in self._adding or
                                                               len(self.rooms) < self.cfg.max_rooms):
                 return None  # the handler creates it
@@ -284,15 +272,12 @@ class ChoreoServer:
             if room.gate is None:
                 return text_response(HTTPStatus.FORBIDDEN, "this room does not take audio (start it with --ingest)\n")
             return None
+        refused = self.admission.subscriber(request.headers, query, self.state, ready, self.n_subscribers)
+        if refused is not None:
+            return refused
         if room is None:
             return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
-        if self.n_subscribers >= self.cfg.max_subscribers:
-            self.refused["busy"] += 1
-            return text_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many subscribers\n",
-                             extra=[("Retry-After", "5")])
-        if query_fps(query) is None:
-            return text_response(HTTPStatus.BAD_REQUEST, f"fps must be one of {', '.join(map(str, POSE_FPS))}\n")
-        return None
+        return fps_refusal(query)
 
     async def _handler(self, ws: ServerConnection) -> None:
         assert ws.request is not None
@@ -358,6 +343,11 @@ class ChoreoServer:
     @property
     def n_subscribers(self) -> int:
         return sum(r.n_subscribers for r in self.rooms.values())
+
+    @property
+    def refused(self) -> dict[str, int]:
+        """Connections refused so far, by reason (``admission.REFUSAL_REASONS``)."""
+        return self.admission.refused
 
     def health(self) -> dict[str, Any]:
         """The default room's state at the top level (as before rooms), totals over rooms, and each room."""

@@ -413,6 +413,7 @@ async def test_subscribers_beyond_the_limit_get_503_and_the_others_are_unaffecte
                 await asyncio.wait_for(connect(server.url("/poses?fps=20"), compression=None), timeout)
             assert refused.value.response.status_code == 503
             assert refused.value.response.body == b"too many subscribers\n"
+            assert refused.value.response.headers["Retry-After"] == "5"
         server.play(ReplaySource(server_song[: 4 * SR], server.clock))
         for w in subs:
             await w.wait(lambda w=w: bool(w.statuses("ended")), 3 * timeout)  # type: ignore[misc]
