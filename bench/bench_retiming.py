@@ -144,6 +144,9 @@ def main() -> int:
     p.add_argument("--pairs", default=str(DATA / "dance-with-melody"), help="Dance with Melody folder")
     p.add_argument("--music", default=str(DATA / "music"), help="folder of songs")
     p.add_argument("--baseline", help="an earlier run's output (JSON lines): FPD/FMD reference")
+    p.add_argument("--mode", choices=("auto", "dance", "idle"), default="dance",
+                   help="the operator mode of every dance (default dance: the re-timing of the dance itself; auto: as "
+                        "served, the listener idling what it does not hear as music)")
     p.add_argument("--style", default="auto", help="the style setting of both variants (a genre, ballroom, street, "
                                                    "auto; default auto): per-source figures with ballroom / street")
     args = p.parse_args()
@@ -167,12 +170,13 @@ def main() -> int:
         grids = {name: grid_beats(*GRIDS[name], audio.shape[0] / loaded.library.rates.sample_rate)
                  for name, audio, _ in music if name in GRIDS}
         rows, per_piece = evaluate_variants(loaded, music, real, variants, split, args.k, args.seed, grids,
-                                            style=args.style)
+                                            style=args.style, mode=args.mode)
         for variant in [*variants, REAL_ROW]:
             for d in per_piece.get(variant, []):
                 emit(bench="retiming", set=set_name, song=d["music"], variant=variant, k=args.k, seed=args.seed,
                      quick=args.quick, style=args.style, ballroom_share=d.get("ballroom_share", math.nan),
-                     solo_share=d.get("solo_share", math.nan), **{k: d.get(k, math.nan) for k in PIECE_KEYS})
+                     solo_share=d.get("solo_share", math.nan), idle_share=d.get("idle_share", math.nan),
+                     mode=args.mode, **{k: d.get(k, math.nan) for k in PIECE_KEYS})
         line = summary(set_name, rows, per_piece, baseline.get(set_name), time.monotonic() - t0, args.quick)
         line["style"] = args.style
         print(json.dumps(line), flush=True)

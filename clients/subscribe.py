@@ -37,6 +37,8 @@ class Frame:
     missed: int  # frames missed just before this one (0: none)
     hello: Hello  # what the connection announced: skeleton, bones, rest pose, fps
     url: str  # the server it came from
+    hearing: str = "music"  # what the room's listener heard for this second: music, speech or quiet
+    dancing: bool = True  # a dance frame (False: the idle between songs)
 
     @property
     def latency_s(self) -> float:
@@ -170,6 +172,7 @@ class Subscription:
         self.frames += 1
         return Frame(seq=msg.seq, t=msg.t, frame=msg.frame, stream=msg.stream, sent=msg.sent, received=time.time(),
                      positions=msg.positions, rotations=msg.rotations, beat=msg.beat, music_beat=msg.music_beat,
+                     hearing=msg.hearing, dancing=msg.dancing,
                      missed=gap, hello=hello, url=url)
 
 

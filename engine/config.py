@@ -98,6 +98,10 @@ def check_latency(latency_s: float) -> float:
 
 VARIANTS = ("choreograph", "motion-graph", "no-retempo", "random")
 
+MODES = ("auto", "dance", "idle")
+"""The operator's hand: ``auto`` dances to music and idles otherwise (the listener decides), ``dance`` dances to
+whatever is heard, ``idle`` holds the idle."""
+
 TEMPO_TARGETS = ("fused", "tm", "tracker")
 """The warper's target: T_m's density and the tracked beats' bump curve weighted by their confidences
 ("fused"), T_m alone (the paper's variant) or the tracked beats alone."""
@@ -139,6 +143,8 @@ class EngineConfig:
     auto_tempo_weight: float = 4.0  # score added per octave of tempo disagreement with the nearest songs
     auto_meter_weight: float = 12.0  # score taken off per unit of the tracker's triple-meter strength
     style_ref_exclude: tuple[str, ...] = ()  # performances whose music is no auto reference (held-out evaluation)
+    # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
+    mode: str = "auto"
     variant: str = "choreograph"
     seed: int = 0
 
@@ -147,6 +153,8 @@ class EngineConfig:
             raise ConfigError(f"unknown tempo target {self.tempo_target!r}; choose one of {', '.join(TEMPO_TARGETS)}")
         if not self.tm_domain_scale > 0:
             raise ConfigError("tm_domain_scale must be > 0")
+        if self.mode not in MODES:
+            raise ConfigError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
         if self.variant not in VARIANTS:
             raise ConfigError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.k < 1:

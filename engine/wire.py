@@ -12,9 +12,11 @@ import numpy as np
 
 from .errors import InputError
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """Bumped on any change a client must know about; messages of another version are rejected.
-2: bone rotations in ``pose`` (``rotations``, ``music_beat``) and the bones' rest pose in ``hello``."""
+2: bone rotations in ``pose`` (``rotations``, ``music_beat``) and the bones' rest pose in ``hello``.
+3: what the room hears and whether it dances, in every ``pose`` (``hearing``, ``dancing``) and in ``hello``
+(``hearing``, ``dancing``, ``mode``)."""
 
 QUATERNION_ORDER = "xyzw"
 """Rotations are unit quaternions (x, y, z, w), scalar last."""
@@ -25,6 +27,12 @@ POSE_FPS = (20, 30, 60)
 STATES = ("waiting", "started", "playing", "silent", "lost", "ended", "stopping")
 """Status states: waiting (no source), started (a stream began), playing (sound after silence),
 silent (a whole hop below the silence threshold), lost (the source vanished), ended, stopping."""
+
+HEARING = ("music", "speech", "quiet")
+"""What a room's listener hears (engine.music.listener): the pose's ``hearing``."""
+
+MODES = ("auto", "dance", "idle")
+"""The operator's mode of a room (engine.config.MODES): the hello's ``mode``."""
 
 PCM_DTYPES = {"f32le": "<f4", "s16le": "<i2"}
 """Ingest sample formats and their numpy dtypes."""
@@ -68,6 +76,13 @@ def unpack_array(d: Any, what: str, cols: int | None = None) -> np.ndarray:
     if cols is not None and (len(shape) != 2 or shape[1] != cols):
         raise WireError(f"{what}: bad array shape {shape}, expected (n, {cols})")
     return np.frombuffer(data, dtype="<f4").reshape(shape)
+
+
+def _check_listening(hearing: str, mode: str, what: str) -> None:
+    if hearing not in HEARING:
+        raise WireError(f"{what}: unknown hearing {reprlib.repr(hearing)} (one of {', '.join(HEARING)})")
+    if mode not in MODES:
+        raise WireError(f"{what}: unknown mode {reprlib.repr(mode)} (one of {', '.join(MODES)})")
 
 
 _REQUIRED: Any = object()
@@ -175,7 +190,13 @@ class Hello(_Wire):
     bone_rest: np.ndarray = field(default_factory=lambda: _no_rows(3))  # (B, 3) T-pose bone heads, metres
     floor_y: float = 0.0  # the height of the floor the positions stand on (world y)
     audio: str = ""  # path of the replayed file on this server's HTTP port ("" when there is none)
+    hearing: str = "quiet"  # what the room hears now (HEARING)
+    dancing: bool = False  # whether it dances now (False: the idle, or no stream)
+    mode: str = "auto"  # the operator's mode (MODES)
     version: int = PROTOCOL_VERSION
+
+    def __post_init__(self) -> None:
+        _check_listening(self.hearing, self.mode, "hello message")
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "fps": self.fps,
@@ -187,7 +208,7 @@ class Hello(_Wire):
                 "units": self.units, "axes": {"up": self.up, "handedness": self.handedness},
                 "floor_y": self.floor_y, "audio": self.audio,
                 "latency_s": self.latency_s, "state": self.state, "source": self.source, "stream": self.stream,
-                "epoch_t0": self.epoch_t0}
+                "epoch_t0": self.epoch_t0, "hearing": self.hearing, "dancing": self.dancing, "mode": self.mode}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Hello:
@@ -213,7 +234,8 @@ class Hello(_Wire):
                    source=m.text("source", ""), stream=m.integer("stream", 0), epoch_t0=m.real("epoch_t0", 0.0),
                    units=m.text("units"), up=axes.text("up"), handedness=axes.text("handedness"),
                    bone_names=bone_names, bone_parents=bone_parents, bone_rest=rest,
-                   floor_y=m.real("floor_y", 0.0), audio=m.text("audio", ""), version=m.integer("v"))
+                   floor_y=m.real("floor_y", 0.0), audio=m.text("audio", ""), hearing=m.text("hearing", "quiet"),
+                   dancing=m.flag("dancing", False), mode=m.text("mode", "auto"), version=m.integer("v"))
 
 
 @dataclass(frozen=True)
@@ -230,11 +252,17 @@ class Pose(_Wire):
     beat: bool = False  # a motion beat of the chosen dance falls on this frame
     rotations: np.ndarray = field(default_factory=lambda: _no_rows(4))  # (B, 4) local bone rotations, xyzw
     music_beat: bool = False  # a beat of the music falls on this frame
+    hearing: str = "music"  # what the room's listener heard for this second (HEARING)
+    dancing: bool = True  # the frame is dance (False: the idle)
     version: int = PROTOCOL_VERSION
+
+    def __post_init__(self) -> None:
+        _check_listening(self.hearing, "auto", "pose message")
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "seq": self.seq, "t": self.t, "sent": self.sent,
                 "frame": self.frame, "stream": self.stream, "beat": self.beat, "music_beat": self.music_beat,
+                "hearing": self.hearing, "dancing": self.dancing,
                 "positions": pack_array(self.positions), "rotations": pack_array(self.rotations.reshape(-1, 4))}
 
     @classmethod
@@ -243,7 +271,7 @@ class Pose(_Wire):
         return cls(seq=m.integer("seq"), t=m.real("t"), sent=m.real("sent"), positions=m.array("positions", 3),
                    frame=m.integer("frame", 0), stream=m.integer("stream", 0), beat=m.flag("beat", False),
                    rotations=m.array("rotations", 4, _no_rows(4)), music_beat=m.flag("music_beat", False),
-                   version=m.integer("v"))
+                   hearing=m.text("hearing", "music"), dancing=m.flag("dancing", True), version=m.integer("v"))
 
 
 @dataclass(frozen=True)

@@ -147,12 +147,15 @@ def sub_library(lib, names: Sequence[str], clip_stride: int = 1):
     def pick(xs: list) -> list:
         return [xs[p] for p in perf]
 
+    spans = lib.idle_spans[remap[lib.idle_spans[:, 0]] >= 0] if lib.idle_spans.size else lib.idle_spans
+    idle_spans = np.concatenate([remap[spans[:, :1]], spans[:, 1:]], axis=1) if spans.size else spans
+
     return dataclasses.replace(
         lib, names=pick(lib.names), genres=pick(lib.genres), sources=pick(lib.sources), credits=pick(lib.credits),
         joints=pick(lib.joints), root=pick(lib.root), mel=pick(lib.mel), onset=pick(lib.onset), tempo=pick(lib.tempo),
         music_beats=pick(lib.music_beats), motion_beats=pick(lib.motion_beats),
         clip_perf=remap[lib.clip_perf[sel]], clip_start=lib.clip_start[sel].copy(),
-        clip_mid_beats=lib.clip_mid_beats[sel].copy())
+        clip_mid_beats=lib.clip_mid_beats[sel].copy(), idle_spans=idle_spans)
 
 
 def random_bundle(lib, seed: int = 0):

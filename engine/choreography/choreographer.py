@@ -15,6 +15,7 @@ from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
 from .clipindex import ClipIndex
 from .dtw import warp_batch
+from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
 from .styles import (
     AUTO,
     AutoConfig,
@@ -27,7 +28,11 @@ from .styles import (
 )
 from .styles import music_energy as window_energy
 
-__all__ = ["VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
+__all__ = ["DANCE", "HELD", "IDLE", "VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
+
+DANCE = "dance"
+IDLE = "idle"
+HELD = "held"  # a second the engine failed on: the last pose held (engine.choreography.live)
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +62,16 @@ class Node:
     cost: float
     candidates: int
     source_pos: np.ndarray  # (20,) fractional frame of the clip played at each output frame (the time map)
+    mode: str = DANCE  # DANCE: a node of the Dynamic Graph; IDLE: calm standing motion; HELD: a held pose (clip -1)
 
 
 @dataclass
 class _Chosen:
-    """The node last emitted and the end of its output motion (what the next switch inertializes from)."""
+    """The node last emitted and the end of its output motion (what the next switch inertializes from).
 
-    seg: Segment
+    An idle node has no segment (``seg`` None, ``k`` and ``a`` -1)."""
+
+    seg: Segment | None
     k: int
     a: int
     yaw: float
@@ -164,6 +172,7 @@ class Choreographer:
     _prev: _Chosen | None = None
     _root_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _rng: np.random.Generator | None = None
+    idle_cfg: IdleConfig = DEFAULT_IDLE
 
     def __post_init__(self) -> None:
         self.k = min(self.cfg.k, self.index.n_clips)
@@ -189,6 +198,7 @@ class Choreographer:
         self.style = parse_style(self.cfg.style, ix.genre, ix.family)
         self.family: str | None = None  # the family of the last step's mask (auto: the decided one)
         self._mask = style_mask(self.style, ix.genre, ix.family)
+        self.idle = IdlePlayer(ix.idle, fps, self.idle_cfg) if ix.idle is not None else None
 
     def set_style(self, style: str | StyleSetting) -> StyleSetting:
         """Change the style setting (a genre, a family or auto); the next step selects with it and the
@@ -210,6 +220,8 @@ class Choreographer:
         self._rng = np.random.default_rng(self.cfg.seed)
         self.auto.reset()
         self.family = None
+        if self.idle is not None:
+            self.idle.reset()
 
     # ------------------------------------------------------------- the step
     def step(self, mel_window: np.ndarray, target: np.ndarray | BeatCue | None = None) -> Node:
@@ -235,11 +247,13 @@ class Choreographer:
     def snapshot(self) -> tuple[Any, ...]:
         """The state one ``step`` may change (graph, previous choice, root), for ``restore`` after a failed step."""
         return (self.t, tuple(self.segments), self._prev, self._root_pos.copy(), self.auto.state(), self.family,
-                self._mask)
+                self._mask, self.idle.play if self.idle is not None else None)
 
     def restore(self, snap: tuple[Any, ...], t: int | None = None) -> None:
         """Put back a ``snapshot``; ``t``: the second the next step is for (default: the snapshot's)."""
-        t0, segments, prev, root, auto, self.family, self._mask = snap
+        t0, segments, prev, root, auto, self.family, self._mask, idle = snap
+        if self.idle is not None:
+            self.idle.play = idle
         self.auto.set_state(auto)
         self.segments = deque(segments)
         self._prev = prev
@@ -394,12 +408,77 @@ class Choreographer:
         # the step into the node's first frame follows the warp: from the segment's previous frame
         prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
         before = sample_frames(self.index.root[c], np.array([max(prev_p, 0.0)]))[0]
-        vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (20, 3)
+        cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
+        mask = self._beat_masks(seg, kk, a)[0]
+        beats = np.flatnonzero(mask)
+        local, root, last = self._place(local, src_root, before, yaw, cont, seg, k, a, beats)
+        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand, p.copy())
+
+    def idle_step(self) -> Node:
+        """The node for the next second as calm standing motion (engine.choreography.idle), not dance: no music
+        window is needed. The Dynamic Graph is emptied (the dance starts over from its next step, as a
+        stream does) and ``auto`` forgets its family (the next music may be another style); the join to and
+        from the dance is inertialized like any node join."""
+        if self.idle is None:
+            raise RuntimeError("this engine's clip index has no idle motion")
+        t, n, prev = self.t, self.rates.motion_fps, self._prev
+        self.segments.clear()
+        if prev is not None and prev.seg is not None:
+            self.auto.reset()
+            self.family = None
+        player = self.idle
+        play = player.play
+        cont = prev is not None and prev.seg is None and play is not None
+        if not cont or player.due_to_move():
+            play, cont = self._idle_entry(play), False
+        assert play is not None
+        x, after = player.positions(play, n)
+        ix = player.index
+        local = sample_frames(ix.joints, x[1:])
+        src_root = sample_frames(ix.root, x[1:])
+        before = sample_frames(ix.root, x[:1])[0]
+        if cont:
+            assert prev is not None
+            yaw = prev.yaw
+        else:
+            yaw = float(best_yaw(local[0], prev.last_local)) if prev is not None else 0.0
+        player.play = after
+        local, root, _ = self._place(local, src_root, before, yaw, cont, None, -1, -1, np.zeros(0, np.int64), 1.0)
+        self.t += 1
+        return Node(t, local + root[:, None, :], local, root, np.zeros(0, np.int64), -1, t, 0, 0.0, ix.n_spans,
+                    x[1:].copy(), mode=IDLE)
+
+    def _idle_entry(self, current: IdlePlay | None) -> IdlePlay:
+        """Where the idle starts (or moves to): the stretch end whose first pose, turned to face as the last
+        frame streamed does, is nearest to it, among those not played lately (``IdlePlayer.entries``)."""
+        assert self.idle is not None
+        entries = self.idle.entries(current) or self.idle.entries(None)
+        prev = self._prev
+        if prev is None:
+            return entries[0]
+        ix = self.idle.index
+        first = np.stack([ix.joints[ix.spans[e.span, 0] if e.psi == 0.0 else ix.spans[e.span, 1] - 1]
+                          for e in entries]).astype(np.float64)
+        rot = yaw_matrix(best_yaw(first, prev.last_local))
+        moved = np.einsum("kij,kpj->kpi", rot, first)
+        cost = np.linalg.norm((moved - prev.last_local).reshape(len(entries), -1), axis=1)
+        return entries[int(np.argmin(cost))]
+
+    def _place(self, local: np.ndarray, src_root: np.ndarray, before: np.ndarray, yaw: float, cont: bool,
+               seg: Segment | None, k: int, a: int, beats: np.ndarray, leak: float | None = None
+               ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Put one second of source motion in the world: local (n, J, 3) root-relative and src_root (n, 3) with
+        the source root just before (``before`` (3,)), turned by ``yaw``; unless it continues the last node
+        (``cont``) inertialized from where that one's motion would go next; the root integrated with its leak to
+        the origin (``leak`` per frame; None: the dance's, from root_tau_s; the idle stands where it is, 1: a
+        root pulled back without steps would skate). Remembers it as the last node (``seg``, ``k``, ``a``,
+        ``beats``: what it was). Returns (local (n, J, 3), root (n, 3), last beat frame or -n)."""
+        n, prev = self.rates.motion_fps, self._prev
+        vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (n, 3)
         rot = yaw_matrix(np.array(yaw))
         local = local @ rot.T
         vel = vel @ rot.T
         height = src_root[:, 1].copy()
-        cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
         if prev is not None and not cont:
             # inertialization: the new motion plus an offset that starts where the old motion would go
             # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
@@ -411,14 +490,13 @@ class Choreographer:
             vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])
         root = np.empty((n, 3))
         pos = self._root_pos.copy()
+        keep = self._leak if leak is None else leak
         for i in range(n):
-            pos[[0, 2]] = pos[[0, 2]] * self._leak + vel[i, [0, 2]]
+            pos[[0, 2]] = pos[[0, 2]] * keep + vel[i, [0, 2]]
             pos[1] = height[i]
             root[i] = pos
         self._root_pos = pos
-        mask = self._beat_masks(seg, kk, a)[0]
-        beats = np.flatnonzero(mask)
         last = int(beats[-1]) if beats.size else -n
         self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]),
                              local[-1] - local[-2], float(height[-1] - height[-2]))
-        return Node(t, local + root[:, None, :], local, root, beats, c, seg.t, a, cost, n_cand, p.copy())
+        return local, root, last

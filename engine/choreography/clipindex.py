@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..models.bundle import ModelBundle
+from .idle import IdleIndex
 from .library import Library
 from .styles import family_of, motion_energy, music_energy
 
@@ -28,7 +29,7 @@ class ClipIndex:
     (engine.choreography.styles); tempo (C,) bpm of the clip's performance (0: unknown); energy (C,) mean
     joint speed of the middle 4 s (m/s); music_ref (R, 32) S_m of the library's music windows (every
     ``music_ref_stride``-th clip's middle 4 s), music_ref_perf (R,) their performance, music_ref_tempo (R,),
-    music_ref_energy (R,) their onset energy (styles.music_energy).
+    music_ref_energy (R,) their onset energy (styles.music_energy). idle: the library's idle stretches.
     """
 
     joints: np.ndarray
@@ -48,6 +49,7 @@ class ClipIndex:
     music_ref_perf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     music_ref_tempo: np.ndarray = field(default_factory=lambda: np.zeros(0))
     music_ref_energy: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    idle: IdleIndex | None = None  # the idle's calm standing motion (None: the engine cannot idle)
 
     def __post_init__(self) -> None:
         n = self.n_clips
@@ -139,6 +141,7 @@ class ClipIndex:
             tempo=np.array([float(lib.tempo[p] or 0.0) for p in lib.clip_perf]),
             energy=motion_energy(joints[:, r.window_frames // 2: r.window_frames // 2 + r.window_frames],
                                  r.motion_fps),
+            idle=IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps, lib.skeleton),
             **dict(zip(("music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy"),
                        music_ref if music_ref is not None else ClipIndex.music_reference(lib, models, music_ref_stride),
                        strict=True)),

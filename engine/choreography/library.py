@@ -17,12 +17,14 @@ from ..motion.cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_mot
 from ..motion.retarget import has_rig
 from ..motion.skeleton import Skeleton
 from ..music.features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
+from .idle import DEFAULT_IDLE, IdleConfig, find_idle_spans
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 3  # 2: floor at y = 0, glitches repaired or their clips left out, cleaning report
+FORMAT_VERSION = 4  # 2: floor at y = 0, glitches repaired or their clips left out, cleaning report
 # 3: every source retargeted onto the canonical rig (engine.motion.canonical); per-performance tempo of
 #    motion-only performances (AIST++ track tempo)
+# 4: the idle stretches (engine.choreography.idle: calm standing motion, found at build)
 DEFAULT_BEAT_CONFIG = MotionBeatConfig()
 
 
@@ -67,7 +69,8 @@ class Library:
       music_beats[p]: (B,) seconds; motion_beats[p]: (B',) frame indices.
     Clips: clip_perf (C,) int, clip_start (C,) int seconds, clip_mid_beats (C,) int (motion beats in
     the middle 4 s), clip_has_music (C,) bool. cleaning: per performance name, what import cleaning did
-    (floor, repairs) and how many clips the build left out for impossible motion.
+    (floor, repairs) and how many clips the build left out for impossible motion. idle_spans (S, 3) int64:
+    [performance, start frame, end frame) of every calm standing stretch (engine.choreography.idle).
     """
 
     skeleton: Skeleton
@@ -88,6 +91,7 @@ class Library:
     clip_mid_beats: np.ndarray
     beat_config: MotionBeatConfig = field(default_factory=MotionBeatConfig)
     cleaning: dict[str, CleanReport] = field(default_factory=dict)
+    idle_spans: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
     # ------------------------------------------------------------------ views
     @property
@@ -317,4 +321,22 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
     lib.clip_perf = np.concatenate(cp)
     lib.clip_start = np.concatenate(cs)
     lib.clip_mid_beats = np.concatenate(cb).astype(np.int64)
+    lib.idle_spans = library_idle_spans(lib)
     return lib
+
+
+def library_idle_spans(lib: Library, cfg: IdleConfig = DEFAULT_IDLE) -> np.ndarray:
+    """(S, 3) int64 [performance, start, end) of the calm standing stretches of every performance (frames
+    that cleaning marked as impossible motion excluded)."""
+    fps = lib.rates.motion_fps
+    rows = []
+    for p, name in enumerate(lib.names):
+        world = lib.joints[p] + lib.root[p][:, None, :]
+        report = lib.cleaning.get(name)
+        bad = report.bad_mask(world.shape[0]) if report is not None else None
+        for a, b in find_idle_spans(world, lib.skeleton, fps, cfg, bad):
+            rows.append((p, int(a), int(b)))
+    spans = np.array(rows, np.int64).reshape(-1, 3)
+    log.info("%d idle stretches, %.1f s of calm standing motion", spans.shape[0],
+             float((spans[:, 2] - spans[:, 1]).sum()) / fps if spans.size else 0.0)
+    return spans

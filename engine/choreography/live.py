@@ -5,19 +5,33 @@ No clock, thread or socket here: the server's engine thread (``stream``) calls `
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from ..config import FULL_LATENCY_S, RATES, Rates, check_latency
+from ..config import FULL_LATENCY_S, MODES, RATES, Rates, check_latency
+from ..errors import ConfigError
+from ..models.listen import CLASSES, QUIET, ListenerModel
 from ..motion.canonical import RigProjector
 from ..motion.retarget import Rig
+from ..music.listener import Hearing, ListenConfig, Listener
 from ..music.streaming import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
-from .choreographer import Choreographer
-from .dance import n_output_frames
+from .choreographer import HELD, IDLE, Choreographer, Node
+from .dance import DanceResult, n_output_frames
 from .hops import Hop, HopScheduler, engine_first_hop
+
+
+def check_mode(mode: str) -> str:
+    """``mode`` (any case) if it is one of MODES, else ConfigError naming them."""
+    m = str(mode).strip().lower()
+    if m not in MODES:
+        raise ConfigError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    return m
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +46,9 @@ class NodeFrames:
     predicted: int  # mel frames of its window that were predicted rather than heard
     rotations: np.ndarray | None = None  # (20, B, 4) float32 local bone rotations (x, y, z, w), or None: no rig
     music_beats: np.ndarray = field(default_factory=lambda: np.zeros(0))  # music beat times in [0, 1) s
+    hearing: str = CLASSES[QUIET]  # what the listener heard for this second (music, speech, quiet)
+    confidence: float = 0.0  # how sure it was (0..1)
+    dancing: bool = True  # a dance node (False: the idle)
 
 
 @dataclass(frozen=True)
@@ -62,7 +79,8 @@ class LiveDancer:
     """
 
     def __init__(self, chor: Choreographer, latency_s: float, rates: Rates = RATES, rebase_after_s: float = 120.0,
-                 keep_s: int = 16, rig: Rig | None = None, lead_s: float = 0.0) -> None:
+                 keep_s: int = 16, rig: Rig | None = None, lead_s: float = 0.0, listener: ListenerModel | None = None,
+                 mode: str | None = None, listen_cfg: ListenConfig | None = None, keep_nodes: bool = False) -> None:
         check_latency(latency_s)
         if not 0 <= lead_s < rates.hop_seconds:
             raise ValueError(f"lead must be >= 0 and shorter than a hop, got {lead_s}")
@@ -77,6 +95,14 @@ class LiveDancer:
         self.retarget = RigProjector(rig) if rig is not None else None
         self.n_bones = len(rig.bone_names) if rig is not None else 0
         self.music = MusicTracker(rates)  # the causal beat tracker: its tempo and phase carry from hop to hop
+        self.listener = Listener(listener, rates, listen_cfg or ListenConfig()) if listener is not None else None
+        self.mode = check_mode(chor.cfg.mode if mode is None else mode)
+        self.engine_nodes: list[Node] | None = [] if keep_nodes else None  # the engine's nodes (``dance_audio``)
+        self.can_idle = chor.idle is not None
+        if not self.can_idle and listener is not None:
+            log.warning("the clip index has no idle motion: the stream dances to everything it hears")
+        self.hearing: Hearing = Hearing(CLASSES[QUIET], 0.0)  # what the last node heard
+        self.dancing = False  # whether the last node danced
         self.failures = 0  # seconds (or parts of them) the engine failed on, over every stream
         self.held = 0  # held nodes streamed in their place, over every stream
         self._stream_failures = 0
@@ -87,6 +113,8 @@ class LiveDancer:
         """Start a new stream at music time 0; returns the nodes already due (node 0 at latency 0)."""
         self.chor.reset()
         self.music.reset()
+        if self.listener is not None:
+            self.listener.reset()
         if self.retarget is not None:
             self.retarget.reset()
         self.mel = StreamingMel(self.rates)
@@ -97,6 +125,8 @@ class LiveDancer:
         self.ended = False
         self._stream_failures = 0
         self._last = None
+        if self.engine_nodes is not None:
+            self.engine_nodes = []
         nodes = self._due(0.0)
         return HopResult(nodes)
 
@@ -106,7 +136,7 @@ class LiveDancer:
         (as silence, when the mel had not taken it), so later windows stay in time."""
         if self.mel.samples < hop.end:
             try:
-                self.wins.extend(self.mel.feed(np.zeros(hop.end - self.mel.samples, np.float32)))
+                self._heard(self.mel.feed(np.zeros(hop.end - self.mel.samples, np.float32)))
             except Exception:
                 log.exception("the mel could not take the failed hop's place")
         self.samples = max(self.samples, hop.end)
@@ -137,11 +167,11 @@ class LiveDancer:
         """Feed one hop; returns the nodes that became due (all remaining ones on the last hop)."""
         if self.ended:
             raise RuntimeError("hop after the end of the stream")
-        self.wins.extend(self.mel.feed(hop.samples))
+        self._heard(self.mel.feed(hop.samples))
         self.samples = hop.end
         duration = None
         if hop.last:
-            self.wins.extend(self.mel.finish())
+            self._heard(self.mel.finish())
             self.wins.close()
             self.ended = True
             duration = self.samples / self.rates.sample_rate
@@ -149,6 +179,26 @@ class LiveDancer:
         else:
             nodes = self._due(self.samples / self.rates.sample_rate)
         return HopResult(nodes, duration)
+
+    def _heard(self, frames: np.ndarray) -> None:
+        """New mel frames: into the windows and the listener."""
+        self.wins.extend(frames)
+        if self.listener is not None and frames.shape[0]:
+            self.listener.feed(frames)
+
+    def set_mode(self, mode: str) -> str:
+        """The operator's mode (MODES) from the next node on; ConfigError for another."""
+        self.mode = check_mode(mode)
+        return self.mode
+
+    def _listen(self, t: int) -> tuple[Hearing, bool]:
+        """What was heard for second t (with everything heard so far) and whether its node dances."""
+        if self.listener is None:
+            return Hearing(CLASSES[0], 1.0, 1.0), self.mode != "idle" or not self.can_idle
+        h = self.listener.span(float(t * self.rates.hop_seconds), float((t + 1) * self.rates.hop_seconds))
+        if not self.can_idle:
+            return h, True
+        return h, self.mode == "dance" or (self.mode == "auto" and h.is_music)
 
     def _n_due(self, audio_s: float) -> int:
         """How many nodes are due once ``audio_s`` seconds of audio have arrived."""
@@ -175,12 +225,18 @@ class LiveDancer:
         chor = self.chor
         saved = chor.snapshot()  # what a failed step may have changed
         predicted = 0
+        hearing, dance = self._listen(t)
+        self.hearing, self.dancing = hearing, dance
         try:
             # the tracker hears the window's frames that have arrived (at full latency all of it, as offline);
-            # its period carries the music on where the window is not heard yet, its cue joins T_m's target
+            # its period carries the music on where the window is not heard yet, its cue joins T_m's target.
+            # It hears everything, idle or not, so that its tempo and phase carry over a break.
             cue = self.music.cue(self.wins, t, self.base * fps)
-            win, predicted = window_with_prediction(self.wins, t - self.base, cue.period)
-            node = chor.step(win, cue)
+            if dance:
+                win, predicted = window_with_prediction(self.wins, t - self.base, cue.period)
+                node = chor.step(win, cue)
+            else:
+                node = chor.idle_step()
             world = node.world.astype(np.float32)
             if not np.isfinite(world).all():
                 raise FloatingPointError("the engine produced non-finite positions")
@@ -190,7 +246,7 @@ class LiveDancer:
             return self._hold(t, predicted)
         try:
             total = (self.base * fps + self.wins.n_frames) if self.wins.closed else None
-            beats = node_music_beats(cue, t, self.rates, total)
+            beats = node_music_beats(cue, t, self.rates, total) if node.mode != IDLE else np.zeros(0)
         except Exception:
             self._failed(t, "the music-beat tracker")
             beats = np.zeros(0)
@@ -207,8 +263,11 @@ class LiveDancer:
             except Exception:
                 self._failed(t, "the rotation solve")
                 rot = self._held_rotations(world)
-        out = NodeFrames(t, world, np.asarray(node.beats, np.int64), predicted, rot, beats)
+        out = NodeFrames(t, world, np.asarray(node.beats, np.int64), predicted, rot, beats, hearing.state,
+                         hearing.confidence, node.mode != IDLE)
         self._last = out
+        if self.engine_nodes is not None:
+            self.engine_nodes.append(dataclasses.replace(node, world=world, local=world - node.root[:, None, :]))
         return out
 
     def _failed(self, t: int, what: str) -> None:
@@ -228,8 +287,14 @@ class LiveDancer:
         world = np.repeat(pose[None], n, axis=0).astype(np.float32)
         rot = self._held_rotations(world)
         self.held += 1
-        out = NodeFrames(t, world, np.zeros(0, np.int64), predicted, rot, np.zeros(0))
+        out = NodeFrames(t, world, np.zeros(0, np.int64), predicted, rot, np.zeros(0), self.hearing.state,
+                         self.hearing.confidence, self.dancing)
         self._last = out
+        if self.engine_nodes is not None:  # the root stays where the last node left it
+            last_root = self.engine_nodes[-1].root[-1] if self.engine_nodes else np.zeros(3)
+            root = np.repeat(last_root[None], n, axis=0)
+            self.engine_nodes.append(Node(t, world, world - root[:, None, :], root, np.zeros(0, np.int64), -1, t, 0,
+                                          0.0, 0, np.zeros(n), mode=HELD))
         return out
 
     def _held_rotations(self, world: np.ndarray) -> np.ndarray | None:
@@ -266,8 +331,10 @@ class LiveDancer:
         self.base += shift
 
 
-def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Rig | None = None) -> None:
-    """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate).
+def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Rig | None = None,
+            listener: ListenerModel | None = None) -> None:
+    """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate), dancing at
+    latency 0 and idling at full latency (the listener hearing it, when given).
 
     The server runs it in the engine thread before it accepts connections (and times it)."""
     rng = np.random.default_rng(0)
@@ -275,8 +342,8 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Ri
     clicks = np.zeros(seconds * n, np.float32)
     clicks[:: rates.sample_rate // 2] = 1.0  # 120 bpm clicks
     audio = (clicks + 0.01 * rng.standard_normal(clicks.shape[0])).astype(np.float32)
-    for latency in (0.0, FULL_LATENCY_S):
-        d = LiveDancer(chor, latency, rates, rig=rig)
+    for latency, mode in ((0.0, "dance"), (FULL_LATENCY_S, "idle" if chor.idle is not None else "dance")):
+        d = LiveDancer(chor, latency, rates, rig=rig, listener=listener, mode=mode)
         for i in range(seconds):
             d.hop(Hop(i, i * n, audio[i * n:(i + 1) * n], rates.sample_rate))
         d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))
@@ -284,12 +351,12 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Ri
 
 
 def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: Rates = RATES,
-               **dancer: float) -> tuple[np.ndarray, list[NodeFrames]]:
+               **dancer: Any) -> tuple[np.ndarray, list[NodeFrames]]:
     """The server's 20-fps dance of mono ``audio`` at ``latency_s``, without sockets or clocks.
 
     The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets; give the
     server's ``lead_s``); returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes."""
-    d = LiveDancer(chor, latency_s, rates, **dancer)  # type: ignore[arg-type]
+    d = LiveDancer(chor, latency_s, rates, **dancer)
     nodes = list(d.begin().nodes)
     sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
     for hop in [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]:
@@ -297,3 +364,28 @@ def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: 
     n = n_output_frames(audio.shape[0] / rates.sample_rate, rates.motion_fps)
     world = np.concatenate([nd.world for nd in nodes])[:n]
     return world, nodes
+
+
+def dance_audio(chor: Choreographer, audio: np.ndarray, latency_s: float = FULL_LATENCY_S, rates: Rates = RATES,
+                progress: Callable[[int, int], None] | None = None, **dancer: Any) -> DanceResult:
+    """`choreograph dance`: the live stream's own path (hops, LiveDancer, the listener, the rig) over mono
+    ``audio`` at ``latency_s`` (full latency by default: the stream then is this dance, bit for bit), as a
+    DanceResult exactly as long as the music with the engine's nodes (idle ones included, clip -1)."""
+    d = LiveDancer(chor, latency_s, rates, keep_nodes=True, **dancer)
+    frames = list(d.begin().nodes)
+    sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
+    hops = [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]
+    for i, hop in enumerate(hops):
+        frames += d.hop(hop).nodes
+        if progress is not None:
+            progress(i + 1, len(hops))
+    duration = audio.shape[0] / rates.sample_rate
+    n = n_output_frames(duration, rates.motion_fps)
+    nodes = d.engine_nodes or []
+    world = np.concatenate([nd.world for nd in frames])[:n]
+    rots = [nd.rotations for nd in frames if nd.rotations is not None]
+    rotations = np.concatenate(rots)[:n] if rots and len(rots) == len(frames) else None
+    music = [nd.t * rates.hop_seconds + nd.music_beats for nd in frames]
+    return DanceResult(world.astype(np.float32), np.concatenate([nd.root for nd in nodes])[:n].astype(np.float32),
+                       rates.motion_fps, nodes, duration, padded=duration < rates.window_seconds,
+                       music_beats=np.concatenate(music) if music else np.zeros(0), rotations=rotations)

@@ -52,7 +52,9 @@ class Piece:
     genres: tuple[str | None, ...] = ()  # the genre of each node's clip; () for real dances
 
 
-STYLE_SHARE_KEYS = ("ballroom_share", "solo_share")
+STYLE_SHARE_KEYS = ("ballroom_share", "solo_share", "idle_share")
+IDLE_FAMILY = "idle"
+"""The family a Piece gives an idle node (it has no clip)."""
 
 
 def genre_shares(genres: Sequence[str | None]) -> dict[str, float]:
@@ -64,12 +66,13 @@ def genre_shares(genres: Sequence[str | None]) -> dict[str, float]:
 
 
 def style_shares(families: Sequence[str | None]) -> dict[str, float]:
-    """Share of nodes from ballroom clips and from solo (street) clips (nan without nodes)."""
+    """Share of nodes from ballroom clips, from solo (street) clips, and idle (nan without nodes)."""
     n = len(families)
     if n == 0:
         return {k: float("nan") for k in STYLE_SHARE_KEYS}
     return {"ballroom_share": sum(f == "ballroom" for f in families) / n,
-            "solo_share": sum(f == "street" for f in families) / n}
+            "solo_share": sum(f == "street" for f in families) / n,
+            "idle_share": sum(f == IDLE_FAMILY for f in families) / n}
 
 
 def result_steps(res: DanceResult) -> np.ndarray:

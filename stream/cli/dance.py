@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from engine.config import VARIANTS, EngineConfig
+from engine.config import MODES, VARIANTS, EngineConfig
 from engine.errors import InputError
 
 from ..storage.fileio import atomic_write_bytes
@@ -35,6 +35,9 @@ def add_engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--style", default=EngineConfig.style, metavar="STYLE",
                    help=f"dance style: a genre of the library (waltz, house, ...), a family (ballroom, street) or "
                         f"auto (the family from the music, docs/styles.md; default {EngineConfig.style})")
+    p.add_argument("--mode", default=EngineConfig.mode, choices=MODES, type=str.lower,
+                   help=f"auto: dance to music, idle through speech, silence and noise (the listener decides; "
+                        f"default {EngineConfig.mode}); dance: dance to whatever is heard; idle: hold the idle")
 
 
 def add_parser(sub: Any) -> None:
@@ -57,7 +60,7 @@ def add_parser(sub: Any) -> None:
 def engine_config(args: argparse.Namespace, variant: str | None = None) -> EngineConfig:
     variant = variant or getattr(args, "variant", EngineConfig.variant)  # serve and eval have no --variant
     return EngineConfig(k=args.k, seed=args.seed, variant=str(variant),
-                        style=getattr(args, "style", EngineConfig.style))
+                        style=getattr(args, "style", EngineConfig.style), mode=getattr(args, "mode", EngineConfig.mode))
 
 
 def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progress: bool = True) -> DanceResult:
@@ -70,12 +73,15 @@ def choreograph_file(loaded: Loaded, music: str | Path, cfg: EngineConfig, progr
 def choreograph_audio(
     loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music", progress: bool = True
 ) -> DanceResult:
-    """Analyse and dance mono audio (N,) at the library's sample rate."""
+    """Dance mono audio (N,) at the library's sample rate: the live stream's own path at full latency
+    (engine.choreography.live.dance_audio: the listener, the idle, the rig), so `serve --latency full` streams
+    exactly this dance."""
     import numpy as np
 
-    from engine.choreography.dance import dance_offline
-    from engine.music.features import LogMel
+    from engine.choreography.live import dance_audio
+    from engine.config import FULL_LATENCY_S
 
+    from ..net.config import DEFAULT_LEAD_S
     from .progress import Progress
 
     rates = loaded.library.rates
@@ -88,7 +94,6 @@ def choreograph_audio(
         )
     if not np.any(np.abs(audio) > 1e-4):
         log.warning("%s is silent: the dancer keeps the models' default tempo", music)
-    mel = LogMel(rates).offline(audio)
     chor = loaded.engine(cfg)
     bar = Progress(
         -(-int(round(duration * rates.motion_fps)) // rates.motion_fps),
@@ -98,7 +103,8 @@ def choreograph_audio(
     from ..net.server import library_rig
 
     # on the library's rig, as the live stream puts it (the rotations and their forward kinematics)
-    res = dance_offline(chor, mel, duration, progress=lambda i, n: bar.update(i), rig=library_rig(loaded))
+    res = dance_audio(chor, audio, FULL_LATENCY_S, rates, progress=lambda i, n: bar.update(i),
+                      rig=library_rig(loaded), lead_s=DEFAULT_LEAD_S, listener=loaded.listener)
     bar.close()
     if not np.isfinite(res.world).all():
         raise InputError(f"{music}: the engine produced non-finite positions (please report this)")

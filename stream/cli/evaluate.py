@@ -60,7 +60,7 @@ def add_parser(sub: Any) -> None:
     e.add_argument("--top-k", type=int, default=32, help="clips per window for the genre precision (models)")
     e.add_argument("--styles", nargs="*", default=[], metavar="STYLE",
                    help="also run the choreograph variant under each of these style settings (rows style=S); every "
-                        "row and piece gets its share of ballroom and solo nodes")
+                        "row and piece gets its share of ballroom, solo and idle nodes")
     add_engine_args(e)
     e.set_defaults(func=run_eval)
 
@@ -149,7 +149,7 @@ def load_pairs(dwm: str | Path, loaded: Loaded, held_out: list[str] | tuple[str,
 def dance_pieces(loaded: Loaded, music: list[Music], cfg: EngineConfig) -> list[Piece]:
     """Dance every piece of music with one engine configuration (pieces carry their time maps and the
     style family of each node's clip)."""
-    from engine.evaluation.dance_eval import Piece, result_steps
+    from engine.evaluation.dance_eval import IDLE_FAMILY, Piece, result_steps
 
     from .dance import choreograph_audio
 
@@ -157,8 +157,8 @@ def dance_pieces(loaded: Loaded, music: list[Music], cfg: EngineConfig) -> list[
     for name, audio, beats in music:
         t0 = time.monotonic()
         res = choreograph_audio(loaded, audio, cfg, name, progress=False)
-        fams = tuple(loaded.index.family[nd.clip] for nd in res.nodes)
-        genres = tuple(loaded.index.genre[nd.clip] for nd in res.nodes)
+        fams = tuple(loaded.index.family[nd.clip] if nd.clip >= 0 else IDLE_FAMILY for nd in res.nodes)
+        genres = tuple(loaded.index.genre[nd.clip] if nd.clip >= 0 else IDLE_FAMILY for nd in res.nodes)
         pieces.append(Piece(name, res.world, beats, res.boundaries, time.monotonic() - t0, result_steps(res), fams,
                             genres))
     return pieces
@@ -177,14 +177,15 @@ Rows = dict[str, dict[str, float]]
 
 def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], variants: list[str],
                       split: Split, k: int, seed: int, grids: dict[str, np.ndarray] | None = None,
-                      style: str = EngineConfig.style, styles: Sequence[str] = ()
+                      style: str = EngineConfig.style, styles: Sequence[str] = (), mode: str = EngineConfig.mode
                       ) -> tuple[Rows, dict[str, list[dict[str, Any]]]]:
     """Rows (variant -> metrics) and per-piece character metrics for every variant on the same music.
 
     With ``no-retempo`` among the variants every row (and piece) also gets the ratios to it on the
     same music (engine.evaluation.dance_eval.relative_to); the real dances get them too, for reference.
     ``style``: the variants' style setting; ``styles``: more rows ``style=S``, the choreograph variant under S.
-    Every row and piece has ballroom_share and solo_share (engine.evaluation.dance_eval.style_shares); the
+    ``mode``: the operator's mode of every run (auto: the listener idles what is not music).
+    Every row and piece has ballroom_share, solo_share and idle_share (engine.evaluation.dance_eval.style_shares); the
     held-out performances' music is never an ``auto`` reference (EngineConfig.style_ref_exclude).
     ``grids``: music name -> known beat times (s), e.g. a chart's beat grid; those pieces also get
     grid_beat_rms_s / grid_beat_rms_ratio against it, and each row the ratio pooled over them."""
@@ -207,7 +208,8 @@ def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], var
     rows: dict[str, dict[str, float]] = {}
     per_piece: dict[str, list[dict[str, Any]]] = {}
     def cfg(variant: str, st: str) -> EngineConfig:
-        return EngineConfig(k=k, seed=seed, variant=variant, style=st, style_ref_exclude=tuple(split.held_out))
+        return EngineConfig(k=k, seed=seed, variant=variant, style=st, style_ref_exclude=tuple(split.held_out),
+                            mode=mode)
 
     runs: list[tuple[str, list[Piece]]] = [(v, dance_pieces(loaded, music, cfg(v, style))) for v in variants]
     runs += [(f"style={st}", dance_pieces(loaded, music, cfg("choreograph", st))) for st in styles]
@@ -249,12 +251,12 @@ def print_style_shares(per_piece: dict[str, list[dict[str, Any]]]) -> None:
     """Share of ballroom / solo nodes per song (rows) and style setting or variant (columns)."""
     names = [n for n in per_piece if n != REAL_ROW]
     songs = [d["music"] for d in per_piece[names[0]]] if names else []
-    print("ballroom/solo share of nodes per song and row")
-    print(f"{'music':34s}" + "".join(f"{n[:20]:>22s}" for n in names))
+    print("ballroom/solo/idle share of nodes per song and row")
+    print(f"{'music':34s}" + "".join(f"{n[:22]:>24s}" for n in names))
     for i, song in enumerate(songs):
         cells = [per_piece[n][i] for n in names]
-        print(f"{song[:34]:34s}" + "".join(f"{_fmt(c['ballroom_share']):>10s}/{_fmt(c['solo_share']):<11s}"
-                                          for c in cells))
+        print(f"{song[:34]:34s}" + "".join(f"{_fmt(c['ballroom_share']):>8s}/{_fmt(c['solo_share'])}/"
+                                          f"{_fmt(c.get('idle_share', float('nan'))):<7s}" for c in cells))
     print("the most danced genre per song and row (share of nodes)")
     for i, song in enumerate(songs):
         cells = [per_piece[n][i].get("genre_shares") or {"-": float("nan")} for n in names]
@@ -290,7 +292,7 @@ def run_dance_eval(loaded: Loaded, args: argparse.Namespace) -> int:
     if not music:
         raise InputError("nothing to evaluate: give --music files and/or --pairs DWM_DIR")
     rows, per_piece = evaluate_variants(loaded, music, real, list(args.variants), split, args.k, args.seed,
-                                        style=args.style, styles=args.styles)
+                                        style=args.style, styles=args.styles, mode=args.mode)
     print_table(rows)
     print("units: motion2audio/audio2motion squared frames at 60 fps; fpd/fmd m^2; jump metres; seconds wall time")
     print()

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from engine.config import FULL_LATENCY_S, check_latency
+from engine.config import FULL_LATENCY_S, MODES, check_latency
 from engine.errors import ConfigError, InputError
 
 from ..live.clock import Clock
@@ -60,6 +60,15 @@ def room_style_arg(text: str) -> tuple[str, str]:
     if not eq or not style or not (ROOM_NAME.match(name) or name == DEFAULT_ROOM):
         raise argparse.ArgumentTypeError(f"bad room style {text!r}: NAME=STYLE (e.g. stage-b=street)")
     return name, style
+
+
+def room_mode_arg(text: str) -> tuple[str, str]:
+    """NAME=MODE -> (name, mode) with MODE one of auto, dance, idle."""
+    name, eq, mode = text.partition("=")
+    if not eq or mode.strip().lower() not in MODES or not (ROOM_NAME.match(name) or name == DEFAULT_ROOM):
+        raise argparse.ArgumentTypeError(f"bad room mode {text!r}: NAME=MODE with MODE one of {', '.join(MODES)} "
+                                         f"(e.g. stage-b=dance)")
+    return name, mode.strip().lower()
 
 
 def bundled_song() -> Path | None:
@@ -127,6 +136,10 @@ def add_parser(sub: Any) -> None:
                        help="a room's own style (a genre, ballroom, street or auto; 'default' for the default "
                             "room); the others dance --style. Changeable while streaming: POST "
                             "/rooms/NAME/style?style=S with the publisher token")
+    rooms.add_argument("--room-mode", action="append", default=[], metavar="NAME=MODE", type=room_mode_arg,
+                       help="a room's own mode (auto, dance or idle; 'default' for the default room); the others "
+                            "use --mode. Changeable while streaming: POST /rooms/NAME/mode?mode=M with the publisher "
+                            "token")
     rooms.add_argument("--rooms-on-demand", action="store_true",
                        help="a publisher on /ingest/NAME creates room NAME if it does not exist")
     rooms.add_argument("--max-rooms", type=int, default=d.max_rooms, metavar="N",
@@ -245,15 +258,19 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
     link: Any = None
     try:
-        styles = dict(args.room_style)
-        unknown = sorted(set(styles) - {n for n, _ in extra} - {DEFAULT_ROOM})
-        if unknown:
-            raise ConfigError(f"--room-style for no room: {', '.join(unknown)} (rooms: "
-                              f"{', '.join([DEFAULT_ROOM, *(n for n, _ in extra)])})")
+        styles, modes = dict(args.room_style), dict(args.room_mode)
+        for flag, given in (("--room-style", styles), ("--room-mode", modes)):
+            unknown = sorted(set(given) - {n for n, _ in extra} - {DEFAULT_ROOM})
+            if unknown:
+                raise ConfigError(f"{flag} for no room: {', '.join(unknown)} (rooms: "
+                                  f"{', '.join([DEFAULT_ROOM, *(n for n, _ in extra)])})")
         if DEFAULT_ROOM in styles:
             await server.default.set_style(styles[DEFAULT_ROOM])
+        if DEFAULT_ROOM in modes:
+            await server.default.set_mode(modes[DEFAULT_ROOM])
         for name, room_source in extra:
-            await server.add_room(name, source=room_source, ingest=room_source is None, style=styles.get(name))
+            await server.add_room(name, source=room_source, ingest=room_source is None, style=styles.get(name),
+                                  mode=modes.get(name))
         if args.broker:
             from ..broker.link import attach_broker
 

@@ -17,6 +17,7 @@ from engine.choreography.live import HopResult, LiveDancer
 from engine.choreography.timeline import Timeline
 from engine.config import RATES, Rates
 from engine.errors import InputError
+from engine.models.listen import ListenerModel
 from engine.motion.retarget import Rig
 from engine.wire import Pose, Status
 
@@ -116,13 +117,15 @@ class Pipeline:
 
     def __init__(self, chor: Choreographer, engine: EngineThread, clock: Clock, latency_s: float,
                  groups: dict[int, Group], rates: Rates = RATES, hop_queue: int = 8, rig: Rig | None = None,
-                 lead_s: float = 0.0) -> None:
+                 lead_s: float = 0.0, listener: ListenerModel | None = None, mode: str | None = None) -> None:
         self.rates = rates
         self.clock = clock
         self.latency_s = latency_s
         self.lead_s = lead_s
         self.engine = engine
-        self.dancer = LiveDancer(chor, latency_s, rates, rig=rig, lead_s=lead_s)
+        self.dancer = LiveDancer(chor, latency_s, rates, rig=rig, lead_s=lead_s, listener=listener, mode=mode)
+        self.seconds_heard: dict[str, int] = {}  # nodes streamed per thing heard (music, speech, quiet)
+        self.seconds_danced = 0  # nodes streamed that danced (the rest idled)
         self.groups = groups
         self.jobs: asyncio.Queue[_Job] = asyncio.Queue(maxsize=hop_queue)
         self.current: LiveStream | None = None  # the stream being fed
@@ -244,6 +247,8 @@ class Pipeline:
             self.hop_cpu_ms.append(cpu_s * 1000.0)
         for node in res.nodes:
             self.predicted_frames += node.predicted
+            self.seconds_heard[node.hearing] = self.seconds_heard.get(node.hearing, 0) + 1
+            self.seconds_danced += node.dancing
             s.timeline.add(node)
         if res.duration_s is not None:
             s.timeline.end(res.duration_s)
@@ -287,8 +292,10 @@ class Pipeline:
                 break
             if group.active:
                 pos, beat, rot, music_beat = s.timeline.frame(i, fps)
+                node = s.timeline.nodes[t]
                 group.publish(Pose(seq=group.seq, t=tau, sent=time.time(), positions=pos, frame=i, stream=s.id,
-                                   beat=beat, music_beat=music_beat, rotations=_NO_ROTATIONS if rot is None else rot))
+                                   beat=beat, music_beat=music_beat, rotations=_NO_ROTATIONS if rot is None else rot,
+                                   hearing=node.hearing, dancing=node.dancing))
             group.seq += 1
             i += 1
             self._progress(s, fps, t)

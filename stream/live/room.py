@@ -12,10 +12,11 @@ import numpy as np
 from websockets.frames import CloseCode
 
 from engine.choreography.choreographer import Choreographer
-from engine.choreography.live import warm_up
+from engine.choreography.live import check_mode, warm_up
 from engine.choreography.styles import parse_style
 from engine.config import Rates
 from engine.errors import ConfigError
+from engine.models.listen import ListenerModel
 from engine.motion.retarget import Rig
 from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
@@ -46,7 +47,8 @@ class Room:
     groups (one per frame rate), fan-out counters, and either a source or an ingest gate (or both idle)."""
 
     def __init__(self, name: str, chor: Choreographer, avatar: Avatar, clock: Clock, latency_s: float,
-                 ingest: bool, rates: Rates, hop_queue: int = 8, on_demand: bool = False, lead_s: float = 0.0) -> None:
+                 ingest: bool, rates: Rates, hop_queue: int = 8, on_demand: bool = False, lead_s: float = 0.0,
+                 listener: ListenerModel | None = None, mode: str | None = None) -> None:
         self.name = check_room_name(name)
         self.avatar = avatar
         self.latency_s = latency_s
@@ -56,7 +58,9 @@ class Room:
         self.engine = EngineThread()
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
-        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig, lead_s)
+        self.listener = listener
+        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig, lead_s,
+                                 listener, mode)
         self.gate = IngestGate(self.pipeline) if ingest else None
         self.source: Source | None = None
         self.audio_file: Path | None = None
@@ -67,7 +71,8 @@ class Room:
     async def start(self, warm: bool = True) -> None:
         """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
         if warm:
-            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.chor, self.rates, 3, self.avatar.rig)
+            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.chor, self.rates, 3, self.avatar.rig,
+                                                         self.listener)
             log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
         self.pipeline.start()
 
@@ -99,7 +104,8 @@ class Room:
                      source=self.source_kind, stream=s.id if s else 0, epoch_t0=s.music.epoch_t0 if s else 0.0,
                      bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
                      bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
-                     floor_y=rig.floor_y if rig else 0.0, audio=audio_path(self.name) if self.audio_file else "")
+                     floor_y=rig.floor_y if rig else 0.0, audio=audio_path(self.name) if self.audio_file else "",
+                     hearing=p.dancer.hearing.state, dancing=p.dancer.dancing and s is not None, mode=p.dancer.mode)
 
     def health(self) -> dict[str, Any]:
         p = self.pipeline
@@ -117,7 +123,7 @@ class Room:
                 "samples_repaired": p.repaired(), "engine_failures": p.dancer.failures, "held_nodes": p.dancer.held,
                 "device_failures": self.source.failures if self.source else 0,
                 "publishers": self.gate.publishers_total if self.gate else 0, "on_demand": self.on_demand,
-                **self.style_health()}
+                **self.style_health(), **self.listening_health()}
 
     async def set_style(self, text: str) -> str:
         """Change the room's style (a genre, a family or auto) while it streams: ConfigError (naming the
@@ -128,6 +134,21 @@ class Room:
         await self.engine.run(self.chor.set_style, setting)
         log.info("room %s: style %s", self.name, setting.label)
         return setting.label
+
+    async def set_mode(self, text: str) -> str:
+        """The operator's mode (auto, dance or idle): ConfigError naming them for another; else handed to the engine
+        thread, so the next node is chosen with it. Returns the mode."""
+        mode = check_mode(text)
+        await self.engine.run(self.pipeline.dancer.set_mode, mode)
+        log.info("room %s: mode %s", self.name, mode)
+        return mode
+
+    def listening_health(self) -> dict[str, Any]:
+        """What the room hears (its last node's), whether it dances, the mode, and the seconds streamed of each."""
+        d = self.pipeline.dancer
+        return {"mode": d.mode, "hearing": d.hearing.state, "hearing_confidence": round(d.hearing.confidence, 3),
+                "dancing": d.dancing, "listener": self.listener is not None and d.can_idle,
+                "seconds_heard": dict(self.pipeline.seconds_heard), "seconds_danced": self.pipeline.seconds_danced}
 
     def style_health(self) -> dict[str, Any]:
         """The style setting and the family the last hop danced (under auto: the one decided from the music)."""

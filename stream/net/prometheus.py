@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+from engine.wire import HEARING, MODES
+
 
 def _metric(name: str, kind: str, help_: str | None, samples: Iterable[tuple[str, Any]]) -> list[str]:
     """One metric: its HELP line (unless None) and TYPE line, then ``name{labels} value`` for each sample."""
@@ -63,6 +65,19 @@ def server_text(h: dict[str, Any], by_fps: dict[str, int]) -> str:
                       for r, rh in h["rooms"].items() for f, n in rh["subscribers_by_fps"].items()])
     lines += _metric("choreograph_room_music_time_seconds", "gauge", "Music time of each room's stream.",
                      [(f'{{room="{r}"}}', rh["music_time_s"]) for r, rh in h["rooms"].items()])
+    lines += _metric("choreograph_room_hearing", "gauge", "1 for what each room's listener hears now.",
+                     [(f'{{room="{r}",hearing="{k}"}}', int(rh.get("hearing") == k))
+                      for r, rh in h["rooms"].items() for k in HEARING])
+    lines += _metric("choreograph_room_dancing", "gauge", "1 while a room dances (0: its idle).",
+                     [(f'{{room="{r}"}}', int(bool(rh.get("dancing")))) for r, rh in h["rooms"].items()])
+    lines += _metric("choreograph_room_mode", "gauge", "1 for each room's mode (auto, dance, idle).",
+                     [(f'{{room="{r}",mode="{m}"}}', int(rh.get("mode") == m))
+                      for r, rh in h["rooms"].items() for m in MODES])
+    lines += _metric("choreograph_room_heard_seconds_total", "counter", "Seconds streamed, by what was heard.",
+                     [(f'{{room="{r}",hearing="{k}"}}', rh.get("seconds_heard", {}).get(k, 0))
+                      for r, rh in h["rooms"].items() for k in HEARING])
+    lines += _metric("choreograph_room_danced_seconds_total", "counter", "Seconds streamed that danced.",
+                     [(f'{{room="{r}"}}', rh.get("seconds_danced", 0)) for r, rh in h["rooms"].items()])
     lines += refused_lines("choreograph_refused_total", h["refused"])
     b = h.get("broker")
     if isinstance(b, dict):

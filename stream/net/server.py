@@ -19,6 +19,7 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from engine.choreography.choreographer import EngineConfig
+from engine.choreography.live import check_mode
 from engine.errors import ConfigError
 from engine.motion.retarget import Rig
 from engine.motion.skeleton import Skeleton
@@ -96,11 +97,13 @@ class ChoreoServer:
         self._subs_changed = asyncio.Condition()
 
     def _make_room(self, name: str, ingest: bool, latency_s: float | None = None, on_demand: bool = False,
-                   style: str | None = None) -> Room:
+                   style: str | None = None, mode: str | None = None) -> Room:
         cfg = self.engine_cfg if style is None else dataclasses.replace(self.engine_cfg, style=style)
+        if mode is not None:
+            cfg = dataclasses.replace(cfg, mode=check_mode(mode))
         return Room(name, self.loaded.engine(cfg), self.avatar, self.clock,
                     self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
-                    on_demand, self.cfg.lead_s)
+                    on_demand, self.cfg.lead_s, self.loaded.listener)
 
     def hello(self, fps: int, room: str = DEFAULT_ROOM) -> Hello:
         return self.rooms[room].hello(fps)
@@ -141,9 +144,11 @@ class ChoreoServer:
         return self.rooms[room].play(source)
 
     async def add_room(self, name: str, source: Source | None = None, ingest: bool = False,
-                       latency_s: float | None = None, on_demand: bool = False, style: str | None = None) -> Room:
+                       latency_s: float | None = None, on_demand: bool = False, style: str | None = None,
+                       mode: str | None = None) -> Room:
         """Start room ``name`` (warmed up before anyone can join it) while the others run; plays ``source``;
-        ``style``: its own style setting (None: the server's); ConfigError for one the library lacks."""
+        ``style``: its own style setting (None: the server's), ConfigError for one the library lacks; ``mode``:
+        its own mode (auto, dance, idle; None: the server's)."""
         check_room_name(name)
         if name in self.rooms:
             raise ConfigError(f"room {name} already exists")
@@ -154,7 +159,7 @@ class ChoreoServer:
         fut: asyncio.Future[Room] = asyncio.get_running_loop().create_future()
         self._adding[name] = fut
         try:
-            room = self._make_room(name, ingest, latency_s, on_demand, style)
+            room = self._make_room(name, ingest, latency_s, on_demand, style, mode)
             await room.start(self.cfg.warm_up)
             self.rooms[name] = room
             if source is not None:
@@ -222,8 +227,9 @@ class ChoreoServer:
             return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":
             return text_response(HTTPStatus.OK, self.metrics_text(), "text/plain; version=0.0.4")
-        if url.path.startswith("/rooms/") and url.path.endswith("/style"):
-            return self._style_request(request, url.path[len("/rooms/"): -len("/style")], url.query)
+        for key in ("style", "mode"):
+            if url.path.startswith("/rooms/") and url.path.endswith(f"/{key}"):
+                return self._setting_request(request, url.path[len("/rooms/"): -len(key) - 1], url.query, key)
         if url.path == "/rooms":
             return text_response(HTTPStatus.OK, json.dumps({n: r.health() for n, r in self.rooms.items()}),
                              "application/json")
@@ -235,26 +241,30 @@ class ChoreoServer:
         return text_response(HTTPStatus.NOT_FOUND, "try /, /poses[/ROOM]?fps=20|30|60, /ingest[/ROOM], /rooms, "
                                                "/healthz or /metrics\n")
 
-    async def _style_request(self, request: Request, name: str, query: str) -> Response:
-        """``GET /rooms/ROOM/style``: the room's style setting and active family; ``POST
-        /rooms/ROOM/style?style=S`` with the publisher token: change it (applied at the room's next hop)."""
+    async def _setting_request(self, request: Request, name: str, query: str, key: str) -> Response:
+        """``GET /rooms/ROOM/KEY``: the room's setting (``style``: the style and the family it dances; ``mode``:
+        auto, dance or idle, what it hears and whether it dances); ``POST /rooms/ROOM/KEY?KEY=V`` with the
+        publisher token: change it, from the room's next node. 401 without the token, 400 for a value it does not
+        know: the stream is unchanged in both."""
         room = self.rooms.get(name)
         if room is None:
             return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
+        setter = room.set_style if key == "style" else room.set_mode
+        health = room.style_health if key == "style" else room.listening_health
         if request.method == "POST":
-            refused = self.admission.authorize(request.headers, query, f"a style change for room {name}")
+            refused = self.admission.authorize(request.headers, query, f"a {key} change for room {name}")
             if refused is not None:
                 return refused
-            want = parse_qs(query).get("style")
+            want = parse_qs(query).get(key)
             if not want:
-                return text_response(HTTPStatus.BAD_REQUEST, "give the style: POST /rooms/ROOM/style?style=S\n")
+                return text_response(HTTPStatus.BAD_REQUEST, f"give the {key}: POST /rooms/ROOM/{key}?{key}=V\n")
             try:
-                await room.set_style(want[-1])
+                await setter(want[-1])
             except ConfigError as exc:
                 return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
         elif request.method != "GET":
             return text_response(HTTPStatus.METHOD_NOT_ALLOWED, "GET or POST\n", extra=[("Allow", "GET, POST")])
-        return text_response(HTTPStatus.OK, json.dumps({"room": name, **room.style_health()}), "application/json")
+        return text_response(HTTPStatus.OK, json.dumps({"room": name, **health()}), "application/json")
 
     def _check_ws(self, connection: ServerConnection, request: Request, head: str, name: str,
                   query: str) -> Response | None:

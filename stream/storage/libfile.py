@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.choreography.library import FORMAT_VERSION, Library
+from engine.choreography.library import FORMAT_VERSION, Library, library_idle_spans
 from engine.config import Rates
 from engine.errors import ChoreoError, ConfigError, LibraryFormatError
 from engine.motion.cleaning import CleanReport
@@ -26,7 +26,9 @@ from .paths import DEFAULT_LIBRARY
 log = logging.getLogger(__name__)
 
 MAGIC = "choreograph-library"
-READABLE_VERSIONS = (2, FORMAT_VERSION)  # 2 has the same arrays; its motion is on each source's own skeleton
+READABLE_VERSIONS = (2, 3, FORMAT_VERSION)
+"""2 and 3 have the same arrays (2: motion on each source's own skeleton); before 4 the idle stretches are found
+when the file is read."""
 
 
 def _offsets(lengths: list[int]) -> np.ndarray:
@@ -79,6 +81,7 @@ def library_to_bytes(lib: Library) -> bytes:
         "clip_perf": lib.clip_perf.astype(np.int32),
         "clip_start": lib.clip_start.astype(np.int32),
         "clip_mid_beats": lib.clip_mid_beats.astype(np.int16),
+        "idle_spans": lib.idle_spans.astype(np.int32).reshape(-1, 3),
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
@@ -165,6 +168,17 @@ def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where:
         raise LibraryFormatError(f"{where}: inconsistent library file ({exc})") from exc
     if lib.clip_perf.size and (lib.clip_perf.max() >= len(perfs) or lib.clip_perf.min() < 0):
         raise LibraryFormatError(f"{where}: clip index points past the performances")
+    if "idle_spans" in a:
+        spans = a["idle_spans"].astype(np.int64).reshape(-1, 3)
+        frames = fo[1:] - fo[:-1]
+        if spans.size and (spans[:, 0].min() < 0 or spans[:, 0].max() >= len(perfs) or spans[:, 1].min() < 0
+                           or (spans[:, 2] > frames[spans[:, 0]]).any() or (spans[:, 2] <= spans[:, 1]).any()):
+            raise LibraryFormatError(f"{where}: idle stretches point past the performances")
+        lib.idle_spans = spans
+    else:
+        log.info("%s: library format %s has no idle stretches: finding them now (rebuild the library to store "
+                 "them)", where, header.get("version"))
+        lib.idle_spans = library_idle_spans(lib)
     return lib
 
 

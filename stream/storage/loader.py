@@ -17,12 +17,13 @@ from engine.choreography.choreographer import Choreographer, EngineConfig
 from engine.choreography.clipindex import ClipIndex
 from engine.choreography.library import Library
 from engine.models.bundle import ModelBundle
+from engine.models.listen import ListenerModel
 from engine.motion.canonical import is_canonical, rig_for
 from engine.motion.retarget import Rig, has_rig
 
 from .fileio import atomic_path, cache_dir
 from .libfile import DEFAULT_LIBRARY, load_library
-from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_models
+from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_listener, load_models
 
 log = logging.getLogger(__name__)
 Report = Callable[[str, str, "float | None"], None]
@@ -39,6 +40,7 @@ class Loaded:
     library_path: Path
     models_path: Path
     seconds: float
+    listener: ListenerModel | None = None  # what tells music from speech and quiet (None: always dance)
 
     def engine(self, cfg: EngineConfig) -> Choreographer:
         return Choreographer(self.index, self.models, cfg, self.library.rates)
@@ -79,6 +81,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     say("loading the library and models", f"{lp.name}, {mp.name}", None)
     lib = read if read is not None else load_library(lp)
     bundle = load_models(mp)
+    listener = load_listener(mp)
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     if build_threads is not None:
         torch.set_num_threads(build_threads)
@@ -88,7 +91,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     limit_blas_threads(inference_threads)
     dt = time.monotonic() - t0
     log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
-    return Loaded(lib, bundle, index, lp, mp, dt)
+    return Loaded(lib, bundle, index, lp, mp, dt, listener)
 
 
 def limit_blas_threads(n: int) -> None:

@@ -11,12 +11,14 @@ import torch
 
 from engine.errors import CheckpointError
 from engine.models.bundle import ModelBundle
+from engine.models.listen import ListenerModel
 
 from .fileio import atomic_path
 from .paths import DEFAULT_MODELS
 
 STYLE_FILE = "style.pt"
 TEMPO_FILE = "tempo.pt"
+LISTENER_FILE = "listener.pt"
 
 
 def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
@@ -52,3 +54,21 @@ def load_models(model_dir: str | Path | None = None) -> ModelBundle:
     if not d.is_dir():
         raise CheckpointError(f"{d}: no such model folder")
     return ModelBundle.from_checkpoints(load_checkpoint(d / STYLE_FILE), load_checkpoint(d / TEMPO_FILE), str(d))
+
+
+def listener_path(model_dir: str | Path | None = None) -> Path:
+    """The listener checkpoint of a model folder, or the embedded default's when the folder has none (the
+    listener hears audio only: it does not depend on the library the other models were trained with)."""
+    d = Path(model_dir) if model_dir is not None else DEFAULT_MODELS
+    return d / LISTENER_FILE if (d / LISTENER_FILE).is_file() else DEFAULT_MODELS / LISTENER_FILE
+
+
+def load_listener(model_dir: str | Path | None = None) -> ListenerModel:
+    """The listener's classifier (engine.models.listen) from ``listener_path(model_dir)``; CheckpointError naming
+    the file when it is missing or not a listener checkpoint of this build."""
+    p = listener_path(model_dir)
+    return ListenerModel.from_checkpoint(load_checkpoint(p), str(p))
+
+
+def save_listener(model: ListenerModel, path: str | Path) -> Path:
+    return save_checkpoint(model.to_checkpoint(), path)

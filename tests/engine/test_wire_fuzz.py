@@ -137,9 +137,10 @@ def _sample_messages() -> list[Message]:
               rest_offsets=rng.standard_normal((3, 3)).astype(np.float32), latency_s=0.5, state="streaming",
               skeleton="s", source="ingest", stream=3, epoch_t0=1.7e9, bone_names=("hips", "spine"),
               bone_parents=(-1, 0), bone_rest=rng.standard_normal((2, 3)).astype(np.float32), floor_y=-0.1,
-              audio="/audio"),
+              audio="/audio", hearing="speech", dancing=False, mode="dance"),
         Pose(seq=9, t=0.45, sent=1.7e9, positions=rng.standard_normal((3, 3)).astype(np.float32), frame=9, stream=3,
-             beat=True, rotations=rng.standard_normal((2, 4)).astype(np.float32), music_beat=True),
+             beat=True, rotations=rng.standard_normal((2, 4)).astype(np.float32), music_beat=True, hearing="quiet",
+             dancing=False),
         Status(state="lost", t=3.0, sent=1.7e9, stream=3, epoch_t0=1.7e9, duration_s=3.0, detail="gone"),
         AudioFormat(sample_rate=44_100, channels=2, dtype="s16le", name="song", duration_s=12.5),
         AudioBlock(b"\x01\x02\x03\x04", seq=5),
@@ -185,7 +186,7 @@ def mutated(draw: st.DrawFn) -> dict[str, Any]:
         if leaf in ("rest_offsets", "rest_positions", "positions", "rotations"):
             value = draw(ARRAY | JUNK | st.just(DELETE))
         elif leaf == "v":
-            value = draw(st.sampled_from([1, 3, 2.0, "2", None, True, -2, 2 ** 64 - 1, PROTOCOL_VERSION]) | JUNK)
+            value = draw(st.sampled_from([1, 2, 4, 3.0, "3", None, True, -2, 2 ** 64 - 1, PROTOCOL_VERSION]) | JUNK)
         elif leaf == "type":
             value = draw(st.sampled_from([*MESSAGE_TYPES, "Pose", "", "hello\x00"]) | JUNK)
         else:
@@ -265,7 +266,7 @@ def test_array_shapes_must_match_their_data(shape, data, key):
         assert getattr(msg, key).tobytes() == data
 
 
-@pytest.mark.parametrize("v", [None, 0, 1, 3, 2.0, "2", True, [2], {"v": 2}])
+@pytest.mark.parametrize("v", [None, 0, 1, 2, 4, 3.0, "3", True, [3], {"v": 3}])
 @pytest.mark.parametrize("kind", sorted(SAMPLES))
 def test_other_protocol_versions_are_refused(kind, v):
     d = dict(SAMPLES[kind], v=v)

@@ -32,7 +32,7 @@ const S = {
   hello: null, last: null, lastAt: 0, frames: 0, missed: 0, beats: 0, motionBeats: 0, errors: [],
   avatar: null, avatarBones: [], connection: "connecting", status: "", arrivals: [], latencyMs: null,
   url: "", connections: 0, mode: "figure", avatars: { mannequin: null, custom: null }, animation: null,
-  style: null, refused: [],
+  style: null, refused: [], hearing: null, dancing: null, roomMode: null,
 };
 window.__choreo = {
   get frames() { return S.frames; },
@@ -52,6 +52,7 @@ window.__choreo = {
       ? { name: S.animation.name, duration: S.animation.duration, time: S.avatar.animationTime } : null;
   },
   get style() { return S.style; },
+  get listening() { return S.hearing === null ? null : { hearing: S.hearing, dancing: S.dancing, mode: S.roomMode }; },
   get refused() { return S.refused.slice(); },
   get message() { return $("msg").textContent; },
   boneQuaternion: (name) => (S.avatar ? S.avatar.quaternion(name) : null),
@@ -159,6 +160,14 @@ function updateHud() {
   $("latency").textContent = S.latencyMs === null ? "–" : `${S.latencyMs.toFixed(0)} ms`;
   $("beats").textContent = `${S.beats}`;
   $("server").textContent = S.url ? new URL(S.url.replace(/^ws/, "http")).host : "–";
+  $("hearing").textContent = listeningText();
+}
+// What the room hears and whether it dances ("music · dancing", "speech · idle"), and the operator's mode when
+// it is not auto.
+function listeningText() {
+  if (S.hearing === null) return "–";
+  const mode = S.roomMode && S.roomMode !== "auto" ? ` (${S.roomMode})` : "";
+  return `${S.hearing} · ${S.dancing ? "dancing" : "idle"}${mode}`;
 }
 
 // ---------------------------------------------------------------- audio in sync
@@ -333,6 +342,7 @@ async function refreshStyle() {
     const info = (h.rooms && h.rooms[room || "default"]) || h;
     S.style = info.style ? { style: String(info.style), family: info.style_family || null } : null;
     $("style").textContent = styleText(S.style);
+    if (info.mode) S.roomMode = String(info.mode);
   } catch (err) { /* the next try will tell */ }
   styleTimer = setTimeout(refreshStyle, 5000);
 }
@@ -348,6 +358,9 @@ function onMessage(m) {
   if (m.type === "hello") {
     S.hello = m;
     lastSeq = null;
+    S.hearing = m.hearing;
+    S.dancing = m.dancing;
+    S.roomMode = m.roomMode;
     buildFigure(m);
     if (S.avatar) S.avatarBones = S.avatar.bones(m.boneNames);
     refreshStyle();
@@ -364,6 +377,8 @@ function onMessage(m) {
     S.latencyMs = S.latencyMs === null ? lat : 0.9 * S.latencyMs + 0.1 * lat;
     if (m.musicBeat) { S.beats += 1; beatFlash(); }
     if (m.beat) S.motionBeats += 1;
+    S.hearing = m.hearing;
+    S.dancing = m.dancing;
   } else if (m.type === "status") {
     if (m.state === "started") refreshStyle();
     if (m.state === "started" && S.hello && !S.hello.audio) {  // a replay that began after we connected

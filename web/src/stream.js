@@ -1,8 +1,8 @@
-// The pose stream: a WebSocket to /poses, msgpack decoding (protocol version 2), reconnects across a list of
+// The pose stream: a WebSocket to /poses, msgpack decoding (protocol version 3), reconnects across a list of
 // servers with back-off.
 import { decode } from "@msgpack/msgpack";
 
-export const PROTOCOL_VERSION = 2;
+export const PROTOCOL_VERSION = 3;
 
 // {shape, data} -> Float32Array (copied: the bytes inside a message need not be 4-byte aligned).
 export function unpackArray(a) {
@@ -21,13 +21,14 @@ export function decodeMessage(buffer) {
       boneNames: bones.names || [], boneParents: bones.parents || [],
       boneRest: bones.rest_positions ? unpackArray(bones.rest_positions).data : new Float32Array(0),
       floorY: m.floor_y || 0, audio: m.audio || "", latency: m.latency_s, state: m.state, source: m.source,
-      stream: m.stream,
+      stream: m.stream, hearing: m.hearing || "quiet", dancing: !!m.dancing, roomMode: m.mode || "auto",
     };
   }
   if (m.type === "pose") {
     return {
       type: "pose", seq: m.seq, t: m.t, frame: m.frame, stream: m.stream, sent: m.sent, beat: !!m.beat,
-      musicBeat: !!m.music_beat, positions: unpackArray(m.positions).data,
+      musicBeat: !!m.music_beat, hearing: m.hearing || "music", dancing: m.dancing !== false,
+      positions: unpackArray(m.positions).data,
       rotations: m.rotations ? unpackArray(m.rotations).data : new Float32Array(0),
     };
   }

@@ -1,0 +1,113 @@
+"""The listener's classifier: music, speech or quiet from the listen features (logistic heads by window length)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import CheckpointError
+from ..music.listen_features import FEATURE_NAMES
+
+LISTENER_FORMAT = "choreograph-listener"
+LISTENER_VERSION = 2
+CLASSES = ("music", "speech", "quiet")
+"""What the listener hears, in the order of the model's outputs."""
+MUSIC, SPEECH, QUIET = range(3)
+
+
+@dataclass(frozen=True)
+class ListenerHead:
+    """p(class | features) = softmax(W z + b) over the features named ``columns``, z standardised by the training
+    mean and std: mean, std (F,); weight (3, F); bias (3,)."""
+
+    columns: tuple[str, ...]
+    mean: np.ndarray
+    std: np.ndarray
+    weight: np.ndarray
+    bias: np.ndarray
+
+    def __post_init__(self) -> None:
+        f = len(self.columns)
+        if self.mean.shape != (f,) or self.std.shape != (f,) or self.weight.shape != (len(CLASSES), f) \
+                or self.bias.shape != (len(CLASSES),):
+            raise CheckpointError(f"listener head: shapes {self.mean.shape} {self.std.shape} {self.weight.shape} "
+                                  f"{self.bias.shape} do not fit {f} features and {len(CLASSES)} classes")
+        if unknown := set(self.columns) - set(FEATURE_NAMES):
+            raise CheckpointError(f"listener head: unknown features {sorted(unknown)}")
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        """(n, N_FEATURES) -> (n, 3) logits."""
+        cols = [FEATURE_NAMES.index(c) for c in self.columns]
+        z = (np.asarray(x, np.float64)[:, cols] - self.mean) / self.std
+        return z @ self.weight.T + self.bias
+
+
+@dataclass(frozen=True)
+class ListenerModel:
+    """Heads from the shortest windows to the longest: a frame is judged by the last head whose features are all
+    defined (the content features are NaN until the current sound has lasted long enough for their window), a
+    frame no head can judge is uniform. features: the names the vectors carry, in order (checked against
+    engine.music.listen_features.FEATURE_NAMES at load); meta: what it was trained on."""
+
+    heads: tuple[ListenerHead, ...]
+    features: tuple[str, ...] = FEATURE_NAMES
+    meta: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.heads:
+            raise CheckpointError("listener model: no heads")
+
+    def log_proba(self, x: np.ndarray) -> np.ndarray:
+        """(n, N_FEATURES) features -> (n, 3) log p(class | features) (music, speech, quiet)."""
+        x = np.asarray(x, np.float64).reshape(-1, len(self.features))
+        s = np.zeros((x.shape[0], len(CLASSES)))
+        fin = np.isfinite(x)
+        for h in self.heads:
+            ok = fin[:, [self.features.index(c) for c in h.columns]].all(axis=1)
+            if ok.any():
+                s[ok] = h.scores(np.where(fin[ok], x[ok], 0.0))
+        s = s - s.max(axis=-1, keepdims=True)
+        return s - np.log(np.exp(s).sum(axis=-1, keepdims=True))
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        """Format version, config and plain tensors (torch.save; load with weights_only=True)."""
+        t = {f"{i}.{k}": torch.from_numpy(np.ascontiguousarray(getattr(h, k), np.float32))
+             for i, h in enumerate(self.heads) for k in ("mean", "std", "weight", "bias")}
+        return {"format": LISTENER_FORMAT, "version": LISTENER_VERSION,
+                "config": {"features": list(self.features), "classes": list(CLASSES),
+                           "heads": [list(h.columns) for h in self.heads]},
+                "tensors": t, "meta": dict(self.meta or {})}
+
+    @staticmethod
+    def from_checkpoint(ck: dict[str, Any], where: str = "listener checkpoint") -> ListenerModel:
+        """CheckpointError unless it is a listener checkpoint of this version for these features (strict)."""
+        if not isinstance(ck, dict) or ck.get("format") != LISTENER_FORMAT:
+            raise CheckpointError(f"{where}: not a listener checkpoint")
+        if ck.get("version") != LISTENER_VERSION:
+            raise CheckpointError(f"{where}: listener format version {ck.get('version')}, this build reads "
+                                  f"{LISTENER_VERSION}")
+        cfg = ck.get("config") or {}
+        feats = tuple(cfg.get("features", ()))
+        if feats != FEATURE_NAMES or tuple(cfg.get("classes", ())) != CLASSES:
+            raise CheckpointError(f"{where}: trained on features {list(feats)}, this build computes "
+                                  f"{list(FEATURE_NAMES)}; retrain it (choreograph train-listener)")
+        heads_cfg = cfg.get("heads")
+        if not isinstance(heads_cfg, list) or not heads_cfg:
+            raise CheckpointError(f"{where}: no heads")
+        t = ck.get("tensors") or {}
+        keys = {f"{i}.{k}" for i in range(len(heads_cfg)) for k in ("mean", "std", "weight", "bias")}
+        if set(t) != keys:
+            raise CheckpointError(f"{where}: tensors {sorted(t)}, expected {sorted(keys)}")
+        try:
+            arrays = {k: t[k].detach().cpu().numpy().astype(np.float64) for k in keys}
+        except (AttributeError, TypeError) as exc:
+            raise CheckpointError(f"{where}: tensors are not tensors ({exc})") from exc
+        if not all(np.isfinite(a).all() for a in arrays.values()) \
+                or any((arrays[f"{i}.std"] <= 0).any() for i in range(len(heads_cfg))):
+            raise CheckpointError(f"{where}: non-finite weights or a std <= 0")
+        heads = tuple(ListenerHead(tuple(str(c) for c in cols), *(arrays[f"{i}.{k}"] for k in
+                                   ("mean", "std", "weight", "bias"))) for i, cols in enumerate(heads_cfg))
+        return ListenerModel(heads, feats, dict(ck.get("meta") or {}))

@@ -1,0 +1,291 @@
+"""What the listener measures: causal, gain-free features of the log-mel, one vector per listener frame."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import RATES, Rates
+
+FEATURE_NAMES = (
+    # level against the running noise floor, and its steadiness (never clipped: they carry the quiet itself)
+    "excess",  # mean dB of the last 0.5 s above the noise floor, over the bands (0 for a steady hiss)
+    "full",  # share of the bands 10 dB above the noise floor over the last 0.5 s (music fills the spectrum)
+    "evar",  # std of the 0.1-s energy (dB) over the last 2 s (a steady noise barely varies)
+    # content, over the current sound (windows restart at a sound onset; NaN while too short)
+    "gap05",  # share of the last 0.5 s's frames 6 dB below its mean power (syllable gaps)
+    "gap1",  # the same over the last second
+    "gap2",  # share of the last 2 s's frames 10 dB below its mean power (pauses)
+    "gap4",  # the same over the last 4 s (phrase pauses)
+    "deep",  # share of the last 2 s's frames 20 dB below its mean power (speech falls silent, music rarely)
+    "midgap",  # gap1 of the 300-4000 Hz band alone (the voice's band dips between syllables)
+    "mod",  # share of the 2-s energy envelope's 0.5-15 Hz modulation that lies at 3-6 Hz (syllable rate)
+    "midmod",  # the same of the 300-4000 Hz band
+    "flux05",  # mean onset (positive log-mel difference, dB per frame) over the last 0.5 s
+    "flux",  # the same over the last second
+    "pulse2",  # the onsets' normalised autocorrelation peak at beat lags (0.3-1 s) over the last 2 s
+    "pulse",  # the same over the last 3 s
+    "pulse4",  # the same over the last 4 s
+    "prep",  # the 3-s autocorrelation at twice the peak's lag (a beat repeats, a syllable rhythm does not)
+    "lowflux",  # mean onset below 150 Hz over the last 2 s (kicks)
+    "lowpulse",  # pulse of the onsets below 150 Hz over the last 3 s
+    "low",  # energy below 150 Hz relative to all energy, dB, over the last second (kick and bass)
+    "high",  # energy above 4 kHz relative to all energy, dB, over the last second (fricatives, hi-hats)
+    "censd",  # std of the spectral centroid (octaves) over the last second (voiced/unvoiced alternation)
+    "hfsd",  # std of the high share (dB) over the last second (fricatives come and go)
+    "sustain05",  # correlation, 0.1 s apart, of the last 0.5 s's spectra less band and frame means (held notes)
+    "sustain",  # the same over the last second
+    "sustlo",  # the same below 1 kHz, 0.05 s apart (harmonics that hold, against a voice's gliding pitch)
+)
+N_FEATURES = len(FEATURE_NAMES)
+N_LEVEL = 3  # the first N_LEVEL features are never clipped (never NaN once a floor block is heard)
+
+
+@dataclass(frozen=True)
+class ListenFeatureConfig:
+    """Windows of the listener's features, in mel frames (60/s at the default rates)."""
+
+    frame_hop: int = 6  # mel frames per listener frame (10 listener frames per second)
+    history: int = 240  # mel frames kept (the longest window)
+    floor_block: int = 30  # the noise floor is the quietest block (per band) of ...
+    floor_blocks: int = 10  # ... the last this many blocks (5 s)
+    steady_run: int = 10  # after this many listener frames whose levels lie within ...
+    steady_db: float = 6.0  # ... this many dB of each other, a frame ...
+    jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there
+    low_hz: float = 150.0
+    high_hz: float = 4000.0
+    mid_hz: tuple[float, float] = (300.0, 4000.0)
+    sustlo_hz: float = 1000.0
+    onset_max_hz: float = 6000.0  # the beat tracker's onset bands
+
+
+# (name, window in mel frames at 60 fps, shortest clipped window it is defined on)
+_W = {"gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60), "gap4": (240, 120), "deep": (120, 60), "midgap": (60, 30),
+      "mod": (120, 60), "midmod": (120, 60), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
+      "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowflux": (120, 60), "lowpulse": (180, 120),
+      "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "sustain05": (30, 18),
+      "sustain": (60, 30), "sustlo": (60, 30)}
+
+
+class ListenFeatures:
+    """Feed log-mel frames (any block sizes); get one feature vector per ``frame_hop`` frames.
+
+    Causal and split-invariant, to the bit: frames are processed ``frame_hop`` at a time whatever blocks they
+    come in, so the vectors after frames [0, n) do not depend on how they were fed. Every feature is a difference
+    or ratio of levels, so a gain change of the input changes none of them (except around the moment it happens).
+    The content features look at the current sound only: a level jump after a steady stretch (a song after a
+    pause or a room's hiss, a voice after silence) restarts their windows, so a song is judged on the song alone;
+    a content feature whose window is not yet long enough is NaN (the model leaves it out)."""
+
+    def __init__(self, rates: Rates = RATES, cfg: ListenFeatureConfig = ListenFeatureConfig()) -> None:
+        import librosa
+
+        self.rates, self.cfg = rates, cfg
+        if cfg.floor_block % cfg.frame_hop or cfg.history < 4 * rates.mel_fps:
+            raise ValueError("listen features: floor_block must be a multiple of frame_hop, history >= 4 s")
+        freqs = librosa.mel_frequencies(rates.n_mels + 2, fmin=rates.fmin, fmax=rates.fmax)[1:-1]
+        self._low = freqs < cfg.low_hz
+        self._high = freqs > cfg.high_hz
+        self._mid = (freqs > cfg.mid_hz[0]) & (freqs < cfg.mid_hz[1])
+        self._slo = freqs < cfg.sustlo_hz
+        self._onset = freqs < cfg.onset_max_hz
+        self._logf = np.log2(freqs)
+        scale = rates.mel_fps / 60.0
+        self._w = {k: (max(int(round(a * scale)), 2), max(int(round(b * scale)), 2)) for k, (a, b) in _W.items()}
+        self._idx = {name: i for i, name in enumerate(FEATURE_NAMES)}
+        self._cap = 2 * cfg.history + 2 * cfg.frame_hop
+        self.reset()
+
+    def reset(self) -> None:
+        n, c = self.rates.n_mels, self._cap
+        self._mel = np.zeros((c, n), np.float64)
+        self._q = np.zeros((c, 7), np.float64)  # per frame: energy, onset, centroid, low, high, mid dB, low onset
+        self._len = 0  # frames in the buffers
+        self._pending = np.zeros((0, n), np.float64)  # frames of an unfinished listener frame
+        self._prev: np.ndarray | None = None
+        self._n = 0  # mel frames processed
+        self._block = np.zeros(n)  # running power sum of the current floor block
+        self._blocks: list[np.ndarray] = []  # dB means of the last floor blocks
+        self._seg = 0  # mel frame the content windows start at
+        self._levels: list[float] = []  # dB of the last listener frames (for the jump rule)
+
+    @property
+    def n_frames(self) -> int:
+        """Mel frames fed so far."""
+        return self._n + self._pending.shape[0]
+
+    @property
+    def segment_age(self) -> float:
+        """Seconds of the current sound (since the content windows last restarted)."""
+        return (self._n - self._seg) / self.rates.mel_fps
+
+    def feed(self, mel: np.ndarray) -> np.ndarray:
+        """(f, n_mels) dB frames following the ones fed before -> (k, N_FEATURES) new feature vectors."""
+        mel = np.nan_to_num(np.asarray(mel, np.float64).reshape(-1, self.rates.n_mels), nan=-100.0,
+                            posinf=100.0, neginf=-100.0)
+        mel = np.concatenate([self._pending, np.clip(mel, -200.0, 200.0)])
+        hop, fb = self.cfg.frame_hop, self.cfg.floor_block
+        k = mel.shape[0] // hop
+        out = np.empty((k, N_FEATURES))
+        for i in range(k):
+            self._push(mel[i * hop: (i + 1) * hop])
+            if self._n % fb == 0:
+                self._blocks.append(10.0 * np.log10(self._block / fb + 1e-12))
+                del self._blocks[: -self.cfg.floor_blocks]
+                self._block = np.zeros_like(self._block)
+            out[i] = self._vector()
+        self._pending = mel[k * hop:].copy()
+        return out
+
+    def _push(self, m: np.ndarray) -> None:
+        """Per-frame quantities of one listener frame's mel frames ``m`` (frame_hop, n_mels) into the buffers."""
+        f = m.shape[0]
+        if self._len + f > self._cap:
+            keep = self.cfg.history
+            self._mel[:keep] = self._mel[self._len - keep: self._len]
+            self._q[:keep] = self._q[self._len - keep: self._len]
+            self._len = keep
+        p = np.power(10.0, m / 10.0)
+        tot = p.sum(axis=1) + 1e-12
+        prev = np.vstack([(self._prev if self._prev is not None else m[0])[None], m[:-1]])
+        d = np.maximum(m - prev, 0.0)
+        q = self._q[self._len: self._len + f]
+        q[:, 0] = 10.0 * np.log10(tot)
+        q[:, 1] = d[:, self._onset].mean(axis=1)
+        q[:, 2] = (p * self._logf).sum(axis=1) / tot
+        q[:, 3] = 10.0 * np.log10(p[:, self._low].sum(axis=1) + 1e-12) - q[:, 0]
+        q[:, 4] = 10.0 * np.log10(p[:, self._high].sum(axis=1) + 1e-12) - q[:, 0]
+        q[:, 5] = 10.0 * np.log10(p[:, self._mid].sum(axis=1) + 1e-12)
+        q[:, 6] = d[:, self._low].mean(axis=1)
+        self._mel[self._len: self._len + f] = m
+        self._len += f
+        self._prev = m[-1].copy()
+        self._block += p.sum(axis=0)
+        self._n += f
+        # a jump above a steady stretch starts a new sound
+        level = 10.0 * math.log10(float(tot.mean()))
+        run = self.cfg.steady_run
+        ref = self._levels[-run:]
+        if len(ref) == run and max(ref) - min(ref) < self.cfg.steady_db and level > max(ref) + self.cfg.jump_db:
+            self._seg = self._n - f
+        self._levels.append(level)
+        del self._levels[: -run]
+
+    def _vector(self) -> np.ndarray:
+        """The feature vector at the current frame (a listener frame boundary)."""
+        fps = self.rates.mel_fps
+        q, mel, n = self._q[: self._len], self._mel[: self._len], self._len
+        e = q[:, 0]
+        v = np.full(N_FEATURES, np.nan)
+        if self._blocks:
+            floor = np.min(np.stack(self._blocks), axis=0)
+            h = min(n, fps // 2)
+            cur = 10.0 * np.log10(np.power(10.0, mel[n - h:] / 10.0).mean(axis=0) + 1e-12)
+            v[0] = float(np.maximum(cur - floor, 0.0).mean())
+            v[1] = float(np.mean(cur - floor > 10.0))
+        tenth = fps // 10
+        k10 = min(n, 2 * fps) // tenth
+        if k10 > 1:
+            v[2] = float(np.std(_db_means(e[n - k10 * tenth:].reshape(k10, tenth))))
+        age = self._n - self._seg
+        ix = self._idx
+
+        def win(name: str) -> int:
+            w, least = self._w[name]
+            w = min(w, age, n)
+            return w if w >= least else 0
+
+        for name, thr in (("gap05", 6.0), ("gap1", 6.0), ("gap2", 10.0), ("gap4", 10.0), ("deep", 20.0)):
+            w = win(name)
+            if w:
+                x = e[n - w:]
+                v[ix[name]] = float(np.mean(x < _mean_db(x) - thr))
+        w = win("midgap")
+        if w:
+            x = q[n - w:, 5]
+            v[ix["midgap"]] = float(np.mean(x < _mean_db(x) - 6.0))
+        w = win("mod")
+        if w:
+            v[ix["mod"]] = _modulation_share(e[n - w:], fps)
+            v[ix["midmod"]] = _modulation_share(q[n - w:, 5], fps)
+        for name in ("flux05", "flux"):
+            w = win(name)
+            if w:
+                v[ix[name]] = float(q[n - w:, 1].mean())
+        for name in ("pulse2", "pulse", "pulse4"):
+            w = win(name)
+            if w:
+                pk, rep = _pulse(q[n - w:, 1], fps)
+                v[ix[name]] = pk
+                if name == "pulse" and win("prep"):
+                    v[ix["prep"]] = rep
+        w = win("lowflux")
+        if w:
+            v[ix["lowflux"]] = float(q[n - w:, 6].mean())
+        w = win("lowpulse")
+        if w:
+            v[ix["lowpulse"]] = _pulse(q[n - w:, 6], fps)[0]
+        w = win("low")
+        if w:
+            v[ix["low"]] = _mean_db(q[n - w:, 3])
+            v[ix["high"]] = _mean_db(q[n - w:, 4])
+            v[ix["censd"]] = float(q[n - w:, 2].std())
+            v[ix["hfsd"]] = float(q[n - w:, 4].std())
+        w = win("sustain05")
+        if w:
+            v[ix["sustain05"]] = _sustain(mel[n - w:], max(fps // 10, 1))
+        w = win("sustain")
+        if w:
+            v[ix["sustain"]] = _sustain(mel[n - w:], max(fps // 10, 1))
+            v[ix["sustlo"]] = _sustain(mel[n - w:, self._slo], max(fps // 20, 1))
+        return v
+
+
+def _mean_db(e: np.ndarray) -> float:
+    """dB of the mean power of levels ``e`` (dB)."""
+    top = float(e.max())
+    return top + 10.0 * math.log10(float(np.mean(np.power(10.0, (e - top) / 10.0))))
+
+
+def _db_means(e: np.ndarray) -> np.ndarray:
+    """(k, m) levels (dB) -> (k,) dB of each row's mean power."""
+    top = e.max(axis=1, keepdims=True)
+    return (top + 10.0 * np.log10(np.mean(np.power(10.0, (e - top) / 10.0), axis=1, keepdims=True)))[:, 0]
+
+
+def _modulation_share(e: np.ndarray, fps: int) -> float:
+    """The share of the envelope's 0.5-15 Hz modulation power that lies at 3-6 Hz."""
+    env = (e - e.mean()) * np.hanning(e.shape[0])
+    s = np.abs(np.fft.rfft(env)) ** 2
+    f = np.fft.rfftfreq(e.shape[0], 1.0 / fps)
+    tot = float(s[(f >= 0.5) & (f <= 15.0)].sum())
+    return float(s[(f >= 3.0) & (f <= 6.0)].sum()) / tot if tot > 1e-9 else 0.0
+
+
+def _pulse(o: np.ndarray, fps: int) -> tuple[float, float]:
+    """The onsets' normalised autocorrelation: its peak over lags 0.3..1 s (each lag over at least half a
+    second of overlap), and its value at twice that lag (0 where the window is too short for it)."""
+    n = o.shape[0]
+    lo, hi = int(0.3 * fps), min(fps, n - fps // 2)
+    x = o - o.mean()
+    e = float(x @ x)
+    if e <= 1e-12 or hi <= lo:
+        return 0.0, 0.0
+    top = min(2 * hi, n - fps // 2)
+    acf = np.correlate(x, x, "full")[n - 1: n + top] / (n - np.arange(top + 1)) * (n / e)
+    k = lo + int(np.argmax(acf[lo: hi + 1]))
+    return float(acf[k]), float(acf[2 * k]) if 2 * k <= top else 0.0
+
+
+def _sustain(m: np.ndarray, lag: int) -> float:
+    """Correlation of the spectra ``lag`` frames apart after removing each band's and each frame's mean: held
+    notes keep their deviation from the average spectrum, a noise's deviations are new every frame."""
+    if m.shape[0] <= lag + 1:
+        return 0.0
+    d = m - m.mean(axis=0, keepdims=True)
+    d = d - d.mean(axis=1, keepdims=True)
+    a, b = d[:-lag], d[lag:]
+    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+    return float((a * b).sum()) / den if den > 1e-9 else 0.0
