@@ -184,6 +184,7 @@ class Choreographer:
         w = self.rates.window_frames
         self._mid = self.rates.window_frames // 2 + np.arange(w, dtype=np.float64)
         self._inertia = inertial_weights(fps, int(round(self.cfg.inertia_s * fps)))  # (h0, h1) of a switch
+        self._idle_move = inertial_weights(fps, int(round(self.idle_cfg.move_seconds * fps)))  # stretch to stretch
         ix = self.index
         keep = ~np.isin([ix.names[p] for p in ix.music_ref_perf], list(self.cfg.style_ref_exclude)) \
             if ix.music_ref_perf.size else np.zeros(0, bool)
@@ -429,7 +430,8 @@ class Choreographer:
         player = self.idle
         play = player.play
         cont = prev is not None and prev.seg is None and play is not None
-        if not cont or player.due_to_move():
+        moving = cont and player.due_to_move()  # from one idle stretch to another: a slower blend than a join
+        if not cont or moving:
             play, cont = self._idle_entry(play), False
         assert play is not None
         x, after = player.positions(play, n)
@@ -443,7 +445,8 @@ class Choreographer:
         else:
             yaw = float(best_yaw(local[0], prev.last_local)) if prev is not None else 0.0
         player.play = after
-        local, root, _ = self._place(local, src_root, before, yaw, cont, None, -1, -1, np.zeros(0, np.int64), 1.0)
+        local, root, _ = self._place(local, src_root, before, yaw, cont, None, -1, -1, np.zeros(0, np.int64), 1.0,
+                                     self._idle_move if moving else None)
         self.t += 1
         return Node(t, local + root[:, None, :], local, root, np.zeros(0, np.int64), -1, t, 0, 0.0, ix.n_spans,
                     x[1:].copy(), mode=IDLE)
@@ -465,14 +468,15 @@ class Choreographer:
         return entries[int(np.argmin(cost))]
 
     def _place(self, local: np.ndarray, src_root: np.ndarray, before: np.ndarray, yaw: float, cont: bool,
-               seg: Segment | None, k: int, a: int, beats: np.ndarray, leak: float | None = None
-               ) -> tuple[np.ndarray, np.ndarray, int]:
+               seg: Segment | None, k: int, a: int, beats: np.ndarray, leak: float | None = None,
+               inertia: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Put one second of source motion in the world: local (n, J, 3) root-relative and src_root (n, 3) with
         the source root just before (``before`` (3,)), turned by ``yaw``; unless it continues the last node
         (``cont``) inertialized from where that one's motion would go next; the root integrated with its leak to
         the origin (``leak`` per frame; None: the dance's, from root_tau_s; the idle stands where it is, 1: a
-        root pulled back without steps would skate). Remembers it as the last node (``seg``, ``k``, ``a``,
-        ``beats``: what it was). Returns (local (n, J, 3), root (n, 3), last beat frame or -n)."""
+        root pulled back without steps would skate); ``inertia``: the (h0, h1) decay of the join (None: the node
+        joins' inertia_s). Remembers it as the last node (``seg``, ``k``, ``a``, ``beats``: what it was). Returns
+        (local (n, J, 3), root (n, 3), last beat frame or -n)."""
         n, prev = self.rates.motion_fps, self._prev
         vel = np.diff(np.concatenate([before[None], src_root]), axis=0)  # (n, 3)
         rot = yaw_matrix(np.array(yaw))
@@ -482,7 +486,7 @@ class Choreographer:
         if prev is not None and not cont:
             # inertialization: the new motion plus an offset that starts where the old motion would go
             # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
-            h0, h1 = self._inertia
+            h0, h1 = self._inertia if inertia is None else inertia
             local = local + inertial_offset(prev.last_local + prev.local_vel - local[0],
                                             prev.local_vel - (local[1] - local[0]), h0, h1)
             height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),

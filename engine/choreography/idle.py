@@ -37,14 +37,16 @@ class IdleConfig:
     rate: float = 0.4  # the idle plays its stretches at this share of their recorded speed (on average)
     smooth_frames: float = 1.5  # Gaussian smoothing (frames, std) of the stretches: the capture's jitter, not motion
     mirror: bool = True  # each stretch is also played mirrored (left and right swapped): twice the material
-    visit_seconds: float = 5.0  # after this long on one stretch the idle moves to another at a pass end
+    visit_seconds: float = 5.0  # after this long on one stretch the idle moves to another at a pass end ...
+    move_seconds: float = 1.0  # ... blending into it over this long (a join to or from the dance: inertia_s)
     fallback_stretches: int = 8  # a library without standing stretches idles on its calmest 2-s windows
 
     def __post_init__(self) -> None:
         if not (self.max_speed > 0 and self.min_seconds > 0 and 0 < self.rate <= 1 and self.visit_seconds > 0
+                and 0 <= self.move_seconds <= 1
                 and self.trim_seconds >= 0 and self.fallback_stretches >= 1):
             raise ConfigError("idle settings: max_speed, min_seconds, visit_seconds > 0, rate in (0, 1], "
-                              "trim_seconds >= 0, fallback_stretches >= 1")
+                              "move_seconds in [0, 1], trim_seconds >= 0, fallback_stretches >= 1")
 
 
 DEFAULT_IDLE = IdleConfig()

@@ -7,7 +7,7 @@ import json
 import secrets
 
 import pytest
-from conftest import http_get
+from conftest import http_get, http_post
 
 from engine.choreography.choreographer import EngineConfig
 from engine.choreography.styles import library_styles
@@ -19,18 +19,6 @@ from stream.net.server import ChoreoServer
 
 pytestmark = pytest.mark.slow
 RATE = 4.0  # the test clock runs 4x faster than real time
-
-
-async def http_post(port: int, path: str, token: str | None = None) -> tuple[int, str]:
-    """POST ``path`` (no body) to 127.0.0.1:``port``: (status code, body)."""
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    auth = f"Authorization: Bearer {token}\r\n" if token else ""
-    writer.write(f"POST {path} HTTP/1.1\r\nHost: localhost\r\n{auth}Content-Length: 0\r\n\r\n".encode())
-    await writer.drain()
-    raw = await reader.read()
-    writer.close()
-    head, _, body = raw.decode().partition("\r\n\r\n")
-    return int(head.split()[1]), body
 
 
 def two_styles(index) -> tuple[str, str]:
