@@ -168,11 +168,21 @@ def test_stream_never_imports_clients(path: Path):
     assert not bad, "stream/ must not import clients/ (only stream/cli/main.py may):\n" + "\n".join(bad)
 
 
+@pytest.mark.parametrize("path", sources("stream/live"), ids=rel)
+def test_the_live_driver_never_imports_the_network_edge(path: Path):
+    """stream/live drives sessions and hands frames to sinks; the network (stream/net: groups, rooms, the server)
+    builds on it, never the other way round."""
+    bad = [f"{rel(path)}:{line}: imports {name}" for line, name in imports_of(path)
+           if name == "stream.net" or name.startswith("stream.net.")]
+    assert not bad, "stream/live must not import stream/net:\n" + "\n".join(bad)
+
+
 # ------------------------------------------------------------------ the live core
 
 LIVE_CORE = {
     "engine/choreography/hops.py": {"Hop", "HopScheduler", "AudioConverter", "check_format", "engine_first_hop"},
-    "engine/choreography/live.py": {"LiveDancer", "NodeFrames", "HopResult", "dance_live", "warm_up"},
+    "engine/choreography/live.py": {"LiveDancer", "NodeFrames", "HopResult", "warm_up"},
+    "engine/choreography/session.py": {"LiveSession", "Frame", "run_session", "dance_audio", "dance_live"},
     "engine/choreography/timeline.py": {"Timeline"},
 }
 

@@ -1,16 +1,14 @@
 """The live core, sans I/O: hops -> streaming mel -> one Choreographer step per second, at a set latency.
 
 No clock, thread or socket here: the server's engine thread (``stream``) calls ``LiveDancer.begin`` and
-``LiveDancer.hop`` and times them; ``dance_live`` runs the same hops on an array."""
+``LiveDancer.hop`` and times them; ``engine.choreography.session`` runs the same hops on an array."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -22,8 +20,8 @@ from ..motion.retarget import Rig
 from ..music.listener import Hearing, ListenConfig, Listener
 from ..music.streaming import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
 from .choreographer import HELD, IDLE, Choreographer, Node
-from .dance import DanceResult, n_output_frames
-from .hops import Hop, HopScheduler, engine_first_hop
+from .dance import n_output_frames
+from .hops import Hop
 
 
 def check_mode(mode: str) -> str:
@@ -97,7 +95,7 @@ class LiveDancer:
         self.music = MusicTracker(rates)  # the causal beat tracker: its tempo and phase carry from hop to hop
         self.listener = Listener(listener, rates, listen_cfg or ListenConfig()) if listener is not None else None
         self.mode = check_mode(chor.cfg.mode if mode is None else mode)
-        self.engine_nodes: list[Node] | None = [] if keep_nodes else None  # the engine's nodes (``dance_audio``)
+        self.engine_nodes: list[Node] | None = [] if keep_nodes else None  # the engine's nodes (dance_audio)
         self.can_idle = chor.idle is not None
         if not self.can_idle and listener is not None:
             log.warning("the clip index has no idle motion: the stream dances to everything it hears")
@@ -348,44 +346,3 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Ri
             d.hop(Hop(i, i * n, audio[i * n:(i + 1) * n], rates.sample_rate))
         d.hop(Hop(seconds, seconds * n, np.zeros(n // 3, np.float32), rates.sample_rate, last=True))
     chor.reset()
-
-
-def dance_live(chor: Choreographer, audio: np.ndarray, latency_s: float, rates: Rates = RATES,
-               **dancer: Any) -> tuple[np.ndarray, list[NodeFrames]]:
-    """The server's 20-fps dance of mono ``audio`` at ``latency_s``, without sockets or clocks.
-
-    The same hops and LiveDancer as the server (so the frames equal what a 20-fps subscriber gets; give the
-    server's ``lead_s``); returns world (T, J, 3) float32 of ``n_output_frames`` frames and the nodes."""
-    d = LiveDancer(chor, latency_s, rates, **dancer)
-    nodes = list(d.begin().nodes)
-    sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
-    for hop in [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]:
-        nodes += d.hop(hop).nodes
-    n = n_output_frames(audio.shape[0] / rates.sample_rate, rates.motion_fps)
-    world = np.concatenate([nd.world for nd in nodes])[:n]
-    return world, nodes
-
-
-def dance_audio(chor: Choreographer, audio: np.ndarray, latency_s: float = FULL_LATENCY_S, rates: Rates = RATES,
-                progress: Callable[[int, int], None] | None = None, **dancer: Any) -> DanceResult:
-    """`choreograph dance`: the live stream's own path (hops, LiveDancer, the listener, the rig) over mono
-    ``audio`` at ``latency_s`` (full latency by default: the stream then is this dance, bit for bit), as a
-    DanceResult exactly as long as the music with the engine's nodes (idle ones included, clip -1)."""
-    d = LiveDancer(chor, latency_s, rates, keep_nodes=True, **dancer)
-    frames = list(d.begin().nodes)
-    sched = HopScheduler(rates, engine_first_hop(latency_s, d.lead_s, rates))
-    hops = [*sched.feed(np.asarray(audio, np.float32)), sched.finish()]
-    for i, hop in enumerate(hops):
-        frames += d.hop(hop).nodes
-        if progress is not None:
-            progress(i + 1, len(hops))
-    duration = audio.shape[0] / rates.sample_rate
-    n = n_output_frames(duration, rates.motion_fps)
-    nodes = d.engine_nodes or []
-    world = np.concatenate([nd.world for nd in frames])[:n]
-    rots = [nd.rotations for nd in frames if nd.rotations is not None]
-    rotations = np.concatenate(rots)[:n] if rots and len(rots) == len(frames) else None
-    music = [nd.t * rates.hop_seconds + nd.music_beats for nd in frames]
-    return DanceResult(world.astype(np.float32), np.concatenate([nd.root for nd in nodes])[:n].astype(np.float32),
-                       rates.motion_fps, nodes, duration, padded=duration < rates.window_seconds,
-                       music_beats=np.concatenate(music) if music else np.zeros(0), rotations=rotations)

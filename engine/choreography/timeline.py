@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 
 from ..config import RATES, Rates
 from ..motion.retarget import nlerp
 from .dance import n_output_frames
 from .live import NodeFrames
+
+
+def frame_node(i: int, fps: int, rates: Rates = RATES) -> int:
+    """The node (second) that output frame ``i`` at ``fps`` comes from: the one place frames map to nodes
+    (frame i plays music time i / fps; its 20-fps source frame is floor(i * 20 / fps))."""
+    n = rates.motion_fps
+    return (i * n // fps) // n
+
+
+def node_first_frame(t: int, fps: int) -> int:
+    """The first output frame at ``fps`` of node ``t`` (frame_node's inverse: node t plays [t, t + 1) s)."""
+    return t * fps
 
 
 class Timeline:
@@ -17,11 +32,12 @@ class Timeline:
     interpolated between the node's 20-fps frames, and past a node's last frame extrapolated from its last
     two (the next node may not exist yet at low latency), so the output never depends on timing.
 
-    Every change calls ``_changed`` (nothing here): the server's timeline wakes its waiting pacers there.
+    Every change calls ``on_change`` (when given): the server's pacers wait for it.
     """
 
-    def __init__(self, rates: Rates = RATES) -> None:
+    def __init__(self, rates: Rates = RATES, on_change: Callable[[], None] | None = None) -> None:
         self.rates = rates
+        self.on_change = on_change
         self.nodes: dict[int, NodeFrames] = {}
         self.duration_s: float | None = None  # the stream's length once its audio ended
         self.expected_s: float | None = None  # the length the source announced (a file's), if any
@@ -47,7 +63,8 @@ class Timeline:
         self._changed()
 
     def _changed(self) -> None:
-        """Called after every change (a node, the end, the stream's length)."""
+        if self.on_change is not None:
+            self.on_change()
 
     def n_frames(self, fps: int) -> int | None:
         """Frames of the stream at ``fps`` (the length of `choreograph dance`), once known.
@@ -61,9 +78,8 @@ class Timeline:
     def sample(self, i: int, fps: int) -> tuple[np.ndarray, bool]:
         """(J, 3) positions of frame i at fps, and whether a motion beat falls on it (node must exist)."""
         n = self.rates.motion_fps
-        num = i * n
-        j0, rem = divmod(num, fps)
-        node = self.nodes[j0 // n]
+        j0, rem = divmod(i * n, fps)
+        node = self.nodes[frame_node(i, fps, self.rates)]
         k = j0 % n
         w = node.world
         if rem == 0:
@@ -82,7 +98,7 @@ class Timeline:
         pos, beat = self.sample(i, fps)
         n = self.rates.motion_fps
         j0, rem = divmod(i * n, fps)
-        node = self.nodes[j0 // n]
+        node = self.nodes[frame_node(i, fps, self.rates)]
         k = j0 % n
         rot = node.rotations
         if rot is not None and rem:
@@ -93,6 +109,26 @@ class Timeline:
         t0 = node.t * self.rates.hop_seconds
         music_beat = bool(np.any(np.floor((t0 + node.music_beats) * fps + 1e-9).astype(np.int64) == i))
         return pos, beat, rot, music_beat
+
+    def has_frame(self, i: int, fps: int) -> bool:
+        """Whether frame ``i`` at ``fps`` can be sampled: its node was chosen (and not trimmed)."""
+        return frame_node(i, fps, self.rates) in self.nodes
+
+    def due(self, i: int, fps: int, music_s: float, latency_s: float) -> int:
+        """The first frame from ``i`` on that is not due yet when the music is at ``music_s``: frames [i, due) have
+        their node, are past their time (frame j plays when the music reaches j / fps + latency_s) and inside the
+        stream (``n_frames``). Pure arithmetic on the music position: the caller waits for the clock."""
+        j = max(i, math.floor((music_s - latency_s) * fps) + 1)
+        while j > i and not music_s >= (j - 1) / fps + latency_s:  # exact at the boundary, whatever the rounding
+            j -= 1
+        while music_s >= j / fps + latency_s:
+            j += 1
+        t = frame_node(i, fps, self.rates)
+        while t in self.nodes:
+            t += 1
+        j = min(j, node_first_frame(t, fps))
+        total = self.n_frames(fps)
+        return max(i, j if total is None else min(j, total))
 
     def trim(self, below: int) -> None:
         """Forget nodes before ``below`` (every pacer has passed them)."""

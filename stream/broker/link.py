@@ -43,7 +43,7 @@ START_HINT = ("is nats-server running with JetStream? e.g. `nats-server -a 127.0
 
 
 class RoomLike(Protocol):
-    """What the link needs of a room (``stream.live.room.Room``)."""
+    """What the link needs of a room (``stream.net.room.Room``)."""
 
     name: str
     groups: dict[int, Group]

@@ -74,11 +74,12 @@ def choreograph_audio(
     loaded: Loaded, audio: np.ndarray, cfg: EngineConfig, music: str = "music", progress: bool = True
 ) -> DanceResult:
     """Dance mono audio (N,) at the library's sample rate: the live stream's own path at full latency
-    (engine.choreography.live.dance_audio: the listener, the idle, the rig), so `serve --latency full` streams
+    (engine.choreography.session.dance_audio: the listener, the idle, the rig), so `serve --latency full` streams
     exactly this dance."""
     import numpy as np
 
-    from engine.choreography.live import dance_audio
+    from engine.choreography.live import LiveDancer
+    from engine.choreography.session import dance_audio
     from engine.config import FULL_LATENCY_S
 
     from ..net.config import DEFAULT_LEAD_S
@@ -103,8 +104,9 @@ def choreograph_audio(
     from ..net.server import library_rig
 
     # on the library's rig, as the live stream puts it (the rotations and their forward kinematics)
-    res = dance_audio(chor, audio, FULL_LATENCY_S, rates, progress=lambda i, n: bar.update(i),
-                      rig=library_rig(loaded), lead_s=DEFAULT_LEAD_S, listener=loaded.listener)
+    dancer = LiveDancer(chor, FULL_LATENCY_S, rates, rig=library_rig(loaded), lead_s=DEFAULT_LEAD_S,
+                        listener=loaded.listener, keep_nodes=True)
+    res = dance_audio(dancer, audio, progress=lambda i, n: bar.update(i))
     bar.close()
     if not np.isfinite(res.world).all():
         raise InputError(f"{music}: the engine produced non-finite positions (please report this)")

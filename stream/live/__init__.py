@@ -1,1 +1,1 @@
-"""The live room: audio sources, the pipeline from blocks to paced frames, the engine thread and the clocks."""
+"""The live driver: sources, the pipeline from blocks to paced frames on each sink, the engine thread, the clocks."""

@@ -226,13 +226,13 @@ class _Taps(list[Tap]):
 
 
 class Group:
-    """The subscribers at one frame rate, that rate's frame counter (``seq``, from server start) and its taps."""
+    """The subscribers at one frame rate and its taps: the frame sink of a room's pipeline at that rate
+    (``stream.live.pipeline.FrameSink``; the pipeline counts the frames' ``seq``)."""
 
     def __init__(self, fps: int) -> None:
         self.fps = fps
         self.subs: set[Subscriber] = _Subscribers(self._changed)
         self.taps: list[Tap] = _Taps(self._changed)
-        self.seq = 0
         self._change = asyncio.Event()
         self._snapshot: tuple[Subscriber, ...] | None = None
 

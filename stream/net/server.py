@@ -26,13 +26,13 @@ from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
 from ..live.clock import Clock
-from ..live.room import Avatar, Room
 from ..live.sources import Source
 from ..storage.loader import Loaded
 from .admission import Admission, fps_refusal
 from .config import ServerConfig
 from .fanout import attend, query_fps, set_sndbuf
 from .prometheus import server_text
+from .room import Avatar, Room
 from .security import install_redaction
 from .starting import EarlyListener
 from .urls import AUDIO_PATH, DEFAULT_ROOM, address, check_room_name, room_path

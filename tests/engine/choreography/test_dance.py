@@ -163,12 +163,14 @@ def test_variants_with_trained_models(tiny_library, trained_models) -> None:
 def test_the_full_latency_stream_marks_the_offline_dance_s_beats_and_dances_it(tiny_index, random_models) -> None:
     """`choreograph dance` runs the same beat tracker the same way as the stream at full latency: the same
     beats (bit for bit) and, with the tracker's cue in every step, the same dance."""
-    from engine.choreography.live import dance_live
+    from engine.choreography.live import LiveDancer
+    from engine.choreography.session import dance_live
     from engine.config import FULL_LATENCY_S
 
     y = click_audio(9.3, bpm=134.0)
     res = dance(tiny_index, random_models, 9.3, audio=y)
-    world, nodes = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=16)), y, FULL_LATENCY_S)
+    world, nodes = dance_live(LiveDancer(Choreographer(tiny_index, random_models, EngineConfig(k=16)),
+                                         FULL_LATENCY_S), y)
     streamed = np.concatenate([n.t + n.music_beats for n in nodes])
     assert np.array_equal(streamed, res.music_beats) and np.array_equal(world, res.world)
     assert res.music_beats.size == pytest.approx(9.3 * 134 / 60, abs=3)
@@ -177,11 +179,12 @@ def test_the_full_latency_stream_marks_the_offline_dance_s_beats_and_dances_it(t
 def test_the_streamed_beats_at_latency_0_fall_on_the_clicks(tiny_index, random_models) -> None:
     """At latency 0 every second's beats are predicted before it is heard: after a few seconds they land on
     the clicks (within 50 ms), one per click."""
-    from engine.choreography.live import dance_live
+    from engine.choreography.live import LiveDancer
+    from engine.choreography.session import dance_live
 
     bpm = 120.0
     y = click_audio(14.0, bpm=bpm)
-    _, nodes = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=8)), y, 0.0)
+    _, nodes = dance_live(LiveDancer(Choreographer(tiny_index, random_models, EngineConfig(k=8)), 0.0), y)
     beats = np.concatenate([n.t + n.music_beats for n in nodes])
     late = beats[(beats >= 5.75) & (beats < 13.75)]  # clicks 6.0, 6.5, ..., 13.5 s
     clicks = np.arange(0.0, 14.0, 60.0 / bpm)

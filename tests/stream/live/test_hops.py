@@ -142,7 +142,8 @@ def test_at_full_latency_any_hop_size_gives_the_same_nodes_and_music_beats(tiny_
     nodes at full latency, music beats included, as the server's one-second hops."""
     from engine.choreography.choreographer import Choreographer, EngineConfig
     from engine.choreography.hops import Hop
-    from engine.choreography.live import LiveDancer, dance_live
+    from engine.choreography.live import LiveDancer
+    from engine.choreography.session import dance_live
     from engine.config import FULL_LATENCY_S
 
     rng = np.random.default_rng(4)
@@ -150,7 +151,8 @@ def test_at_full_latency_any_hop_size_gives_the_same_nodes_and_music_beats(tiny_
     audio = rng.normal(0, 0.01, int(9.4 * sr)).astype(np.float32)
     for b in np.arange(0.2, 9.4, 60 / 128):
         audio[int(b * sr): int(b * sr) + 600] += 0.4
-    _, ref = dance_live(Choreographer(tiny_index, random_models, EngineConfig(k=8)), audio, FULL_LATENCY_S)
+    _, ref = dance_live(LiveDancer(Choreographer(tiny_index, random_models, EngineConfig(k=8)), FULL_LATENCY_S),
+                        audio)
     d = LiveDancer(Choreographer(tiny_index, random_models, EngineConfig(k=8)), FULL_LATENCY_S)
     got = list(d.begin().nodes)
     n = int(hop_s * sr)

@@ -21,14 +21,14 @@ from engine.motion.retarget import Rig
 from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
-from ..net.fanout import FanoutStats, Group
-from ..net.ingest import IngestGate
-from ..net.urls import audio_path, check_room_name
+from ..live.clock import Clock
+from ..live.engine_thread import EngineThread, timed
+from ..live.pipeline import Pipeline
+from ..live.sources import Source
 from ..timings import percentiles_ms
-from .clock import Clock
-from .engine_thread import EngineThread, timed
-from .pipeline import Pipeline
-from .sources import Source
+from .fanout import FanoutStats, Group
+from .ingest import IngestGate
+from .urls import audio_path, check_room_name
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +59,8 @@ class Room:
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
         self.listener = listener
-        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, self.groups, rates, hop_queue, avatar.rig, lead_s,
-                                 listener, mode)
+        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, dict(self.groups), rates, hop_queue, avatar.rig,
+                                 lead_s, listener, mode)
         self.gate = IngestGate(self.pipeline) if ingest else None
         self.source: Source | None = None
         self.audio_file: Path | None = None
@@ -97,11 +97,11 @@ class Room:
     def hello(self, fps: int) -> Hello:
         """The hello a subscriber at ``fps`` gets now (skeleton, bones, the current stream's id and epoch)."""
         p = self.pipeline
-        s = p.playing or p.current
+        s = p.stream
         a, rig = self.avatar, self.avatar.rig
         return Hello(fps=fps, joint_names=a.skeleton.joint_names, parents=a.skeleton.parents,
                      rest_offsets=a.offsets, latency_s=self.latency_s, state=p.state, skeleton=a.skeleton.name,
-                     source=self.source_kind, stream=s.id if s else 0, epoch_t0=s.music.epoch_t0 if s else 0.0,
+                     source=self.source_kind, stream=s.id if s else 0, epoch_t0=p.epoch_t0(),
                      bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
                      bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
                      floor_y=rig.floor_y if rig else 0.0, audio=audio_path(self.name) if self.audio_file else "",
@@ -109,7 +109,7 @@ class Room:
 
     def health(self) -> dict[str, Any]:
         p = self.pipeline
-        s = p.playing or p.current
+        s = p.stream
         return {"state": p.state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
                 "source": self.source_kind or None, "latency_s": self.latency_s, "lead_s": p.lead_s,
                 "hop_compute_ms": self.engine.percentiles(), "hop_cpu_ms": percentiles_ms(p.hop_cpu_ms),
