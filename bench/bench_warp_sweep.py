@@ -216,7 +216,7 @@ def beat_target(beats_s: np.ndarray, t: int, rates: Any) -> np.ndarray:
 
 def run(loaded: Loaded, cfg: EngineConfig, mel: np.ndarray, seconds: float,
         beats_target: np.ndarray | None = None) -> tuple[Recorder, list[np.ndarray], list[Node], np.ndarray]:
-    """Dance as `dance_offline` does (the beat tracker's cue and T_m's density as the target), or with the
+    """Dance as the full-latency stream does (the beat tracker's cue and T_m's density as the target), or with the
     bump curve of the beats ``beats_target`` (s) as the warper's target. Returns the recorded warper
     calls, the clips of every segment, the nodes and the world."""
     r = loaded.library.rates

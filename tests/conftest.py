@@ -355,3 +355,13 @@ async def http_post(port: int, path: str, token: str | None = None) -> tuple[int
     writer.close()
     head, _, body = raw.decode().partition("\r\n\r\n")
     return int(head.split()[1]), body
+
+
+def dance_array(chor, audio, progress=None, **dancer):
+    """`choreograph dance` of mono ``audio`` (the engine rate) on ``chor``: the live session at full latency
+    over the array (engine.choreography.session.dance_audio), its engine nodes kept."""
+    from engine.choreography.live import LiveDancer
+    from engine.choreography.session import dance_audio
+    from engine.config import FULL_LATENCY_S
+
+    return dance_audio(LiveDancer(chor, FULL_LATENCY_S, keep_nodes=True, **dancer), audio, progress)

@@ -1,18 +1,16 @@
-"""Offline choreography: the step-wise engine looped over a whole song's mel windows."""
+"""A dance exactly as long as its music (what `choreograph dance` and the evaluation get), and its frame count.
+
+The dance itself is made by the live session (engine.choreography.session.dance_audio: the stream's own path
+at full latency over an array), so there is one per-second loop, the stream's."""
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ..motion.canonical import RigProjector
-from ..motion.retarget import Rig
-from ..music.streaming import MelWindows, MusicTracker, node_music_beats
-from .choreographer import Choreographer, Node
+from .choreographer import Node
 
 
 @dataclass
@@ -61,41 +59,3 @@ class DanceResult:
 def n_output_frames(duration_s: float, fps: int) -> int:
     """Frames of a dance lasting duration_s: round(duration * fps), at least 1."""
     return max(1, int(round(duration_s * fps)))
-
-
-def dance_offline(chor: Choreographer, mel: np.ndarray, duration_s: float,
-                  progress: Callable[[int, int], None] | None = None, rig: Rig | None = None) -> DanceResult:
-    """Run the engine over every second of a song. mel: (F, 96) dB of the whole song.
-
-    With a ``rig`` every node is put on it as the live stream does (engine.choreography.live): its bone
-    rotations solved, its positions their forward kinematics; the result carries the rotations.
-
-    The beat tracker hears each window's frames before its step, as the live stream does at full latency
-    (``stream.live.engine_thread.LiveDancer``), and its cue goes to the step with the window; its beats of each second
-    are ``music_beats`` (what the full-latency stream marks)."""
-    r = chor.rates
-    n_frames = n_output_frames(duration_s, r.motion_fps)
-    n_nodes = -(-n_frames // r.motion_fps)
-    wins = MelWindows(r)
-    wins.extend(mel)
-    wins.close()
-    chor.reset()
-    beats = MusicTracker(r)
-    nodes, music, rots = [], [], []
-    project = RigProjector(rig) if rig is not None else None
-    for t in range(n_nodes):
-        cue = beats.cue(wins, t)
-        node = chor.step(wins.window(t), cue)
-        if project is not None:
-            w, rot = project(node.world)
-            node = dataclasses.replace(node, world=w, local=w - (node.world - node.local))
-            rots.append(rot)
-        nodes.append(node)
-        music.append(t * r.hop_seconds + node_music_beats(cue, t, r, mel.shape[0]))
-        if progress:
-            progress(t + 1, n_nodes)
-    world = np.concatenate([nd.world for nd in nodes])[:n_frames]
-    root = np.concatenate([nd.root for nd in nodes])[:n_frames]
-    return DanceResult(world.astype(np.float32), root.astype(np.float32), r.motion_fps, nodes, duration_s,
-                       padded=mel.shape[0] < r.window_mel, music_beats=np.concatenate(music) if music else np.zeros(0),
-                       rotations=np.concatenate(rots)[:n_frames] if rots else None)

@@ -63,7 +63,7 @@ class LiveDancer:
     The node for second t is chosen once audio up to ``t + latency_s - lead_s`` has arrived (``lead_s``:
     started early so that it is ready when due; the unheard part of its window is predicted anyway), from
     ``window_with_prediction`` (exactly ``MelWindows.window(t)`` when the window is complete). At the
-    end the windows are closed (symmetric padding, as ``dance_offline``) and the remaining nodes chosen.
+    end the windows are closed (symmetric padding, as a whole song is) and the remaining nodes chosen.
     One causal beat tracker (``engine.music.streaming.MusicTracker``) hears the music frame by frame as the nodes
     need it; its beats are the nodes' ``music_beats``, its period carries the unheard part of a window on,
     and its cue joins T_m's target in the step.

@@ -6,9 +6,10 @@ import os
 
 import numpy as np
 import pytest
+from conftest import dance_array
 
 from engine.choreography.choreographer import VARIANTS, Choreographer, EngineConfig
-from engine.choreography.dance import DanceResult, dance_offline, n_output_frames
+from engine.choreography.dance import DanceResult, n_output_frames
 from engine.config import RATES
 from engine.errors import ConfigError
 from engine.music.features import LogMel
@@ -30,7 +31,7 @@ def click_audio(seconds: float, bpm: float = 120.0, seed: int = 0) -> np.ndarray
 def dance(index, models, seconds: float, audio: np.ndarray | None = None, **cfg: object) -> DanceResult:
     y = click_audio(seconds) if audio is None else audio
     chor = Choreographer(index, models, EngineConfig(**{"k": 16, **cfg}))  # type: ignore[arg-type]
-    return dance_offline(chor, LogMel(RATES).offline(y), y.shape[0] / RATES.sample_rate)
+    return dance_array(chor, y)
 
 
 def check(res: DanceResult, seconds: float, n_joints: int) -> None:
@@ -100,18 +101,18 @@ def test_deterministic_under_seed(tiny_index, random_models, variant: str) -> No
 
 
 def test_engine_reset_gives_the_same_dance(tiny_index, random_models) -> None:
-    """dance_offline resets the engine: a second song on the same engine starts afresh."""
+    """A dance resets the engine: a second song on the same engine starts afresh."""
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=8, variant="random", seed=5))
-    mel = LogMel(RATES).offline(click_audio(4.0))
-    a = dance_offline(chor, mel, 4.0)
-    b = dance_offline(chor, mel, 4.0)
+    y = click_audio(4.0)
+    a = dance_array(chor, y)
+    b = dance_array(chor, y)
     np.testing.assert_array_equal(a.world, b.world)
 
 
 def test_k_larger_than_the_library_is_clamped(tiny_index, random_models) -> None:
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=10 * tiny_index.n_clips))
     assert chor.k == tiny_index.n_clips
-    res = dance_offline(chor, LogMel(RATES).offline(click_audio(5.0)), 5.0)
+    res = dance_array(chor, click_audio(5.0))
     check(res, 5.0, tiny_index.joints.shape[2])
     assert res.nodes[-1].candidates == 4 * tiny_index.n_clips
 

@@ -14,13 +14,12 @@ from typing import cast
 
 import numpy as np
 import pytest
+from conftest import dance_array
 
 from engine.choreography.choreographer import Choreographer, EngineConfig, Node, Segment
 from engine.choreography.clipindex import ClipIndex
-from engine.choreography.dance import dance_offline
 from engine.config import RATES
 from engine.models.bundle import ModelBundle
-from engine.music.features import LogMel
 
 FPS = RATES.motion_fps  # 20 frames per node
 F = RATES.clip_frames  # 160
@@ -419,19 +418,20 @@ def test_root_velocity_follows_the_warp_across_node_boundaries(slope: float, sta
 
 
 # ----------------------------------------------------------------- real motion (tiny library)
-def click_mel(seconds: float, bpm: float = 120.0, seed: int = 0) -> np.ndarray:
+def clicks(seconds: float, bpm: float = 120.0, seed: int = 0) -> np.ndarray:
+    """(N,) mono float32 at the engine rate: noise bursts on every beat."""
     sr = RATES.sample_rate
     rng = np.random.default_rng(seed)
     y = rng.normal(0, 0.01, int(sr * seconds)).astype(np.float32)
     for b in np.arange(0, seconds, 60.0 / bpm):
         i = int(b * sr)
         y[i: i + 800] += rng.normal(0, 0.5, len(y[i: i + 800])).astype(np.float32)
-    return LogMel(RATES).offline(y)
+    return y
 
 
 @pytest.fixture(scope="module")
-def mel30() -> np.ndarray:
-    return click_mel(30.0)
+def clicks30() -> np.ndarray:
+    return clicks(30.0)
 
 
 def switch_frames(nodes: list[Node]) -> list[int]:
@@ -440,14 +440,14 @@ def switch_frames(nodes: list[Node]) -> list[int]:
             if (n.segment_t, n.clip) != (p.segment_t, p.clip)]
 
 
-def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, mel30) -> None:
+def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, clicks30) -> None:
     """Real motion, 30 s with switches: with inertialization every joint moves into a switch frame by
     its step into the frame before (no change of velocity: the second difference is 0), where a hard
     switch changes it by the pose difference; after inertia_s the two runs are the same motion."""
     runs = {}
     for s in (0.0, EngineConfig.inertia_s):
         chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, inertia_s=s, lambda_s=0.2))
-        runs[s] = dance_offline(chor, mel30, 30.0)
+        runs[s] = dance_array(chor, clicks30)
     hard, soft = runs[0.0], runs[EngineConfig.inertia_s]
     blend = round(EngineConfig.inertia_s * FPS)
     # inertialization changes neither the choice of nodes nor their last frames
@@ -471,11 +471,11 @@ def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, 
 
 
 @pytest.mark.parametrize("variant,slope", [("no-retempo", 1.0), ("choreograph", 2.0)])
-def test_root_is_continuous_when_switching_clips(tiny_index, random_models, mel30, variant: str,
+def test_root_is_continuous_when_switching_clips(tiny_index, random_models, clicks30, variant: str,
                                                  slope: float) -> None:
     """No root jump at a clip switch larger than the largest per-frame root motion of the (warped) source."""
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, variant=variant, lambda_s=0.2))
-    res = dance_offline(chor, mel30, 30.0)
+    res = dance_array(chor, clicks30)
     sw = [n.t * FPS for p, n in zip(res.nodes, res.nodes[1:], strict=False) if n.clip != p.clip]
     assert sw, "the run needs clip switches"
     src_step = np.linalg.norm(np.diff(tiny_index.root, axis=1), axis=2).max() * slope
@@ -489,7 +489,7 @@ def test_dancer_stays_near_the_origin(tiny_index, random_models) -> None:
     (the bound of the decay) and, in practice, within a few metres."""
     cfg = EngineConfig(k=8, variant="no-retempo", lambda_s=0.2)
     chor = Choreographer(tiny_index, random_models, cfg)
-    res = dance_offline(chor, click_mel(120.0, bpm=100.0, seed=1), 120.0)
+    res = dance_array(chor, clicks(120.0, bpm=100.0, seed=1))
     dist = np.linalg.norm(res.root[:, [0, 2]], axis=1)
     v = np.linalg.norm(np.diff(tiny_index.root[..., [0, 2]], axis=1), axis=2).max()
     assert dist.max() <= v * cfg.root_tau_s * FPS

@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+from conftest import dance_array
 
 from engine.choreography.choreographer import Choreographer, EngineConfig
-from engine.choreography.dance import dance_offline
 from engine.evaluation.dance_eval import CHARACTER_KEYS, RELATIVE_KEYS, result_steps
-from engine.music.features import LogMel
 
 SONG = "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
 CUT_S = 9.0
@@ -30,15 +29,17 @@ def music9(music_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def mel9(music9: Path, tiny_library) -> np.ndarray:
+def audio9(music9: Path, tiny_library) -> np.ndarray:
+    """The song's audio cut inside its last node (mono at the engine rate)."""
     from stream.storage.audio_io import load_audio
 
-    return LogMel(tiny_library.rates).offline(load_audio(music9, tiny_library.rates.sample_rate))
+    rates = tiny_library.rates
+    return load_audio(music9, rates.sample_rate)[: int(round((CUT_S - 0.3) * rates.sample_rate))]
 
 
-def dance(tiny_index, random_models, mel: np.ndarray, variant: str):
+def dance(tiny_index, random_models, audio: np.ndarray, variant: str):
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, seed=1, variant=variant))
-    return dance_offline(chor, mel, CUT_S - 0.3)  # cut inside the last node
+    return dance_array(chor, audio)
 
 
 def expected_steps(res) -> tuple[np.ndarray, int]:
@@ -54,16 +55,16 @@ def expected_steps(res) -> tuple[np.ndarray, int]:
     return np.diff(pos)[np.array(keep) - 1], len(keep)
 
 
-def test_unwarped_dance_plays_at_the_source_speed(tiny_index, random_models, mel9: np.ndarray) -> None:
-    res = dance(tiny_index, random_models, mel9, "no-retempo")
+def test_unwarped_dance_plays_at_the_source_speed(tiny_index, random_models, audio9: np.ndarray) -> None:
+    res = dance(tiny_index, random_models, audio9, "no-retempo")
     steps = result_steps(res)
     want, n = expected_steps(res)
     assert steps.shape == (n,) and res.world.shape[0] - 1 >= n >= res.world.shape[0] - len(res.nodes)
     np.testing.assert_array_equal(steps, 1.0)
 
 
-def test_warped_dance_steps_follow_its_time_map(tiny_index, random_models, mel9: np.ndarray) -> None:
-    res = dance(tiny_index, random_models, mel9, "choreograph")
+def test_warped_dance_steps_follow_its_time_map(tiny_index, random_models, audio9: np.ndarray) -> None:
+    res = dance(tiny_index, random_models, audio9, "choreograph")
     steps = result_steps(res)
     want, n = expected_steps(res)
     assert steps.shape == (n,)
