@@ -6,11 +6,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from ..config import RATES, Rates
 from ..errors import ConfigError
 from ..models.warper import beat_curve
+from .beatcore import F_EVIDENCE, chain_last, feed, offset_now
 
 __all__ = ["BeatCue", "BeatTrackConfig", "BeatTracker", "window_beats", "window_cue"]
 
@@ -31,7 +31,12 @@ class BeatTrackConfig:
     - phase: the cumulative score CS[k] = (1 - alpha) onset[k] + alpha max_v W(k - v) CS[v] over
       v in [k - 2 P, k - P / 2] with a log-Gaussian weight of the lag (``tightness``), and its back links;
       the beats heard are the back-traced chain from the best score of the last period, the beats not
-      yet heard continue that chain at the tempo's period.
+      yet heard continue that chain at the tempo's period;
+    - beat or off-beat (``engine.music.beatphase``): after every tempo update the chain of the last
+      ``phase_beats`` beats is put against its half-beats on the low-band energy onsets (the summed mel
+      power below ``low_max_hz``: kick and bass, where hi-hats have nothing); the output beats move to the
+      half-beats, or back, only when that phase has the evidence by ``phase_margin`` for ``phase_confirm``
+      updates in a row.
     """
 
     min_bpm: float = 60.0
@@ -54,6 +59,19 @@ class BeatTrackConfig:
     confidence_smoothing: float = 0.7  # per-update memory of the confidence
     confident_clarity: float = 0.3  # pulse clarity at which the confidence is 1 (clicks ~0.47, songs 0.15-0.3)
     silence_db: float = 0.05  # mean onset (dB per frame) over the last second below which the tempo is kept
+    low_max_hz: float = 250.0  # the kick-and-bass band of the phase evidence (kick and bass fundamentals)
+    low_exponent: float = 0.3  # loudness of the low band: its summed mel power to this power (Stevens' law)
+    phase_beats: float = 16.0  # beats of phase evidence (four bars of four)
+    phase_margin: float = 1.0 / 3.0  # evidence to switch: the other phase has twice the low-band onsets
+    phase_confirm: int = 2  # checks in a row the evidence must hold (one second)
+    phase_floor_db: float = -60.0  # a low-band onset per beat as loud as this level (a quiet room) is no evidence
+    change_seconds: float = 4.0  # recent music put against the tracked tempo for a song change (0: no check)
+    change_levels: tuple[float, ...] = (1.0, 2.0)  # metrical levels combed on it (4 s hold two periods of 60 BPM)
+    change_fit: float = 0.5  # a song change: the tracked period's comb under half the best tempo's (above the mean)
+    change_clarity: float = 0.1  # ... while the recent music has a clear pulse (noise ~0.02, songs 0.15-0.3)
+    change_confirm: int = 3  # ... at this many tempo updates in a row (1.5 s)
+    change_steady: float = 0.1  # ... and no second of it under this low-band loudness of its loudest (no break)
+    last_span: float = 1.25  # the chain's last beat: the best cumulative score in this many periods before now
 
     def __post_init__(self) -> None:
         if not 0 < self.min_bpm < self.prior_bpm < self.max_bpm:
@@ -62,148 +80,6 @@ class BeatTrackConfig:
             raise ConfigError("alpha must lie in [0, 1)")
         if self.tempo_every < 1 or self.state_step <= 0 or self.ring_seconds < 16:
             raise ConfigError("tempo_every >= 1, state_step > 0 and ring_seconds >= 16 are needed")
-
-
-@njit(cache=True)
-def _tempo_update(odf: np.ndarray, n: int, n_acf: int, thr: int, periods: np.ndarray, levels: np.ndarray,
-                  logprior: np.ndarray, post: np.ndarray, trans_sigma: float, jump: float, gain: float,
-                  silence: float, flt: np.ndarray) -> None:
-    """One tempo step from the last n_acf onset frames before absolute frame n (ring ``odf``).
-
-    Updates ``post`` (the max-product message over the tempo states, log, best = 0), flt[0] (the period)
-    and flt[2] (this update's pulse clarity); a silent last second changes nothing."""
-    ring = odf.shape[0]
-    m = min(n_acf, n)
-    x = np.empty(m)
-    for i in range(m):
-        x[i] = odf[(n - m + i) % ring]
-    recent = 0.0  # no new evidence (the last second silent): no update
-    w_recent = min(m, 60)
-    for i in range(m - w_recent, m):
-        recent += x[i]
-    if recent / max(w_recent, 1) < silence:
-        return
-    xt = np.empty(m)  # adaptive threshold: what rises above a moving mean
-    for i in range(m):
-        a, b = max(0, i - thr), min(m, i + thr + 1)
-        s = 0.0
-        for j in range(a, b):
-            s += x[j]
-        v = x[i] - s / (b - a)
-        xt[i] = v if v > 0.0 else 0.0
-    lmax = min(int(levels[-1] * periods[-1]) + 5, m - 1)
-    r = np.zeros(lmax + 1)
-    for lag in range(lmax + 1):
-        s = 0.0
-        for i in range(m - lag):
-            s += xt[i] * xt[i + lag]
-        r[lag] = s / (m - lag)
-    if r[0] <= 0.0:
-        return
-    ns = periods.shape[0]
-    comb = np.zeros(ns)
-    for s_i in range(ns):
-        p = periods[s_i]
-        tot = 0.0
-        for li in range(levels.shape[0]):
-            a = levels[li]
-            w = min(4, max(1, int(round(a))))
-            part = 0.0
-            for b in range(1 - w, w):
-                q = min(a * p + b, lmax - 1e-9)
-                i0 = int(math.floor(q))
-                f = q - i0
-                part += r[i0] * (1.0 - f) + r[i0 + 1] * f
-            tot += part / (2 * w - 1)
-        comb[s_i] = tot / levels.shape[0]
-    cmean, cmax = 0.0, -1e300
-    for s_i in range(ns):
-        cmean += comb[s_i]
-        cmax = max(cmax, comb[s_i])
-    cmean /= ns
-    band = int(3 * trans_sigma) + 1
-    new = np.empty(ns)
-    best, arg = -1e300, 0
-    for j in range(ns):
-        mx = -jump  # a jump from the best state (post's maximum is 0) at a fixed cost
-        for d in range(-band, band + 1):
-            i = j + d
-            if 0 <= i < ns:
-                v = post[i] - 0.5 * (d / trans_sigma) ** 2
-                if v > mx:
-                    mx = v
-        new[j] = mx + gain * (comb[j] - cmean) / (cmax - cmean + 1e-12) + logprior[j]
-        if new[j] > best:
-            best, arg = new[j], j
-    for j in range(ns):
-        post[j] = new[j] - best
-    # the period between the states: a parabola through the comb at the chosen state and its neighbours
-    frac = 0.0
-    if 0 < arg < ns - 1:
-        c0, c1, c2 = comb[arg - 1], comb[arg], comb[arg + 1]
-        den = c0 - 2.0 * c1 + c2
-        if den < 0.0:
-            frac = min(0.5, max(-0.5, 0.5 * (c0 - c2) / den))
-    if frac >= 0.0 and arg < ns - 1:
-        flt[0] = periods[arg] * (periods[arg + 1] / periods[arg]) ** frac
-    elif frac < 0.0 and arg > 0:
-        flt[0] = periods[arg] * (periods[arg - 1] / periods[arg]) ** (-frac)
-    else:
-        flt[0] = periods[arg]
-    # pulse clarity: the comb at the chosen period above the comb's mean, relative to the lag-0 energy
-    flt[2] = min(1.0, max(0.0, (comb[arg] - cmean) / r[0]))
-
-
-@njit(cache=True)
-def _feed(mel: np.ndarray, mask: np.ndarray, prev: np.ndarray, ints: np.ndarray, flt: np.ndarray, odf: np.ndarray,
-          cs: np.ndarray, back: np.ndarray, post: np.ndarray, periods: np.ndarray, levels: np.ndarray,
-          logprior: np.ndarray, every: int, n_acf: int, thr: int, min_tempo: int, alpha: float, tight: float,
-          trans_sigma: float, jump: float, gain: float, silence: float, conf_mem: float) -> None:
-    """Frame-by-frame update (so any split of the frames gives the same state bit for bit).
-
-    ints: [frames fed, have previous frame]; flt: [period, confidence, last raw confidence]."""
-    ring = odf.shape[0]
-    nb = mel.shape[1]
-    n_mask = 0
-    for b in range(nb):
-        if mask[b]:
-            n_mask += 1
-    for i in range(mel.shape[0]):
-        k = ints[0]
-        o = 0.0
-        if ints[1] == 1:
-            s = 0.0
-            for b in range(nb):
-                if mask[b]:
-                    d = mel[i, b] - prev[b]
-                    if d > 0.0:
-                        s += d
-            o = s / n_mask
-        for b in range(nb):
-            prev[b] = mel[i, b]
-        ints[1] = 1
-        odf[k % ring] = o
-        tau = flt[0]
-        lo = k - int(round(2.0 * tau))
-        hi = k - int(round(0.5 * tau))
-        if lo < 0:
-            lo = 0
-        if lo < k - ring + 1:
-            lo = k - ring + 1
-        best, arg = 0.0, -1
-        for v in range(lo, hi + 1):
-            z = tight * math.log((k - v) / tau)
-            sc = math.exp(-0.5 * z * z) * cs[v % ring]
-            if sc > best:
-                best, arg = sc, v
-        cs[k % ring] = (1.0 - alpha) * o + alpha * best
-        back[k % ring] = arg
-        ints[0] = k + 1
-        if (k + 1) % every == 0 and k + 1 >= min_tempo:
-            flt[2] = 0.0
-            _tempo_update(odf, k + 1, n_acf, thr, periods, levels, logprior, post, trans_sigma, jump, gain,
-                          silence, flt)
-            flt[1] = conf_mem * flt[1] + (1.0 - conf_mem) * flt[2]
 
 
 class BeatTracker:
@@ -220,11 +96,17 @@ class BeatTracker:
         fps = rates.mel_fps
         freqs = librosa.mel_frequencies(rates.n_mels + 2, fmin=rates.fmin, fmax=rates.fmax)[1:-1]
         self._mask = freqs < cfg.onset_max_hz
+        self._low = freqs < cfg.low_max_hz
+        floor = (10.0 ** (cfg.phase_floor_db / 10.0)) ** cfg.low_exponent
+        self._phase = np.array([cfg.low_exponent, cfg.phase_beats, cfg.phase_margin, floor, cfg.last_span])
         n_states = int(math.floor(math.log(cfg.max_bpm / cfg.min_bpm) / math.log1p(cfg.state_step))) + 1
         bpm = cfg.min_bpm * (1.0 + cfg.state_step) ** np.arange(n_states)
         self._periods = (60.0 * fps / bpm)[::-1].copy()  # increasing period (frames)
         self._logprior = -0.5 * (np.log2(60.0 * fps / self._periods / cfg.prior_bpm) / cfg.prior_octaves) ** 2
         self._levels = np.asarray(cfg.levels, np.float64)
+        self._short_levels = np.asarray(cfg.change_levels, np.float64)
+        self._change = np.array([cfg.change_seconds * fps, cfg.change_fit, cfg.change_clarity, cfg.change_confirm,
+                                 cfg.change_steady])
         self._ring = cfg.ring_seconds * fps
         self._n_acf = int(cfg.acf_seconds * fps)
         self.reset()
@@ -232,9 +114,11 @@ class BeatTracker:
     def reset(self) -> None:
         ring = self._ring
         self._prev = np.zeros(self.rates.n_mels)
-        self._ints = np.zeros(2, np.int64)
-        self._flt = np.array([60.0 * self.rates.mel_fps / self.cfg.prior_bpm, 0.0, 0.0])
+        self._ints = np.zeros(7, np.int64)
+        self._flt = np.array([60.0 * self.rates.mel_fps / self.cfg.prior_bpm, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
         self._odf = np.zeros(ring)
+        self._lodf = np.zeros(ring)
+        self._loud = np.zeros(ring)
         self._cs = np.zeros(ring)
         self._back = np.full(ring, -1, np.int64)
         self._post = self._logprior.copy()
@@ -242,7 +126,7 @@ class BeatTracker:
     def copy(self) -> BeatTracker:
         new = object.__new__(BeatTracker)
         new.__dict__.update(self.__dict__)
-        for k in ("_prev", "_ints", "_flt", "_odf", "_cs", "_back", "_post"):
+        for k in ("_prev", "_ints", "_flt", "_odf", "_lodf", "_loud", "_cs", "_back", "_post"):
             setattr(new, k, getattr(self, k).copy())
         return new
 
@@ -299,16 +183,18 @@ class BeatTracker:
             return
         c = self.cfg
         fps = self.rates.mel_fps
-        _feed(mel, self._mask, self._prev, self._ints, self._flt, self._odf, self._cs, self._back, self._post,
-              self._periods, self._levels, self._logprior, c.tempo_every, self._n_acf, c.threshold_frames,
-              int(c.min_tempo_s * fps), c.alpha, c.tightness, c.transition_states, c.jump_cost, c.obs_gain,
-              c.silence_db, c.confidence_smoothing)
+        feed(mel, self._mask, self._low, self._prev, self._ints, self._flt, self._odf, self._lodf, self._loud, self._cs,
+              self._back, self._post, self._periods, self._levels, self._logprior, c.tempo_every, self._n_acf,
+              c.threshold_frames, int(c.min_tempo_s * fps), c.alpha, c.tightness, c.transition_states, c.jump_cost,
+              c.obs_gain, c.silence_db, c.confidence_smoothing, self._phase, c.phase_confirm, self._change,
+              self._short_levels)
 
     def beats(self, start: float, end: float) -> np.ndarray:
         """(b,) float64 beat positions in absolute mel frames within [start, end), ascending.
 
         Frames already fed: the back-traced chain of the cumulative score, from its best value in the
-        last period. Later frames: that chain carried on at the current period."""
+        last period. Later frames: that chain carried on at the current period. When the phase check put
+        the output on the chain's half-beats (``offbeat_chain``), the beats are the midpoints of that chain."""
         n = self.n_frames
         ring = self._ring
         if n == 0 or end <= start:
@@ -316,21 +202,38 @@ class BeatTracker:
         if start < n - ring + 4 * self.period:
             raise ValueError(f"beats from frame {start} are no longer in the tracker's history (at {n})")
         p = self.period
-        lo = max(0, n - int(round(p)))
-        idx = np.arange(lo, n)
-        vals = self._cs[idx % ring]
-        if not np.any(vals > 0):
+        last = int(chain_last(self._cs, n, p, self.cfg.last_span))
+        if last < 0:
             return np.zeros(0)
-        last = int(idx[int(np.argmax(vals))])
         past = []
         j = last
         while j >= 0 and j >= start:
             past.append(j)
             j = int(self._back[j % ring])
-        out = np.array(past[::-1], np.float64)
         fut = last + p * np.arange(1, max(1, int(math.ceil((end - last) / p))) + 1)
-        out = np.concatenate([out, fut])
+        if self._offset(last):
+            before = [float(j)] if j >= 0 else [past[-1] - p]  # one chain beat before start
+            chain = np.concatenate([before, np.array(past[::-1], np.float64), fut])
+            out = 0.5 * (chain[:-1] + chain[1:])
+        else:
+            out = np.concatenate([np.array(past[::-1], np.float64), fut])
         return out[(out >= start) & (out < end)]
+
+    def _offset(self, last: int) -> bool:
+        c = self.cfg
+        return bool(offset_now(self._lodf, self._cs, self._back, self.n_frames, last, self.period, self._ints,
+                               self._flt, c.phase_beats, c.phase_margin, float(self._phase[3])))
+
+    @property
+    def offbeat_chain(self) -> bool:
+        """Whether the output beats are the cumulative score's half-beats (the phase check moved them)."""
+        n = self.n_frames
+        return n > 0 and self._offset(int(chain_last(self._cs, n, self.period, self.cfg.last_span)))
+
+    @property
+    def phase_evidence(self) -> float:
+        """The last phase check's evidence in [-1, 1]: > 0 when the chain's half-beats had more low-band onsets."""
+        return float(self._flt[F_EVIDENCE])
 
 
 @dataclass(frozen=True)

@@ -105,7 +105,7 @@ def test_the_state_does_not_depend_on_how_the_frames_were_split() -> None:
         for block in np.split(mel, cuts):
             other.feed(block)
         assert other.n_frames == one.n_frames
-        for k in ("_odf", "_cs", "_back", "_post", "_flt", "_prev"):
+        for k in ("_odf", "_lodf", "_loud", "_cs", "_back", "_post", "_flt", "_prev", "_ints"):
             assert np.array_equal(getattr(other, k), getattr(one, k)), k
         assert np.array_equal(other.beats(600, 1900), one.beats(600, 1900))
 

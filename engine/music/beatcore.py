@@ -1,0 +1,375 @@
+"""The causal beat tracker's numba kernels: onsets, cumulative score, tempo HMM and the beat/off-beat check.
+
+All the njit functions the tracker runs live in this one file, so numba's on-disk cache (which is keyed to
+the file of each function, not to the files of the functions it calls) is rebuilt whenever any of them changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["chain_last", "evidence", "feed", "offset_now", "phase_step", "tempo_update"]
+
+# Slots of the tracker's state used here (BeatTracker._ints / _flt, see engine.music.beattrack).
+I_ANCHOR_OK = 2  # ints: 1 once the chain's position at a phase check (the anchor) is known
+I_CONFIRM = 3  # ints: consecutive checks whose evidence favoured the other phase
+I_OFFSET = 4  # ints: 1 while the output beats are the chain's half-beats
+F_ANCHOR = 3  # flt: absolute mel frame of the chain's last beat at the last check
+F_EVIDENCE = 4  # flt: the last evidence, in [-1, 1]: > 0 when the chain's half-beats carry more low-band onsets
+I_CHANGES = 5  # ints: consecutive checks at which the recent music did not fit the tracked tempo
+I_SINCE = 6  # ints: absolute frame of the last song change (the tempo's autocorrelation starts there)
+F_FIT = 6  # flt: how well the tracked period fits the recent music (1: best of all tempi)
+F_RECENT_CLARITY = 7  # flt: the recent music's pulse clarity
+
+
+@njit(cache=True)
+def chain_last(cs: np.ndarray, n: int, period: float, span: float = 1.0) -> int:
+    """The cumulative score's best frame in the last ``span`` periods before absolute frame n (-1: none above 0)."""
+    ring = cs.shape[0]
+    lo = max(0, n - int(round(span * period)))
+    best, arg = 0.0, -1
+    for k in range(lo, n):
+        v = cs[k % ring]
+        if v > best:
+            best, arg = v, k
+    return arg
+
+
+@njit(cache=True)
+def _around(x: np.ndarray, pos: float, n: int) -> float:
+    """Sum of ring ``x`` over the three frames nearest absolute position ``pos`` (only frames heard, < n)."""
+    ring = x.shape[0]
+    c = int(round(pos))
+    s = 0.0
+    for k in range(c - 1, c + 2):
+        if 0 <= k < n and k > n - ring:
+            s += x[k % ring]
+    return s
+
+
+@njit(cache=True)
+def _moved(last: int, period: float, anchor: float, anchor_ok: int) -> bool:
+    """Whether the chain's last beat is nearer half a period from the anchor than a whole number of periods
+    (the cumulative score moved its chain to the other phase since the anchor was taken)."""
+    if anchor_ok == 0 or last < 0:
+        return False
+    ph = (last - anchor) / period
+    ph -= math.floor(ph)
+    return 0.25 <= ph < 0.75
+
+
+@njit(cache=True)
+def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float, n_beats: float,
+             floor: float, since: int) -> float:
+    """How much more the chain's half-beats than its beats carry low-band onsets ``low`` (kick and bass), over
+    ``n_beats`` beats back from the chain's last beat ``last``: along the back links while each steps about one
+    period (within a quarter), on at the period from where one does not (the chain moved phase there, and
+    the evidence is about where it is now). d = (E_half - E_chain) / (E_half + E_chain + floor * beats) in
+    [-1, 1]; 0 without beats."""
+    ring = cs.shape[0]
+    e_chain, e_half, count = 0.0, 0.0, 0
+    j = float(last)
+    follow = True  # along the back links while they step about one period; then on at the period
+    while count < n_beats and j >= since and j > n - ring + 1:
+        prev = back[int(j) % ring] if follow else -1
+        if follow and prev >= 0 and abs(j - prev - period) <= 0.25 * period:
+            nxt = float(prev)
+        else:
+            follow = False
+            nxt = j - period
+        e_chain += _around(low, j, n)
+        e_half += _around(low, 0.5 * (j + nxt), n)
+        count += 1
+        j = nxt
+    if count == 0:
+        return 0.0
+    return (e_half - e_chain) / (e_half + e_chain + floor * count)
+
+
+@njit(cache=True)
+def offset_now(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float,
+               ints: np.ndarray, flt: np.ndarray, n_beats: float, margin: float, floor: float) -> bool:
+    """Whether the output beats are the chain's half-beats now: as the last check decided while the chain
+    stays on its phase; once the chain has moved to the other phase, whether the evidence for the new
+    chain's half-beats is above ``margin`` (the output stays where it was only on that evidence)."""
+    if not _moved(last, period, flt[F_ANCHOR], ints[I_ANCHOR_OK]):
+        return ints[I_OFFSET] == 1
+    return evidence(low, cs, back, n, last, period, n_beats, floor, max(ints[I_SINCE], 0)) > margin
+
+
+@njit(cache=True)
+def phase_step(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, period: float, ints: np.ndarray,
+               flt: np.ndarray, n_beats: float, margin: float, confirm: int, floor: float, span: float) -> None:
+    """One phase check after a tempo update at absolute frame n.
+
+    The output is the chain, or its half-beats once the ``evidence`` for them was above ``margin`` for
+    ``confirm`` checks in a row, and back the same way (the count restarts at each switch, so it cannot flap
+    back before as much contrary evidence). When the chain itself has moved to the other phase, see
+    ``offset_now``."""
+    last = chain_last(cs, n, period, span)
+    if last < 0:
+        return
+    off = offset_now(low, cs, back, n, last, period, ints, flt, n_beats, margin, floor)
+    if off != (ints[I_OFFSET] == 1):
+        ints[I_CONFIRM] = 0
+    d = evidence(low, cs, back, n, last, period, n_beats, floor, max(ints[I_SINCE], 0))
+    flt[F_EVIDENCE] = d
+    flt[F_ANCHOR] = float(last)
+    ints[I_ANCHOR_OK] = 1
+    other = -d if off else d
+    if other > margin:
+        ints[I_CONFIRM] += 1
+    else:
+        ints[I_CONFIRM] = 0
+    if ints[I_CONFIRM] >= confirm:
+        off = not off
+        ints[I_CONFIRM] = 0
+    ints[I_OFFSET] = 1 if off else 0
+
+
+@njit(cache=True)
+def comb_bank(odf: np.ndarray, n: int, m: int, thr: int, periods: np.ndarray, levels: np.ndarray) -> tuple:
+    """(comb (states,), r0): the comb-filter bank over the autocorrelation of the adaptively thresholded onsets of
+    the m frames before absolute frame n; r0 the lag-0 autocorrelation (<= 0: nothing rose above the mean)."""
+    ring = odf.shape[0]
+    x = np.empty(m)
+    for i in range(m):
+        x[i] = odf[(n - m + i) % ring]
+    xt = np.empty(m)  # adaptive threshold: what rises above a moving mean
+    for i in range(m):
+        a, b = max(0, i - thr), min(m, i + thr + 1)
+        s = 0.0
+        for j in range(a, b):
+            s += x[j]
+        v = x[i] - s / (b - a)
+        xt[i] = v if v > 0.0 else 0.0
+    n_lev = levels.shape[0]
+    lmax = min(int(levels[-1] * periods[-1]) + 5, m - 1)
+    r = np.zeros(lmax + 1)
+    for lag in range(lmax + 1):
+        s = 0.0
+        for i in range(m - lag):
+            s += xt[i] * xt[i + lag]
+        r[lag] = s / (m - lag)
+    ns = periods.shape[0]
+    comb = np.zeros(ns)
+    if r[0] <= 0.0:
+        return comb, r[0]
+    for s_i in range(ns):
+        p = periods[s_i]
+        tot = 0.0
+        for li in range(n_lev):
+            a = levels[li]
+            w = min(4, max(1, int(round(a))))
+            part = 0.0
+            for b in range(1 - w, w):
+                q = min(a * p + b, lmax - 1e-9)
+                i0 = int(math.floor(q))
+                f = q - i0
+                part += r[i0] * (1.0 - f) + r[i0 + 1] * f
+            tot += part / (2 * w - 1)
+        comb[s_i] = tot / n_lev
+    return comb, r[0]
+
+
+@njit(cache=True)
+def change_check(odf: np.ndarray, loud: np.ndarray, n: int, m: int, thr: int, periods: np.ndarray,
+                 levels: np.ndarray, post: np.ndarray, logprior: np.ndarray, flt: np.ndarray, ints: np.ndarray,
+                 fit_min: float, clarity_min: float, confirm: int, steady: float) -> bool:
+    """Whether the music changed song (a cut or a crossfade to another tempo): the comb of the last m frames
+    has a clear pulse (clarity above ``clarity_min``) that the tracked period does not fit (its comb above the
+    mean is under ``fit_min`` of the best's) at ``confirm`` checks in a row. Then the tempo starts afresh: the
+    autocorrelation from m frames back only, the tempo states' message back to the prior (returns True).
+    Silence and noise have no clear pulse, and a window with a break in it (a second whose low-band loudness is
+    under ``steady`` of its loudest second's) is no evidence either: a break keeps the tempo."""
+    if n - max(ints[I_SINCE], 0) < 2 * m:
+        return False
+    ring = odf.shape[0]
+    lo_s, hi_s = 1e300, 0.0
+    for blk in range(m // 60):
+        s = 0.0
+        for k in range(n - m + 60 * blk, n - m + 60 * (blk + 1)):
+            s += loud[k % ring]
+        lo_s, hi_s = min(lo_s, s), max(hi_s, s)
+    if lo_s < steady * hi_s:
+        ints[I_CHANGES] = 0
+        return False
+    comb, r0 = comb_bank(odf, n, m, thr, periods, levels)
+    ns = periods.shape[0]
+    cmean, cmax = 0.0, -1e300
+    for j in range(ns):
+        cmean += comb[j]
+        cmax = max(cmax, comb[j])
+    cmean /= ns
+    if r0 <= 0.0 or cmax <= cmean:
+        ints[I_CHANGES] = 0
+        return False
+    j = min(max(int(np.searchsorted(periods, flt[0])), 1), ns - 1)
+    if periods[j] - flt[0] > flt[0] - periods[j - 1]:
+        j -= 1
+    fit = (comb[j] - cmean) / (cmax - cmean)
+    clarity = (cmax - cmean) / r0
+    flt[F_FIT] = fit
+    flt[F_RECENT_CLARITY] = clarity
+    if fit < fit_min and clarity > clarity_min:
+        ints[I_CHANGES] += 1
+    else:
+        ints[I_CHANGES] = 0
+    if ints[I_CHANGES] < confirm:
+        return False
+    ints[I_CHANGES] = 0
+    ints[I_SINCE] = n - m
+    top = -1e300
+    for j in range(ns):
+        top = max(top, logprior[j])
+    for j in range(ns):
+        post[j] = logprior[j] - top
+    return True
+
+
+@njit(cache=True)
+def tempo_update(odf: np.ndarray, n: int, n_acf: int, thr: int, periods: np.ndarray, levels: np.ndarray,
+                 logprior: np.ndarray, post: np.ndarray, trans_sigma: float, jump: float, gain: float,
+                 silence: float, flt: np.ndarray, since: int) -> bool:
+    """One tempo step from the last n_acf onset frames before absolute frame n (ring ``odf``), none before
+    absolute frame ``since`` (a song change).
+
+    Updates ``post`` (the max-product message over the tempo states, log, best = 0), flt[0] (the period)
+    and flt[2] (this update's pulse clarity); a silent last second changes nothing (returns False)."""
+    ring = odf.shape[0]
+    m = min(n_acf, n - max(since, 0))
+    recent = 0.0  # no new evidence (the last second silent): no update
+    w_recent = min(m, 60)
+    for i in range(n - w_recent, n):
+        recent += odf[i % ring]
+    if recent / max(w_recent, 1) < silence:
+        return False
+    comb, r0 = comb_bank(odf, n, m, thr, periods, levels)
+    if r0 <= 0.0:
+        return False
+    ns = periods.shape[0]
+    cmean, cmax = 0.0, -1e300
+    for s_i in range(ns):
+        cmean += comb[s_i]
+        cmax = max(cmax, comb[s_i])
+    cmean /= ns
+    band = int(3 * trans_sigma) + 1
+    new = np.empty(ns)
+    best, arg = -1e300, 0
+    for j in range(ns):
+        mx = -jump  # a jump from the best state (post's maximum is 0) at a fixed cost
+        for d in range(-band, band + 1):
+            i = j + d
+            if 0 <= i < ns:
+                v = post[i] - 0.5 * (d / trans_sigma) ** 2
+                if v > mx:
+                    mx = v
+        new[j] = mx + gain * (comb[j] - cmean) / (cmax - cmean + 1e-12) + logprior[j]
+        if new[j] > best:
+            best, arg = new[j], j
+    for j in range(ns):
+        post[j] = new[j] - best
+    # the period between the states: a parabola through the comb at the chosen state and its neighbours
+    frac = 0.0
+    if 0 < arg < ns - 1:
+        c0, c1, c2 = comb[arg - 1], comb[arg], comb[arg + 1]
+        den = c0 - 2.0 * c1 + c2
+        if den < 0.0:
+            frac = min(0.5, max(-0.5, 0.5 * (c0 - c2) / den))
+    if frac >= 0.0 and arg < ns - 1:
+        flt[0] = periods[arg] * (periods[arg + 1] / periods[arg]) ** frac
+    elif frac < 0.0 and arg > 0:
+        flt[0] = periods[arg] * (periods[arg - 1] / periods[arg]) ** (-frac)
+    else:
+        flt[0] = periods[arg]
+    # pulse clarity: the comb at the chosen period above the comb's mean, relative to the lag-0 energy
+    flt[2] = min(1.0, max(0.0, (comb[arg] - cmean) / r0))
+    return True
+
+
+@njit(cache=True)
+def cs_step(k: int, o: float, tau: float, cs: np.ndarray, back: np.ndarray, first: int, alpha: float,
+            tight: float) -> None:
+    """The cumulative score at absolute frame k from onset o: CS[k] = (1 - alpha) o + alpha max_v W(k - v) CS[v]
+    over v in [k - 2 tau, k - tau / 2], none before ``first``; W a log-Gaussian of (k - v) / tau."""
+    ring = cs.shape[0]
+    lo = max(k - int(round(2.0 * tau)), first, 0, k - ring + 1)
+    hi = k - int(round(0.5 * tau))
+    best, arg = 0.0, -1
+    for v in range(lo, hi + 1):
+        z = tight * math.log((k - v) / tau)
+        sc = math.exp(-0.5 * z * z) * cs[v % ring]
+        if sc > best:
+            best, arg = sc, v
+    cs[k % ring] = (1.0 - alpha) * o + alpha * best
+    back[k % ring] = arg
+
+
+@njit(cache=True)
+def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, ints: np.ndarray, flt: np.ndarray,
+          odf: np.ndarray, lodf: np.ndarray, loud: np.ndarray, cs: np.ndarray, back: np.ndarray, post: np.ndarray,
+          periods: np.ndarray,
+          levels: np.ndarray, logprior: np.ndarray, every: int, n_acf: int, thr: int, min_tempo: int, alpha: float,
+          tight: float, trans_sigma: float, jump: float, gain: float, silence: float, conf_mem: float,
+          phase: np.ndarray, confirm: int, change: np.ndarray, short_levels: np.ndarray) -> None:
+    """Frame-by-frame update (so any split of the frames gives the same state bit for bit).
+
+    ints: [frames fed, have previous frame, anchor taken, phase confirmations, output on half-beats];
+    flt: [period, confidence, last raw confidence, anchor, phase evidence, last low-band loudness];
+    phase: [low_exponent, phase_beats, phase_margin, loudness floor, last_span];
+    change: [recent frames (0: no song-change check), fit_min, clarity_min, confirm, steady];
+    short_levels: the metrical levels combed on the recent music."""
+    ring = odf.shape[0]
+    nb = mel.shape[1]
+    n_mask = 0
+    for b in range(nb):
+        if mask[b]:
+            n_mask += 1
+    db_to_pow = math.log(10.0) / 10.0
+    for i in range(mel.shape[0]):
+        k = ints[0]
+        o = 0.0
+        p_low = 0.0
+        for b in range(nb):
+            if low[b]:
+                p_low += math.exp(db_to_pow * mel[i, b])
+        level = p_low ** phase[0]  # loudness (Stevens: power^0.3)
+        lo_on = 0.0
+        if ints[1] == 1:
+            s = 0.0
+            for b in range(nb):
+                if mask[b]:
+                    d = mel[i, b] - prev[b]
+                    if d > 0.0:
+                        s += d
+            o = s / n_mask
+            lo_on = max(0.0, level - flt[5])
+        for b in range(nb):
+            prev[b] = mel[i, b]
+        flt[5] = level
+        loud[k % ring] = level
+        ints[1] = 1
+        odf[k % ring] = o
+        lodf[k % ring] = lo_on
+        cs_step(k, o, flt[0], cs, back, 0, alpha, tight)
+        ints[0] = k + 1
+        if (k + 1) % every == 0 and k + 1 >= min_tempo:
+            flt[2] = 0.0
+            changed = change[0] > 0 and change_check(odf, loud, k + 1, int(change[0]), thr, periods, short_levels,
+                                                     post, logprior, flt, ints, change[1], change[2], int(change[3]),
+                                                     change[4])
+            heard = tempo_update(odf, k + 1, n_acf, thr, periods, levels, logprior, post, trans_sigma, jump, gain,
+                                 silence, flt, ints[I_SINCE])
+            if changed:  # the new song's chain from its own onsets at its own tempo, the phase check afresh
+                for v in range(ints[I_SINCE], k + 1):
+                    cs_step(v, odf[v % ring], flt[0], cs, back, ints[I_SINCE], alpha, tight)
+                ints[I_ANCHOR_OK] = 0
+                ints[I_OFFSET] = 0
+                ints[I_CONFIRM] = 0
+            flt[1] = conf_mem * flt[1] + (1.0 - conf_mem) * flt[2]
+            if heard:
+                phase_step(lodf, cs, back, k + 1, flt[0], ints, flt, phase[1], phase[2], confirm, phase[3],
+                           phase[4])
