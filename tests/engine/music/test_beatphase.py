@@ -40,10 +40,10 @@ def trap(seconds: float, bpm: float, hat_gain: float = 2.0, seed: int = 0) -> tu
     return y.astype(np.float32), times
 
 
-def stream_beats(mel: np.ndarray, cfg: BeatTrackConfig = BeatTrackConfig()) -> np.ndarray:
+def stream_beats(mel: np.ndarray, cfg: BeatTrackConfig | None = None) -> np.ndarray:
     """Beat times (s) as the stream gives them at latency 0: node t's beats in [t, t + 1) from what was heard up to
     t - LEAD_S (the mel frames complete by then), the same feeding as MusicTracker."""
-    tr = BeatTracker(RATES, cfg)
+    tr = BeatTracker(RATES, cfg or BeatTrackConfig())
     out = []
     for t in range(-(-mel.shape[0] // FPS)):
         samples = int(round((t - LEAD_S) * SR))
