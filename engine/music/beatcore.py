@@ -39,12 +39,12 @@ def chain_last(cs: np.ndarray, n: int, period: float, span: float = 1.0) -> int:
 
 
 @njit(cache=True)
-def _around(x: np.ndarray, pos: float, n: int) -> float:
-    """Sum of ring ``x`` over the three frames nearest absolute position ``pos`` (only frames heard, < n)."""
+def _around(x: np.ndarray, pos: float, n: int, half: int) -> float:
+    """Sum of ring ``x`` over the 2 half + 1 frames nearest absolute position ``pos`` (only frames heard, < n)."""
     ring = x.shape[0]
     c = int(round(pos))
     s = 0.0
-    for k in range(c - 1, c + 2):
+    for k in range(c - half, c + half + 1):
         if 0 <= k < n and k > n - ring:
             s += x[k % ring]
     return s
@@ -62,16 +62,23 @@ def _moved(last: int, period: float, anchor: float, anchor_ok: int) -> bool:
 
 
 @njit(cache=True)
-def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float, n_beats: float,
-             floor: float, since: int) -> float:
+def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float,
+             phase: np.ndarray, since: int) -> float:
     """How much more the chain's half-beats than its beats carry low-band onsets ``low`` (kick and bass), over
-    ``n_beats`` beats back from the chain's last beat ``last``: along the back links while each steps about one
+    ``phase[1]`` beats back from the chain's last beat ``last``: along the back links while each steps about one
     period (within a quarter), on at the period from where one does not (the chain moved phase there, and
-    the evidence is about where it is now). d = (E_half - E_chain) / (E_half + E_chain + floor * beats) in
-    [-1, 1]; 0 without beats."""
+    the evidence is about where it is now); at each, the onsets within ``phase[6]`` periods either side.
+    d = (E_half - E_chain) / (E_half + E_chain + phase[5] * 2 E_even + floor * beats) in [-1, 1], E_even what each
+    would get if the window's low-band onsets were spread evenly over the beat (so a bass line that fills the
+    beat is no evidence, a pulse on one phase is). Only frames before n - phase[7] count (their decay is known,
+    ``feed``); 0 without beats."""
     ring = cs.shape[0]
+    n_beats, floor, spread = phase[1], phase[3], phase[5]
+    half = max(1, int(round(phase[6] * period)))
+    n_ok = n - int(phase[7])
     e_chain, e_half, count = 0.0, 0.0, 0
     j = float(last)
+    first = -1.0
     follow = True  # along the back links while they step about one period; then on at the period
     while count < n_beats and j >= since and j > n - ring + 1:
         prev = back[int(j) % ring] if follow else -1
@@ -80,42 +87,53 @@ def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: in
         else:
             follow = False
             nxt = j - period
-        e_chain += _around(low, j, n)
-        e_half += _around(low, 0.5 * (j + nxt), n)
-        count += 1
+        if j + half < n_ok:  # the beat's window is complete
+            e_chain += _around(low, j, n_ok, half)
+            e_half += _around(low, 0.5 * (j + nxt), n_ok, half)
+            count += 1
+            if first < 0.0:
+                first = j
         j = nxt
     if count == 0:
         return 0.0
-    return (e_half - e_chain) / (e_half + e_chain + floor * count)
+    even = 0.0
+    if spread > 0.0:
+        lo, hi = max(int(round(j)) + half + 1, since, n - ring + 1, 0), min(int(round(first)) + half + 1, n_ok)
+        tot = 0.0
+        for k in range(lo, hi):
+            tot += low[k % ring]
+        even = (2 * half + 1) * count * tot / max(hi - lo, 1)
+    return (e_half - e_chain) / (e_half + e_chain + 2.0 * spread * even + floor * count)
 
 
 @njit(cache=True)
 def offset_now(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float,
-               ints: np.ndarray, flt: np.ndarray, n_beats: float, margin: float, floor: float) -> bool:
+               ints: np.ndarray, flt: np.ndarray, phase: np.ndarray) -> bool:
     """Whether the output beats are the chain's half-beats now: as the last check decided while the chain
     stays on its phase; once the chain has moved to the other phase, whether the evidence for the new
     chain's half-beats is above ``margin`` (the output stays where it was only on that evidence)."""
     if not _moved(last, period, flt[F_ANCHOR], ints[I_ANCHOR_OK]):
         return ints[I_OFFSET] == 1
-    return evidence(low, cs, back, n, last, period, n_beats, floor, max(ints[I_SINCE], 0)) > margin
+    return evidence(low, cs, back, n, last, period, phase, max(ints[I_SINCE], 0)) > phase[2]
 
 
 @njit(cache=True)
 def phase_step(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, period: float, ints: np.ndarray,
-               flt: np.ndarray, n_beats: float, margin: float, confirm: int, floor: float, span: float) -> None:
+               flt: np.ndarray, phase: np.ndarray, confirm: int) -> None:
     """One phase check after a tempo update at absolute frame n.
 
     The output is the chain, or its half-beats once the ``evidence`` for them was above ``margin`` for
     ``confirm`` checks in a row, and back the same way (the count restarts at each switch, so it cannot flap
     back before as much contrary evidence). When the chain itself has moved to the other phase, see
     ``offset_now``."""
-    last = chain_last(cs, n, period, span)
+    last = chain_last(cs, n, period, phase[4])
     if last < 0:
         return
-    off = offset_now(low, cs, back, n, last, period, ints, flt, n_beats, margin, floor)
+    margin = phase[2]
+    off = offset_now(low, cs, back, n, last, period, ints, flt, phase)
     if off != (ints[I_OFFSET] == 1):
         ints[I_CONFIRM] = 0
-    d = evidence(low, cs, back, n, last, period, n_beats, floor, max(ints[I_SINCE], 0))
+    d = evidence(low, cs, back, n, last, period, phase, max(ints[I_SINCE], 0))
     flt[F_EVIDENCE] = d
     flt[F_ANCHOR] = float(last)
     ints[I_ANCHOR_OK] = 1
@@ -354,6 +372,14 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
         ints[1] = 1
         odf[k % ring] = o
         lodf[k % ring] = lo_on
+        dly = int(phase[7])
+        if dly > 0 and phase[8] > 0.0 and k >= dly:  # frame k - dly's onset, weighted by how fast it decays
+            j = k - dly
+            pk = 0.0  # its level's peak: the frame and the two after (the kick's sweep)
+            for q in range(j, min(j + 2, k) + 1):
+                pk = max(pk, loud[q % ring])
+            drop = 10.0 / phase[0] * math.log10(max(pk, 1e-30) / max(loud[k % ring], 1e-30))
+            lodf[j % ring] *= min(1.0, max(0.0, drop / phase[8]))
         cs_step(k, o, flt[0], cs, back, 0, alpha, tight)
         ints[0] = k + 1
         if (k + 1) % every == 0 and k + 1 >= min_tempo:
@@ -371,5 +397,4 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
                 ints[I_CONFIRM] = 0
             flt[1] = conf_mem * flt[1] + (1.0 - conf_mem) * flt[2]
             if heard:
-                phase_step(lodf, cs, back, k + 1, flt[0], ints, flt, phase[1], phase[2], confirm, phase[3],
-                           phase[4])
+                phase_step(lodf, cs, back, k + 1, flt[0], ints, flt, phase, confirm)

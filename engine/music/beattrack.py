@@ -64,6 +64,10 @@ class BeatTrackConfig:
     phase_beats: float = 16.0  # beats of phase evidence (four bars of four)
     phase_margin: float = 1.0 / 3.0  # evidence to switch: the other phase has twice the low-band onsets
     phase_confirm: int = 2  # checks in a row the evidence must hold (one second)
+    phase_spread: float = 1.0  # weight of the low-band onsets spread evenly over the beat against the evidence
+    phase_width: float = 0.125  # half-width (beats) of the window summed at a beat and at a half-beat
+    decay_seconds: float = 0.1  # a low-band onset counts as a kick by how far its level falls this long after
+    decay_db: float = 9.0  # ... a fall of this many dB (or more) is a kick (weight 1), none a sustained note (0)
     phase_floor_db: float = -60.0  # a low-band onset per beat as loud as this level (a quiet room) is no evidence
     change_seconds: float = 4.0  # recent music put against the tracked tempo for a song change (0: no check)
     change_levels: tuple[float, ...] = (1.0, 2.0)  # metrical levels combed on it (4 s hold two periods of 60 BPM)
@@ -98,7 +102,9 @@ class BeatTracker:
         self._mask = freqs < cfg.onset_max_hz
         self._low = freqs < cfg.low_max_hz
         floor = (10.0 ** (cfg.phase_floor_db / 10.0)) ** cfg.low_exponent
-        self._phase = np.array([cfg.low_exponent, cfg.phase_beats, cfg.phase_margin, floor, cfg.last_span])
+        self._phase = np.array([cfg.low_exponent, cfg.phase_beats, cfg.phase_margin, floor, cfg.last_span,
+                                cfg.phase_spread, cfg.phase_width, int(round(cfg.decay_seconds * fps)),
+                                cfg.decay_db])
         n_states = int(math.floor(math.log(cfg.max_bpm / cfg.min_bpm) / math.log1p(cfg.state_step))) + 1
         bpm = cfg.min_bpm * (1.0 + cfg.state_step) ** np.arange(n_states)
         self._periods = (60.0 * fps / bpm)[::-1].copy()  # increasing period (frames)
@@ -220,9 +226,8 @@ class BeatTracker:
         return out[(out >= start) & (out < end)]
 
     def _offset(self, last: int) -> bool:
-        c = self.cfg
         return bool(offset_now(self._lodf, self._cs, self._back, self.n_frames, last, self.period, self._ints,
-                               self._flt, c.phase_beats, c.phase_margin, float(self._phase[3])))
+                               self._flt, self._phase))
 
     @property
     def offbeat_chain(self) -> bool:
