@@ -62,8 +62,8 @@ def _moved(last: int, period: float, anchor: float, anchor_ok: int) -> bool:
 
 
 @njit(cache=True)
-def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float,
-             phase: np.ndarray, since: int) -> float:
+def evidence(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int,
+             period: float, phase: np.ndarray, since: int) -> float:
     """How much more the chain's half-beats than its beats carry low-band onsets ``low`` (kick and bass), over
     ``phase[1]`` beats back from the chain's last beat ``last``: along the back links while each steps about one
     period (within a quarter), on at the period from where one does not (the chain moved phase there, and
@@ -71,7 +71,9 @@ def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: in
     d = (E_half - E_chain) / (E_half + E_chain + phase[5] * 2 E_even + floor * beats) in [-1, 1], E_even what each
     would get if the window's low-band onsets were spread evenly over the beat (so a bass line that fills the
     beat is no evidence, a pulse on one phase is). Only frames before n - phase[7] count (their decay is known,
-    ``feed``); 0 without beats."""
+    ``feed``). d is scaled by how much of the music the low band is over the window (its power's share of
+    ``tot``, the whole band's: 0 at phase[9] dB, 1 from phase[10] dB): music whose low band is a small part of it
+    (a quiet intro of pads and melody) gives no evidence. 0 without beats."""
     ring = cs.shape[0]
     n_beats, floor, spread = phase[1], phase[3], phase[5]
     half = max(1, int(round(phase[6] * period)))
@@ -96,30 +98,34 @@ def evidence(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: in
         j = nxt
     if count == 0:
         return 0.0
-    even = 0.0
-    if spread > 0.0:
-        lo, hi = max(int(round(j)) + half + 1, since, n - ring + 1, 0), min(int(round(first)) + half + 1, n_ok)
-        tot = 0.0
-        for k in range(lo, hi):
-            tot += low[k % ring]
-        even = (2 * half + 1) * count * tot / max(hi - lo, 1)
-    return (e_half - e_chain) / (e_half + e_chain + 2.0 * spread * even + floor * count)
+    lo, hi = max(int(round(j)) + half + 1, since, n - ring + 1, 0), min(int(round(first)) + half + 1, n_ok)
+    s_on, p_low, p_all = 0.0, 0.0, 0.0
+    for k in range(lo, hi):
+        s_on += low[k % ring]
+        p_low += loud[k % ring] ** (1.0 / phase[0])
+        p_all += tot[k % ring]
+    even = (2 * half + 1) * count * s_on / max(hi - lo, 1)
+    d = (e_half - e_chain) / (e_half + e_chain + 2.0 * spread * even + floor * count)
+    if phase[10] > phase[9]:
+        share = 10.0 * math.log10(max(p_low, 1e-300) / max(p_all, 1e-300))
+        d *= min(1.0, max(0.0, (share - phase[9]) / (phase[10] - phase[9])))
+    return d
 
 
 @njit(cache=True)
-def offset_now(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int, period: float,
-               ints: np.ndarray, flt: np.ndarray, phase: np.ndarray) -> bool:
+def offset_now(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, last: int,
+               period: float, ints: np.ndarray, flt: np.ndarray, phase: np.ndarray) -> bool:
     """Whether the output beats are the chain's half-beats now: as the last check decided while the chain
     stays on its phase; once the chain has moved to the other phase, whether the evidence for the new
     chain's half-beats is above ``margin`` (the output stays where it was only on that evidence)."""
     if not _moved(last, period, flt[F_ANCHOR], ints[I_ANCHOR_OK]):
         return ints[I_OFFSET] == 1
-    return evidence(low, cs, back, n, last, period, phase, max(ints[I_SINCE], 0)) > phase[2]
+    return evidence(low, loud, tot, cs, back, n, last, period, phase, max(ints[I_SINCE], 0)) > phase[2]
 
 
 @njit(cache=True)
-def phase_step(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, period: float, ints: np.ndarray,
-               flt: np.ndarray, phase: np.ndarray, confirm: int) -> None:
+def phase_step(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int,
+               period: float, ints: np.ndarray, flt: np.ndarray, phase: np.ndarray, confirm: int) -> None:
     """One phase check after a tempo update at absolute frame n.
 
     The output is the chain, or its half-beats once the ``evidence`` for them was above ``margin`` for
@@ -130,10 +136,10 @@ def phase_step(low: np.ndarray, cs: np.ndarray, back: np.ndarray, n: int, period
     if last < 0:
         return
     margin = phase[2]
-    off = offset_now(low, cs, back, n, last, period, ints, flt, phase)
+    off = offset_now(low, loud, tot, cs, back, n, last, period, ints, flt, phase)
     if off != (ints[I_OFFSET] == 1):
         ints[I_CONFIRM] = 0
-    d = evidence(low, cs, back, n, last, period, phase, max(ints[I_SINCE], 0))
+    d = evidence(low, loud, tot, cs, back, n, last, period, phase, max(ints[I_SINCE], 0))
     flt[F_EVIDENCE] = d
     flt[F_ANCHOR] = float(last)
     ints[I_ANCHOR_OK] = 1
@@ -194,9 +200,33 @@ def comb_bank(odf: np.ndarray, n: int, m: int, thr: int, periods: np.ndarray, le
 
 
 @njit(cache=True)
+def grid_coherence(odf: np.ndarray, n: int, m: int, thr: int, anchor: int, step: float) -> float:
+    """How much of the last m frames' onsets (above a moving mean, as ``comb_bank`` takes them) sit on the grid of
+    ``step`` frames through absolute frame ``anchor``: the share within a quarter step of a grid point, rescaled so
+    that 0 is what onsets at random give and 1 all on it (< 0: between the points)."""
+    ring = odf.shape[0]
+    on, tot = 0.0, 0.0
+    for i in range(n - m, n):
+        a, b = max(n - m, i - thr), min(n, i + thr + 1)
+        s = 0.0
+        for j in range(a, b):
+            s += odf[j % ring]
+        v = odf[i % ring] - s / (b - a)
+        if v <= 0.0:
+            continue
+        ph = (i - anchor) / step
+        ph -= math.floor(ph + 0.5)
+        tot += v
+        if abs(ph) <= 0.25:
+            on += v
+    return 2.0 * on / tot - 1.0 if tot > 0.0 else 0.0
+
+
+@njit(cache=True)
 def change_check(odf: np.ndarray, loud: np.ndarray, n: int, m: int, thr: int, periods: np.ndarray,
                  levels: np.ndarray, post: np.ndarray, logprior: np.ndarray, flt: np.ndarray, ints: np.ndarray,
-                 fit_min: float, clarity_min: float, confirm: int, steady: float) -> bool:
+                 fit_min: float, clarity_min: float, confirm: int, steady: float, cs: np.ndarray, span: float,
+                 coherence_max: float) -> bool:
     """Whether the music changed song (a cut or a crossfade to another tempo): the comb of the last m frames
     has a clear pulse (clarity above ``clarity_min``) that the tracked period does not fit (its comb above the
     mean is under ``fit_min`` of the best's) at ``confirm`` checks in a row. Then the tempo starts afresh: the
@@ -232,6 +262,10 @@ def change_check(odf: np.ndarray, loud: np.ndarray, n: int, m: int, thr: int, pe
     clarity = (cmax - cmean) / r0
     flt[F_FIT] = fit
     flt[F_RECENT_CLARITY] = clarity
+    if fit < fit_min and clarity > clarity_min and coherence_max < 1.0:  # still on the tracked sixteenths?
+        last = chain_last(cs, n, flt[0], span)
+        if last >= 0 and grid_coherence(odf, n, m, thr, last, 0.25 * flt[0]) >= coherence_max:
+            fit = 1.0  # a syncopated passage of the same song (its onsets on the tracked grid), no change
     if fit < fit_min and clarity > clarity_min:
         ints[I_CHANGES] += 1
     else:
@@ -328,7 +362,8 @@ def cs_step(k: int, o: float, tau: float, cs: np.ndarray, back: np.ndarray, firs
 
 @njit(cache=True)
 def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, ints: np.ndarray, flt: np.ndarray,
-          odf: np.ndarray, lodf: np.ndarray, loud: np.ndarray, cs: np.ndarray, back: np.ndarray, post: np.ndarray,
+          odf: np.ndarray, lodf: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray, back: np.ndarray,
+          post: np.ndarray,
           periods: np.ndarray,
           levels: np.ndarray, logprior: np.ndarray, every: int, n_acf: int, thr: int, min_tempo: int, alpha: float,
           tight: float, trans_sigma: float, jump: float, gain: float, silence: float, conf_mem: float,
@@ -350,10 +385,12 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
     for i in range(mel.shape[0]):
         k = ints[0]
         o = 0.0
-        p_low = 0.0
+        p_low, p_all = 0.0, 0.0
         for b in range(nb):
+            pw = math.exp(db_to_pow * mel[i, b])
+            p_all += pw
             if low[b]:
-                p_low += math.exp(db_to_pow * mel[i, b])
+                p_low += pw
         level = p_low ** phase[0]  # loudness (Stevens: power^0.3)
         lo_on = 0.0
         if ints[1] == 1:
@@ -369,6 +406,7 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
             prev[b] = mel[i, b]
         flt[5] = level
         loud[k % ring] = level
+        tot[k % ring] = p_all
         ints[1] = 1
         odf[k % ring] = o
         lodf[k % ring] = lo_on
@@ -386,7 +424,7 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
             flt[2] = 0.0
             changed = change[0] > 0 and change_check(odf, loud, k + 1, int(change[0]), thr, periods, short_levels,
                                                      post, logprior, flt, ints, change[1], change[2], int(change[3]),
-                                                     change[4])
+                                                     change[4], cs, phase[4], change[5])
             heard = tempo_update(odf, k + 1, n_acf, thr, periods, levels, logprior, post, trans_sigma, jump, gain,
                                  silence, flt, ints[I_SINCE])
             if changed:  # the new song's chain from its own onsets at its own tempo, the phase check afresh
@@ -397,4 +435,4 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
                 ints[I_CONFIRM] = 0
             flt[1] = conf_mem * flt[1] + (1.0 - conf_mem) * flt[2]
             if heard:
-                phase_step(lodf, cs, back, k + 1, flt[0], ints, flt, phase, confirm)
+                phase_step(lodf, loud, tot, cs, back, k + 1, flt[0], ints, flt, phase, confirm)

@@ -68,6 +68,8 @@ class BeatTrackConfig:
     phase_width: float = 0.125  # half-width (beats) of the window summed at a beat and at a half-beat
     decay_seconds: float = 0.1  # a low-band onset counts as a kick by how far its level falls this long after
     decay_db: float = 9.0  # ... a fall of this many dB (or more) is a kick (weight 1), none a sustained note (0)
+    low_share_db: tuple[float, float] = (-15.0, -6.0)  # the low band's share of the power at which the evidence
+    # counts nothing and fully (kick-and-bass music is within 6 dB; B-Happy's intro of pads is 16-21 dB under)
     phase_floor_db: float = -60.0  # a low-band onset per beat as loud as this level (a quiet room) is no evidence
     change_seconds: float = 4.0  # recent music put against the tracked tempo for a song change (0: no check)
     change_levels: tuple[float, ...] = (1.0, 2.0)  # metrical levels combed on it (4 s hold two periods of 60 BPM)
@@ -75,6 +77,7 @@ class BeatTrackConfig:
     change_clarity: float = 0.1  # ... while the recent music has a clear pulse (noise ~0.02, songs 0.15-0.3)
     change_confirm: int = 3  # ... at this many tempo updates in a row (1.5 s)
     change_steady: float = 0.1  # ... and no second of it under this low-band loudness of its loudest (no break)
+    change_coherence: float = 0.5  # ... and the recent onsets off the tracked sixteenth grid (coherence under this)
     last_span: float = 1.25  # the chain's last beat: the best cumulative score in this many periods before now
 
     def __post_init__(self) -> None:
@@ -104,7 +107,7 @@ class BeatTracker:
         floor = (10.0 ** (cfg.phase_floor_db / 10.0)) ** cfg.low_exponent
         self._phase = np.array([cfg.low_exponent, cfg.phase_beats, cfg.phase_margin, floor, cfg.last_span,
                                 cfg.phase_spread, cfg.phase_width, int(round(cfg.decay_seconds * fps)),
-                                cfg.decay_db])
+                                cfg.decay_db, cfg.low_share_db[0], cfg.low_share_db[1]])
         n_states = int(math.floor(math.log(cfg.max_bpm / cfg.min_bpm) / math.log1p(cfg.state_step))) + 1
         bpm = cfg.min_bpm * (1.0 + cfg.state_step) ** np.arange(n_states)
         self._periods = (60.0 * fps / bpm)[::-1].copy()  # increasing period (frames)
@@ -112,7 +115,7 @@ class BeatTracker:
         self._levels = np.asarray(cfg.levels, np.float64)
         self._short_levels = np.asarray(cfg.change_levels, np.float64)
         self._change = np.array([cfg.change_seconds * fps, cfg.change_fit, cfg.change_clarity, cfg.change_confirm,
-                                 cfg.change_steady])
+                                 cfg.change_steady, cfg.change_coherence])
         self._ring = cfg.ring_seconds * fps
         self._n_acf = int(cfg.acf_seconds * fps)
         self.reset()
@@ -125,6 +128,7 @@ class BeatTracker:
         self._odf = np.zeros(ring)
         self._lodf = np.zeros(ring)
         self._loud = np.zeros(ring)
+        self._tot = np.zeros(ring)
         self._cs = np.zeros(ring)
         self._back = np.full(ring, -1, np.int64)
         self._post = self._logprior.copy()
@@ -132,7 +136,7 @@ class BeatTracker:
     def copy(self) -> BeatTracker:
         new = object.__new__(BeatTracker)
         new.__dict__.update(self.__dict__)
-        for k in ("_prev", "_ints", "_flt", "_odf", "_lodf", "_loud", "_cs", "_back", "_post"):
+        for k in ("_prev", "_ints", "_flt", "_odf", "_lodf", "_loud", "_tot", "_cs", "_back", "_post"):
             setattr(new, k, getattr(self, k).copy())
         return new
 
@@ -189,11 +193,11 @@ class BeatTracker:
             return
         c = self.cfg
         fps = self.rates.mel_fps
-        feed(mel, self._mask, self._low, self._prev, self._ints, self._flt, self._odf, self._lodf, self._loud, self._cs,
-              self._back, self._post, self._periods, self._levels, self._logprior, c.tempo_every, self._n_acf,
-              c.threshold_frames, int(c.min_tempo_s * fps), c.alpha, c.tightness, c.transition_states, c.jump_cost,
-              c.obs_gain, c.silence_db, c.confidence_smoothing, self._phase, c.phase_confirm, self._change,
-              self._short_levels)
+        feed(mel, self._mask, self._low, self._prev, self._ints, self._flt, self._odf, self._lodf, self._loud,
+             self._tot, self._cs, self._back, self._post, self._periods, self._levels, self._logprior, c.tempo_every,
+             self._n_acf, c.threshold_frames, int(c.min_tempo_s * fps), c.alpha, c.tightness, c.transition_states,
+             c.jump_cost, c.obs_gain, c.silence_db, c.confidence_smoothing, self._phase, c.phase_confirm, self._change,
+             self._short_levels)
 
     def beats(self, start: float, end: float) -> np.ndarray:
         """(b,) float64 beat positions in absolute mel frames within [start, end), ascending.
@@ -226,8 +230,8 @@ class BeatTracker:
         return out[(out >= start) & (out < end)]
 
     def _offset(self, last: int) -> bool:
-        return bool(offset_now(self._lodf, self._cs, self._back, self.n_frames, last, self.period, self._ints,
-                               self._flt, self._phase))
+        return bool(offset_now(self._lodf, self._loud, self._tot, self._cs, self._back, self.n_frames, last,
+                               self.period, self._ints, self._flt, self._phase))
 
     @property
     def offbeat_chain(self) -> bool:
