@@ -71,9 +71,9 @@ def evidence(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray,
     d = (E_half - E_chain) / (E_half + E_chain + phase[5] * 2 E_even + floor * beats) in [-1, 1], E_even what each
     would get if the window's low-band onsets were spread evenly over the beat (so a bass line that fills the
     beat is no evidence, a pulse on one phase is). Only frames before n - phase[7] count (their decay is known,
-    ``feed``). d is scaled by how much of the music the low band is over the window (its power's share of
-    ``tot``, the whole band's: 0 at phase[9] dB, 1 from phase[10] dB): music whose low band is a small part of it
-    (a quiet intro of pads and melody) gives no evidence. 0 without beats."""
+    ``feed``). d is scaled by how much of the music the low band is over the window (its power's share, from
+    ``tot``: per frame the low band's power and all bands'; 0 at phase[9] dB, 1 from phase[10] dB): music whose
+    low band is a small part of it (a quiet intro of pads and melody) gives no evidence. 0 without beats."""
     ring = cs.shape[0]
     n_beats, floor, spread = phase[1], phase[3], phase[5]
     half = max(1, int(round(phase[6] * period)))
@@ -102,8 +102,8 @@ def evidence(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarray,
     s_on, p_low, p_all = 0.0, 0.0, 0.0
     for k in range(lo, hi):
         s_on += low[k % ring]
-        p_low += loud[k % ring] ** (1.0 / phase[0])
-        p_all += tot[k % ring]
+        p_low += tot[k % ring, 0]
+        p_all += tot[k % ring, 1]
     even = (2 * half + 1) * count * s_on / max(hi - lo, 1)
     d = (e_half - e_chain) / (e_half + e_chain + 2.0 * spread * even + floor * count)
     if phase[10] > phase[9]:
@@ -367,14 +367,19 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
           periods: np.ndarray,
           levels: np.ndarray, logprior: np.ndarray, every: int, n_acf: int, thr: int, min_tempo: int, alpha: float,
           tight: float, trans_sigma: float, jump: float, gain: float, silence: float, conf_mem: float,
-          phase: np.ndarray, confirm: int, change: np.ndarray, short_levels: np.ndarray) -> None:
+          phase: np.ndarray, confirm: int, change: np.ndarray, short_levels: np.ndarray,
+          young_levels: np.ndarray) -> None:
     """Frame-by-frame update (so any split of the frames gives the same state bit for bit).
 
     ints: [frames fed, have previous frame, anchor taken, phase confirmations, output on half-beats];
     flt: [period, confidence, last raw confidence, anchor, phase evidence, last low-band loudness];
-    phase: [low_exponent, phase_beats, phase_margin, loudness floor, last_span];
-    change: [recent frames (0: no song-change check), fit_min, clarity_min, confirm, steady];
-    short_levels: the metrical levels combed on the recent music."""
+    phase: [low_exponent, phase_beats, phase_margin, loudness floor, last_span, phase_spread, phase_width,
+    decay frames, decay_db, low-band share (dB) of no evidence, of full evidence];
+    change: [recent frames (0: no song-change check), fit_min, clarity_min, confirm, steady, coherence_max,
+    young frames]; short_levels: the metrical levels combed on the recent music; young_levels: those of the tempo
+    while fewer than the young frames are heard since the start or the last change.
+    lodf holds each frame's low-band loudness onset, weighted by its decay once ``phase[7]`` frames later are in;
+    tot each frame's low-band and all-band power."""
     ring = odf.shape[0]
     nb = mel.shape[1]
     n_mask = 0
@@ -406,7 +411,8 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
             prev[b] = mel[i, b]
         flt[5] = level
         loud[k % ring] = level
-        tot[k % ring] = p_all
+        tot[k % ring, 0] = p_low
+        tot[k % ring, 1] = p_all
         ints[1] = 1
         odf[k % ring] = o
         lodf[k % ring] = lo_on
@@ -425,8 +431,9 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
             changed = change[0] > 0 and change_check(odf, loud, k + 1, int(change[0]), thr, periods, short_levels,
                                                      post, logprior, flt, ints, change[1], change[2], int(change[3]),
                                                      change[4], cs, phase[4], change[5])
-            heard = tempo_update(odf, k + 1, n_acf, thr, periods, levels, logprior, post, trans_sigma, jump, gain,
-                                 silence, flt, ints[I_SINCE])
+            young = k + 1 - max(ints[I_SINCE], 0) < change[6]  # little heard since the start or a change
+            heard = tempo_update(odf, k + 1, n_acf, thr, periods, young_levels if young else levels, logprior, post,
+                                 trans_sigma, jump, gain, silence, flt, ints[I_SINCE])
             if changed:  # the new song's chain from its own onsets at its own tempo, the phase check afresh
                 for v in range(ints[I_SINCE], k + 1):
                     cs_step(v, odf[v % ring], flt[0], cs, back, ints[I_SINCE], alpha, tight)

@@ -78,6 +78,8 @@ class BeatTrackConfig:
     change_confirm: int = 3  # ... at this many tempo updates in a row (1.5 s)
     change_steady: float = 0.1  # ... and no second of it under this low-band loudness of its loudest (no break)
     change_coherence: float = 0.5  # ... and the recent onsets off the tracked sixteenth grid (coherence under this)
+    young_seconds: float = 8.0  # while less than this is heard since the start or a song change, the tempo's comb
+    young_levels: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)  # ... has the eighth and sixteenth levels too
     last_span: float = 1.25  # the chain's last beat: the best cumulative score in this many periods before now
 
     def __post_init__(self) -> None:
@@ -114,8 +116,9 @@ class BeatTracker:
         self._logprior = -0.5 * (np.log2(60.0 * fps / self._periods / cfg.prior_bpm) / cfg.prior_octaves) ** 2
         self._levels = np.asarray(cfg.levels, np.float64)
         self._short_levels = np.asarray(cfg.change_levels, np.float64)
+        self._young_levels = np.asarray(cfg.young_levels, np.float64)
         self._change = np.array([cfg.change_seconds * fps, cfg.change_fit, cfg.change_clarity, cfg.change_confirm,
-                                 cfg.change_steady, cfg.change_coherence])
+                                 cfg.change_steady, cfg.change_coherence, cfg.young_seconds * fps])
         self._ring = cfg.ring_seconds * fps
         self._n_acf = int(cfg.acf_seconds * fps)
         self.reset()
@@ -128,7 +131,7 @@ class BeatTracker:
         self._odf = np.zeros(ring)
         self._lodf = np.zeros(ring)
         self._loud = np.zeros(ring)
-        self._tot = np.zeros(ring)
+        self._tot = np.zeros((ring, 2))  # per frame: the low band's power, all bands' power
         self._cs = np.zeros(ring)
         self._back = np.full(ring, -1, np.int64)
         self._post = self._logprior.copy()
@@ -197,7 +200,7 @@ class BeatTracker:
              self._tot, self._cs, self._back, self._post, self._periods, self._levels, self._logprior, c.tempo_every,
              self._n_acf, c.threshold_frames, int(c.min_tempo_s * fps), c.alpha, c.tightness, c.transition_states,
              c.jump_cost, c.obs_gain, c.silence_db, c.confidence_smoothing, self._phase, c.phase_confirm, self._change,
-             self._short_levels)
+             self._short_levels, self._young_levels)
 
     def beats(self, start: float, end: float) -> np.ndarray:
         """(b,) float64 beat positions in absolute mel frames within [start, end), ascending.
