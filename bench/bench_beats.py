@@ -1,23 +1,32 @@
-"""Streamed music beats per shared song, against the charts or a stated reference, with their off-beat share;
-the synthetic trap; a DJ's song change (cut, 4-s crossfade); the tracker's cost per hop (JSON lines).
+"""Streamed music beats per shared song, against the charts or stated references, with their off-beat share;
+the synthetic trap and trance; a DJ's song change (cut, 4-s crossfade); the tracker's cost per hop (JSON lines).
 
     .venv/bin/python bench/bench_beats.py --baseline 1e9504b            # every shared song, before and after
-    .venv/bin/python bench/bench_beats.py --dwm --baseline 1e9504b      # and the 37 Dance with Melody songs
+    .venv/bin/python bench/bench_beats.py --dwm --baseline 1e9504b REV  # and the 37 Dance with Melody songs
     .venv/bin/python bench/bench_beats.py --songs charted --no-change   # the two charted songs only
 
 The beats are the stream's own: ``engine.choreography.live.dance_live`` (the server's hops -> LiveDancer -> the
 engine, no sockets; the node for second t taken ``--lead-s`` before it is due, as the server does), each
 node's ``music_beats`` (what sets a pose's ``music_beat`` flag) put at their music time, at latency 0 and full.
-``--baseline REV`` runs the same streams a second time with ``engine/music/beattrack.py`` as it was at git
-revision REV (loaded beside the current one and put in MusicTracker's place): before and after in one run.
+``--baseline REV [REV ...]`` runs the same streams again with the beat tracker (``engine/music/beattrack.py``
+and, where the revision has it, ``engine/music/beatcore.py``) as it was at each git revision, loaded beside the
+current one and put in MusicTracker's place: before and after in one run. Every row is printed as it is done.
 
 References. The charted songs (../shared/data/README.md): B-Happy 134 BPM from 0.000 s, The Second Comeback
-116.052 BPM from 8.283 s, beat i at first + i * 60 / bpm. Every other song has no ground truth: its reference is
-librosa's offline tracker over the whole file (``librosa.beat.beat_track(y=...)``, defaults), whose known limit
-is its phase (on the charted songs it scores F 0.28 on B-Happy, most of its beats on the off-beat, and 0.997 on
-The Second Comeback); the row also gives the agreement with the library's own beats (``music_beats``: librosa on
-the project's onset envelope, F 0.25 / 0.39 on the charts). So on those songs a low F or a high off-beat share
-can be the reference's error as well as the tracker's: read them with both references.
+116.052 BPM from 8.283 s, beat i at first + i * 60 / bpm. Every other song has no ground truth; each row gives:
+
+- ``f``: against librosa's offline tracker over the whole file (``librosa.beat.beat_track(y=...)``, defaults),
+  whose known limit is its phase (F 0.28 on B-Happy, most of its beats on the off-beat; 0.997 on The Second
+  Comeback) and, as a dynamic programme, local jumps to the off-beat and back;
+- ``f_vs_straight_grid``: against the constant-tempo grid that most of librosa's beats lie on (``straight_grid``;
+  its row in ``beats_reference`` gives its tempo and the share of librosa's beats on it): librosa's majority phase
+  without its local jumps, meaningful for music at a fixed tempo (sequenced electronic music), not for a band
+  that drifts;
+- ``f_vs_<first baseline>``: agreement with the 'before' tracker, in the same run;
+- ``f_vs_library_music_beats``: the library's own beats (librosa on the project's onset envelope).
+
+So on those songs a low F or a high off-beat share can be the reference's error as well as the tracker's: a change
+that disagrees with all of them is flagged, one that disagrees with librosa alone is read with the others.
 
 Score: beats from 70 ms before the reference's first beat to the end are matched one to one with reference beats
 within 70 ms; F = 2PR / (P + R), the best of the reference's level and half of it (either phase), so an off-beat
@@ -25,13 +34,15 @@ counts as wrong. ``off_share``: the share of beats nearer the half-beat than the
 the reference's beat interval that holds them).
 
 Trap: kick on the beat, a louder hi-hat on the off-beat (tests/engine/music/test_beatphase.py's ``trap``), 40 s
-at 100, 120, 128 BPM, through dance_live at latency 0. Song change: 40 s of one charted song (from 30 s in) then
-the other (from 30 s in), cut or crossfaded over 4 s centred on the change c, both directions; F at latency 0 on
-the new song's grid over [c + 4, c + 24]; and the pop check: the largest per-frame joint displacement of the
-dance (m, 20 fps) over [c - 2, c + 6] against its largest and its 99th percentile elsewhere.
+at 100, 120, 128 BPM, through dance_live at latency 0. Trance (the test's ``trance``): the kick with its click on
+the beat, a sustained saw bass (up to twice the kick) and the hi-hat on the off-beat. Song change: 40 s of one
+charted song (from 30 s in) then the other (from 30 s in), cut or crossfaded over 4 s centred on the change c,
+both directions; F at latency 0 on the new song's grid over [c + 4, c + 24]; and the pop check: the largest
+per-frame joint displacement of the dance (m, 20 fps) over [c - 2, c + 6] against its largest and its 99th
+percentile elsewhere.
 
-Cost: one hop of beat tracking (60 frames fed and one window's cue, latency 0) over the same hops of B-Happy,
-the median for the tracker now, the baseline's (with --baseline) and librosa's per-node estimate, with ratios.
+Cost (the first line): one hop of beat tracking (60 frames fed and one window's cue, latency 0) over the same
+hops of B-Happy, the median for the tracker now, each baseline's and librosa's per-node estimate, with ratios.
 """
 
 from __future__ import annotations
@@ -62,6 +73,8 @@ GRIDS = {  # file: (bpm, first beat s)
     "Juan_Linietsky_-_The_Second_Comeback.ogg": (116.052, 8.283),
 }
 TOL = 0.07
+SHORT = {"librosa beat_track(y)": "librosa", "librosa straight grid": "straight_grid",
+         "library music_beats": "library_music_beats"}
 
 
 def grid(bpm: float, first: float, duration: float) -> np.ndarray:
@@ -115,21 +128,69 @@ def streamed_beats(nodes: list) -> np.ndarray:
 
 
 def load_baseline(rev: str):  # noqa: ANN201 (a module)
-    """engine/music/beattrack.py as it was at git revision ``rev``, as module engine.music.beattrack_baseline."""
+    """engine/music/beattrack.py as it was at git revision ``rev`` (with its engine/music/beatcore.py, where that
+    revision has one), as module engine.music.beattrack_<rev>: loaded beside the current one."""
     import importlib.util
+    import re
     import subprocess
     import tempfile
 
-    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:engine/music/beattrack.py"], check=True,
-                         capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp(prefix="beattrack_baseline_")) / "beattrack_baseline.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("engine.music.beattrack_baseline", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    def show(path: str) -> str | None:
+        r = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], capture_output=True, text=True)
+        return r.stdout if r.returncode == 0 else None
+
+    tag = re.sub(r"\W", "_", rev)
+    folder = Path(tempfile.mkdtemp(prefix=f"beattrack_{tag}_"))
+
+    def load(name: str, src: str):  # noqa: ANN202
+        path = folder / f"{name}_{tag}.py"
+        path.write_text(src)
+        spec = importlib.util.spec_from_file_location(f"engine.music.{name}_{tag}", path)
+        assert spec is not None and spec.loader is not None
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+        return mod
+
+    src = show("engine/music/beattrack.py")
+    if src is None:
+        raise SystemExit(f"no engine/music/beattrack.py at {rev}")
+    core = show("engine/music/beatcore.py")
+    if core is not None:
+        load("beatcore", core)
+        src = src.replace("from .beatcore import", f"from .beatcore_{tag} import")
+    return load("beattrack", src)
+
+
+def straight_grid(beats: np.ndarray, duration: float, tol: float = TOL) -> tuple[np.ndarray, float, float]:
+    """The constant-tempo grid most of ``beats`` fall on: the tempo within 2 % of the median interval's (0.005
+    BPM steps) and the phase (1/96 beat) with the most beats within ``tol``, refined by least squares on those.
+    Returns (grid s, bpm, share of the beats on it). A second reference for music at a fixed tempo: it keeps
+    librosa's phase where most of its beats are, but not its local jumps to the off-beat and back."""
+    b = np.sort(np.asarray(beats, np.float64))
+    if b.size < 8:
+        return b, float("nan"), float("nan")
+    bpm0 = 60.0 / float(np.median(np.diff(b)))
+    cand = (np.arange(96) + 0.5) / 96
+    best = (-1, bpm0, 0.0)
+    for bpm in np.arange(bpm0 * 0.98, bpm0 * 1.02, 0.005):
+        period = 60.0 / bpm
+        ph = (b / period) % 1.0
+        d = np.abs((ph[None, :] - cand[:, None] + 0.5) % 1.0 - 0.5) * period
+        cnt = (d <= tol).sum(axis=1)
+        k = int(np.argmax(cnt))
+        if cnt[k] > best[0]:
+            best = (int(cnt[k]), float(bpm), float(cand[k]))
+    period = 60.0 / best[1]
+    a = best[2] * period
+    on = np.ones(b.size, bool)
+    for _ in range(5):
+        idx = np.round((b - a) / period)
+        on = np.abs(b - a - idx * period) <= tol
+        period, a = np.polyfit(idx[on], b[on], 1)
+    a %= period
+    g = a + period * np.arange(int(duration / period) + 2)
+    return g[(g >= b[0] - period / 2) & (g < duration)], 60.0 / float(period), float(on.mean())
 
 
 class use_tracker:  # noqa: N801 (a context manager)
@@ -175,6 +236,39 @@ def trap(seconds: float, bpm: float, hat_gain: float = 2.0, seed: int = 0) -> tu
     return y.astype(np.float32), times
 
 
+def trance(seconds: float, bpm: float, bass_gain: float = 2.0, note: float = 0.4, hat_gain: float = 2.0,
+           seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The test's trance: a kick (150 -> 50 Hz with a 1-4 kHz click) on every beat; on every off-beat a sustained saw
+    bass (55 Hz, low-passed at 250 Hz, ``note`` beats long, ``bass_gain`` x the kick) and a hi-hat. Returns (audio
+    float32, beat times s)."""
+    from scipy.signal import butter, sosfilt
+
+    sr = RATES.sample_rate
+    rng = np.random.default_rng(seed)
+    n = int(seconds * sr)
+    y = rng.normal(0, 0.003, n)
+    tk = np.arange(int(0.25 * sr)) / sr
+    kick = np.sin(2 * np.pi * np.cumsum(50 + 100 * np.exp(-tk / 0.03)) / sr) * np.exp(-tk / 0.12)
+    click = sosfilt(butter(2, [1000, 4000], "bandpass", fs=sr, output="sos"), rng.normal(0, 1, tk.size))
+    kick = kick + 0.3 * click * np.exp(-tk / 0.004) / np.abs(click * np.exp(-tk / 0.004)).max()
+    hp = butter(4, 4000, "highpass", fs=sr, output="sos")
+    beat = 60.0 / bpm
+    tb = np.arange(int(note * beat * sr)) / sr
+    env = np.minimum(1, tb / 0.005) * np.minimum(1, (tb[-1] - tb) / 0.01)
+    bass = sosfilt(butter(4, 250, "lowpass", fs=sr, output="sos"), (2 * ((55.0 * tb) % 1.0) - 1) * env)
+    bass /= np.abs(bass).max()
+    th = np.arange(int(0.06 * sr)) / sr
+    times = np.arange(0.5, seconds - 0.3, beat)
+    for t in times:
+        i = int(t * sr)
+        y[i: i + kick.size] += (0.4 * kick)[: n - i]
+        j = int((t + beat / 2) * sr)
+        hat = sosfilt(hp, rng.normal(0, 1, th.size)) * np.exp(-th / 0.015)
+        y[j: j + th.size] += (hat / np.abs(hat).max() * 0.4 * hat_gain)[: max(0, n - j)]
+        y[j: j + bass.size] += (0.4 * bass_gain * bass)[: max(0, n - j)]
+    return y.astype(np.float32), times
+
+
 def splice(ya: np.ndarray, yb: np.ndarray, grid_b: tuple[float, float], fade: float, a0: float = 30.0,
            b0: float = 30.0, before: float = 40.0, after: float = 30.0) -> tuple[np.ndarray, float, np.ndarray]:
     """``before`` s of A from a0, then B from b0; the change c = ``before`` (a crossfade of ``fade`` s centred
@@ -193,15 +287,16 @@ def splice(ya: np.ndarray, yb: np.ndarray, grid_b: tuple[float, float], fade: fl
     return out.astype(np.float32), before, g[(g >= 0) & (g < out.size / sr)]
 
 
-def hop_cost(mel: np.ndarray, hops: int, baseline=None) -> dict[str, float]:  # noqa: ANN001
-    """Per-hop beat tracking cost (ms): the tracker (and the baseline's) against librosa per node, same hops."""
+def hop_cost(mel: np.ndarray, hops: int, baselines: list | None = None) -> dict[str, float]:
+    """Per-hop beat tracking cost (ms): the tracker (and each baseline's, (label, module)) against librosa per node,
+    the same hops, interleaved."""
     fps = RATES.mel_fps
     hops = min(hops, mel.shape[0] // fps - 5)
     wins = MelWindows(RATES)
     trackers = {"tracker": MusicTracker(RATES)}
-    if baseline is not None:
-        with use_tracker(baseline):
-            trackers["baseline"] = MusicTracker(RATES)
+    for label, mod in baselines or []:
+        with use_tracker(mod):
+            trackers[label] = MusicTracker(RATES)
     times: dict[str, list[float]] = {k: [] for k in [*trackers, "librosa"]}
     for t in range(hops):
         wins.extend(mel[t * fps:(t + 1) * fps])
@@ -221,9 +316,9 @@ def hop_cost(mel: np.ndarray, hops: int, baseline=None) -> dict[str, float]:  # 
            "tracker_ms_max": round(float(np.max(times["tracker"])) * 1e3, 3),
            "librosa_per_node_ms_p50": round(med["librosa"], 3),
            "librosa_over_tracker": round(med["librosa"] / med["tracker"], 1), "hops": hops}
-    if baseline is not None:
-        out["baseline_ms_p50"] = round(med["baseline"], 4)
-        out["tracker_over_baseline"] = round(med["tracker"] / med["baseline"], 2)
+    for label, _ in baselines or []:
+        out[f"{label}_ms_p50"] = round(med[label], 4)
+        out[f"tracker_over_{label}"] = round(med["tracker"] / med[label], 2)
     return out
 
 
@@ -260,7 +355,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the engine takes each node this long before it is due (the server's lead_s, 0.3 s)")
     ap.add_argument("--library", default=None)
     ap.add_argument("--models", default=None)
-    ap.add_argument("--baseline", default=None, help="git revision whose beattrack.py is the 'before'")
+    ap.add_argument("--baseline", nargs="*", default=[],
+                    help="git revisions whose beat tracker runs beside the current one (the first: the 'before')")
+    ap.add_argument("--match", default=None, help="only the songs whose file or folder name holds this")
     ap.add_argument("--no-change", action="store_true", help="skip the song-change rows")
     ap.add_argument("--no-trap", action="store_true", help="skip the trap rows")
     ap.add_argument("--cost-hops", type=int, default=120, help="hops timed for the cost line (0: none)")
@@ -273,41 +370,49 @@ def main(argv: list[str] | None = None) -> int:
     rates = loaded.library.rates
     sr = rates.sample_rate
     logmel = LogMel(rates)
-    baseline = load_baseline(args.baseline) if args.baseline else None
-    variants = [("after", None)] + ([("before", baseline)] if baseline is not None else [])
+    baselines = [(rev, load_baseline(rev)) for rev in args.baseline]
+    variants = [*baselines, ("after", None)]
+    if args.cost_hops > 0:
+        mel = logmel.offline(load_audio(MUSIC / "Ace_of_Beat_-_B-Happy.ogg", sr))
+        print(json.dumps({"bench": "beats_hop_cost", "song": "Ace_of_Beat_-_B-Happy.ogg",
+                          **hop_cost(mel, args.cost_hops, baselines)}), flush=True)
 
     def stream(audio: np.ndarray, lat: float, mod) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
         with use_tracker(mod):
             world, nodes = dance_live(loaded.engine(EngineConfig(k=args.k)), audio, lat, rates, lead_s=args.lead_s)
         return world, streamed_beats(nodes)
 
-    mels = {}
     for path in shared_songs(args.songs, args.dwm):
         name = song_name(path)
+        if args.match and args.match not in name:
+            continue
         audio = load_audio(path, sr)
         dur = audio.shape[0] / sr
         mel = logmel.offline(audio)
-        mels[name] = mel
         _, frames = librosa.beat.beat_track(y=audio, sr=sr)
         lib_y = librosa.frames_to_time(frames, sr=sr)
         lib_proj = music_beats(onset_strength(mel, rates), rates)[1]
-        if name in GRIDS:
-            refs = {"chart": grid(*GRIDS[name], dur)}
-            refs["librosa beat_track(y)"], refs["library music_beats"] = lib_y, lib_proj
-        else:
-            refs = {"librosa beat_track(y)": lib_y, "library music_beats": lib_proj}
+        straight, bpm, share = straight_grid(lib_y, dur)
+        refs = {"chart": grid(*GRIDS[name], dur)} if name in GRIDS else {}
+        refs.update({"librosa beat_track(y)": lib_y, "librosa straight grid": straight,
+                     "library music_beats": lib_proj})
         main_ref = next(iter(refs))
         for lbl, ref in list(refs.items())[1:]:
+            extra = {"grid_bpm": round(bpm, 3), "librosa_share_on_it": round(share, 3)} if "straight" in lbl else {}
             print(json.dumps({"bench": "beats_reference", "song": name, "reference": lbl, "against": main_ref,
-                              **score(ref, refs[main_ref], dur)}), flush=True)
+                              **score(ref, refs[main_ref], dur), **extra}), flush=True)
         for lat in args.latencies:
+            beats: dict[str, np.ndarray] = {}
             for variant, mod in variants:
                 t0 = time.monotonic()
                 _, est = stream(audio, lat, mod)
+                beats[variant] = est
                 row = {"bench": "beats", "song": name, "tracker": variant, "latency_s": lat, "reference": main_ref,
                        **score(est, refs[main_ref], dur)}
-                if main_ref != "library music_beats":
-                    row["f_vs_library_music_beats"] = score(est, lib_proj, dur)["f"]
+                for lbl, ref in list(refs.items())[1:]:
+                    row["f_vs_" + SHORT[lbl]] = score(est, ref, dur)["f"]
+                if baselines and variant != baselines[0][0]:  # agreement with the 'before' tracker
+                    row[f"f_vs_{baselines[0][0]}"] = score(est, beats[baselines[0][0]], dur)["f"]
                 row["seconds"] = round(time.monotonic() - t0, 1)
                 print(json.dumps(row), flush=True)
     if not args.no_trap:
@@ -317,6 +422,12 @@ def main(argv: list[str] | None = None) -> int:
                 _, est = stream(y, 0.0, mod)
                 print(json.dumps({"bench": "beats_trap", "bpm": bpm, "tracker": variant, "latency_s": 0.0,
                                   **score(est, times, 40.0)}), flush=True)
+        for bpm, gain, note in ((120.0, 2.0, 0.4), (138.0, 2.0, 0.4), (120.0, 1.0, 0.4), (128.0, 2.0, 0.25)):
+            y, times = trance(40.0, bpm, gain, note)
+            for variant, mod in variants:
+                _, est = stream(y, 0.0, mod)
+                print(json.dumps({"bench": "beats_trance", "bpm": bpm, "bass_gain": gain, "bass_note_beats": note,
+                                  "tracker": variant, "latency_s": 0.0, **score(est, times, 40.0)}), flush=True)
     if not args.no_change:
         names = list(GRIDS)
         songs = {n: load_audio(MUSIC / n, sr) for n in names}
@@ -347,12 +458,6 @@ def main(argv: list[str] | None = None) -> int:
                                   "k": args.dance_k, "motion_beats": int(mb.size),
                                   "rms_over_random_phase": round(rms / (period / np.sqrt(12.0)), 3),
                                   "f_vs_grid": score(mb, grid(bpm, first, dur), dur)["f"]}), flush=True)
-    if args.cost_hops > 0:
-        mel = mels.get("Ace_of_Beat_-_B-Happy.ogg")
-        if mel is None:
-            mel = logmel.offline(load_audio(MUSIC / "Ace_of_Beat_-_B-Happy.ogg", sr))
-        print(json.dumps({"bench": "beats_hop_cost", "song": "Ace_of_Beat_-_B-Happy.ogg",
-                          **hop_cost(mel, args.cost_hops, baseline)}), flush=True)
     return 0
 
 
