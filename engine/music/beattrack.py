@@ -10,7 +10,7 @@ import numpy as np
 from ..config import RATES, Rates
 from ..errors import ConfigError
 from ..models.warper import beat_curve
-from .beatcore import F_EVIDENCE, chain_last, feed, offset_now
+from .beatcore import F_EVIDENCE, I_SINCE, chain_last, feed, offset_now
 
 __all__ = ["BeatCue", "BeatTrackConfig", "BeatTracker", "window_beats", "window_cue"]
 
@@ -241,6 +241,12 @@ class BeatTracker:
         """Whether the output beats are the cumulative score's half-beats (the phase check moved them)."""
         n = self.n_frames
         return n > 0 and self._offset(int(chain_last(self._cs, n, self.period, self.cfg.last_span)))
+
+    @property
+    def last_change(self) -> int | None:
+        """The absolute mel frame from which the last song change's music was taken (None: no change yet)."""
+        k = int(self._ints[I_SINCE])
+        return k if k > 0 else None
 
     @property
     def phase_evidence(self) -> float:
