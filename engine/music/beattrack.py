@@ -32,11 +32,17 @@ class BeatTrackConfig:
       v in [k - 2 P, k - P / 2] with a log-Gaussian weight of the lag (``tightness``), and its back links;
       the beats heard are the back-traced chain from the best score of the last period, the beats not
       yet heard continue that chain at the tempo's period;
-    - beat or off-beat (``engine.music.beatphase``): after every tempo update the chain of the last
-      ``phase_beats`` beats is put against its half-beats on the low-band energy onsets (the summed mel
-      power below ``low_max_hz``: kick and bass, where hi-hats have nothing); the output beats move to the
-      half-beats, or back, only when that phase has the evidence by ``phase_margin`` for ``phase_confirm``
-      updates in a row.
+    - beat or off-beat (``engine.music.beatcore.phase_step``, docs/beats.md): after every tempo update the chain
+      of the last ``phase_beats`` beats is put against its half-beats on the low-band loudness onsets (the summed
+      mel power below ``low_max_hz``: kick and bass, where hi-hats have nothing), each weighted by how fast its
+      level falls (``decay_seconds``, ``decay_db``: a kick decays, a sustained bass note does not), summed over
+      ``phase_width`` beats either side and put against what a line spread evenly over the beat would give
+      (``phase_spread``), scaled by the low band's share of the music (``low_share_db``); the output beats move
+      to the half-beats, or back, only when that phase has the evidence by ``phase_margin`` for
+      ``phase_confirm`` updates in a row;
+    - song change: a clear recent pulse the tracked tempo does not fit, whose onsets have left the tracked
+      sixteenth grid (``change_coherence``), restarts the tempo; for ``young_seconds`` after it (and after the
+      start) the tempo comb also has the eighth and the sixteenth (``young_levels``).
     """
 
     min_bpm: float = 60.0
