@@ -5,7 +5,7 @@ the synthetic trap and trance; a DJ's song change (cut, 4-s crossfade); the trac
     .venv/bin/python bench/bench_beats.py --dwm --baseline 1e9504b REV  # and the 37 Dance with Melody songs
     .venv/bin/python bench/bench_beats.py --songs charted --no-change   # the two charted songs only
 
-The beats are the stream's own: ``engine.choreography.live.dance_live`` (the server's hops -> LiveDancer -> the
+The beats are the stream's own: ``engine.choreography.session.dance_live`` (the server's hops -> LiveDancer -> the
 engine, no sockets; the node for second t taken ``--lead-s`` before it is due, as the server does), each
 node's ``music_beats`` (what sets a pose's ``music_beat`` flag) put at their music time, at latency 0 and full.
 ``--baseline REV [REV ...]`` runs the same streams again with the beat tracker (``engine/music/beattrack.py``
@@ -58,8 +58,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from engine.choreography.dance import dance_offline  # noqa: E402
-from engine.choreography.live import dance_live  # noqa: E402
+from engine.choreography.live import LiveDancer  # noqa: E402
+from engine.choreography.session import dance_audio, dance_live  # noqa: E402
 from engine.config import FULL_LATENCY_S, RATES, EngineConfig  # noqa: E402
 from engine.music.features import LogMel, music_beats, onset_strength  # noqa: E402
 from engine.music.streaming import MelWindows, MusicTracker, beat_period_frames  # noqa: E402
@@ -379,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def stream(audio: np.ndarray, lat: float, mod) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
         with use_tracker(mod):
-            world, nodes = dance_live(loaded.engine(EngineConfig(k=args.k)), audio, lat, rates, lead_s=args.lead_s)
+            world, nodes = dance_live(LiveDancer(loaded.engine(EngineConfig(k=args.k)), lat, rates, lead_s=args.lead_s),
+                                      audio)
         return world, streamed_beats(nodes)
 
     for path in shared_songs(args.songs, args.dwm):
@@ -444,11 +445,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.dance_seconds > 0:
         for name, (bpm, first) in GRIDS.items():
             n = int(args.dance_seconds * rates.mel_fps)
-            mel = logmel.offline(load_audio(MUSIC / name, sr))[:n]
-            dur = mel.shape[0] / rates.mel_fps
+            audio = load_audio(MUSIC / name, sr)[: n * rates.mel_hop]
+            dur = audio.shape[0] / sr
             period = 60.0 / bpm
             for target in ("tm", "fused", "tracker"):
-                res = dance_offline(loaded.engine(EngineConfig(k=args.dance_k, tempo_target=target)), mel, dur)
+                chor = loaded.engine(EngineConfig(k=args.dance_k, tempo_target=target))
+                res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, rates, keep_nodes=True), audio)
                 mb = res.motion_beats_s()
                 mb = mb[mb >= first]
                 g = grid(bpm, first, dur + period)

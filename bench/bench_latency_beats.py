@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_latency_beats.py                         # the two shared songs
     .venv/bin/python bench/bench_latency_beats.py --pairs ../shared/data/dance-with-melody --models DIR
 
-Runs the server's own hop path (stream.live.engine_thread.dance_live: hops -> LiveDancer -> Choreographer, no
+Runs the server's own hop path (engine.choreography.session.dance_live: hops -> LiveDancer -> Choreographer, no
 sockets) on held-out music at --latency 0, 1, 2 and full, and reports motion2audio, audio2motion and
 the Beat Align Score per latency (means over the pieces), with the ratio of motion2audio to full.
 With --pairs, the held-out performances of the models' split are danced too and their real dances
@@ -23,7 +23,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from engine.choreography.live import dance_live  # noqa: E402
+from engine.choreography.live import LiveDancer  # noqa: E402
+from engine.choreography.session import dance_live  # noqa: E402
 from engine.config import FULL_LATENCY_S  # noqa: E402
 from engine.evaluation.dance_eval import Piece, beat_scores  # noqa: E402
 from engine.music.features import LogMel, music_beats, onset_strength  # noqa: E402
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         for name, audio, beats in music:
             chor = loaded.engine(engine_config(args))
-            world, _ = dance_live(chor, audio, lat)
+            world, _ = dance_live(LiveDancer(chor, lat), audio)
             pieces.append(Piece(name, world, beats, np.zeros(0, np.int64)))
         rows[lat] = beats_row(pieces, fps, lib.beat_config)
         rows[lat]["seconds"] = round(time.monotonic() - t0, 1)
