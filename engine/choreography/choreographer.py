@@ -13,6 +13,7 @@ from ..config import RATES, VARIANTS, EngineConfig, Rates
 from ..models.bundle import ModelBundle
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
+from .blend import bone_inertialization, topological
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
@@ -185,6 +186,8 @@ class Choreographer:
         self._mid = self.rates.window_frames // 2 + np.arange(w, dtype=np.float64)
         self._inertia = inertial_weights(fps, int(round(self.cfg.inertia_s * fps)))  # (h0, h1) of a switch
         self._idle_move = inertial_weights(fps, int(round(self.idle_cfg.move_seconds * fps)))  # stretch to stretch
+        self._parents = tuple(self.models.skeleton.parents)  # the joints' tree: switches turn bones (blend.py)
+        self._order = topological(self._parents)
         ix = self.index
         keep = ~np.isin([ix.names[p] for p in ix.music_ref_perf], list(self.cfg.style_ref_exclude)) \
             if ix.music_ref_perf.size else np.zeros(0, bool)
@@ -484,11 +487,11 @@ class Choreographer:
         vel = vel @ rot.T
         height = src_root[:, 1].copy()
         if prev is not None and not cont:
-            # inertialization: the new motion plus an offset that starts where the old motion would go
-            # next (its last frame plus its last step) and decays to zero, with its rate, over inertia_s
+            # inertialization: the new motion turned, bone by bone, to start where the old motion would go next
+            # (its last frame plus its last step), the turn decaying to none, with its rate, over inertia_s
+            # (engine.choreography.blend: no bone stretches, so the rig's pose is the blended one)
             h0, h1 = self._inertia if inertia is None else inertia
-            local = local + inertial_offset(prev.last_local + prev.local_vel - local[0],
-                                            prev.local_vel - (local[1] - local[0]), h0, h1)
+            local = bone_inertialization(local, prev.last_local, prev.local_vel, self._parents, h0, h1, self._order)
             height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
                                               np.array(prev.height_vel - (height[1] - height[0])), h0, h1)
             vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])

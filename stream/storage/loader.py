@@ -62,7 +62,8 @@ class Loaded:
 
 
 def load_all(library: str | Path | None = None, models: str | Path | None = None, inference_threads: int = 1,
-             report: Report | None = None, build_threads: int | None = None, read: Library | None = None) -> Loaded:
+             report: Report | None = None, build_threads: int | None = None, read: Library | None = None,
+             with_listener: bool = True) -> Loaded:
     """Load and cross-check; raises LibraryFormatError / CheckpointError with the file named.
 
     ``report`` hears each step (the clip-index cache, built once per library and models, with progress);
@@ -81,7 +82,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     say("loading the library and models", f"{lp.name}, {mp.name}", None)
     lib = read if read is not None else load_library(lp)
     bundle = load_models(mp)
-    listener = load_listener(mp)
+    listener = load_listener(mp) if with_listener else None
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     if build_threads is not None:
         torch.set_num_threads(build_threads)

@@ -1,0 +1,105 @@
+"""Inertialization on the skeleton: a switch's offset carried by the bones' directions, so no bone stretches.
+
+Offsetting every joint's position by its own decaying offset (position inertialization) moves the joints
+of one limb by different amounts: for the third of a second the offset lasts, the limb's bones are longer
+or shorter than the rig's, and putting that pose on the rig (the rotations the stream sends) swings the
+hand or the foot by up to a third of a metre in one frame. Here the offset is a rotation of each bone
+(from the parent joint to the child): at the switch each bone points where the old motion's bone would
+point next, and that rotation decays to none, with its rate, over the blend; the pose is rebuilt from the
+root outwards with the new motion's own bone lengths, so every frame is a pose the rig can take.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def _rotvec_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 3) the rotation vector (axis * angle) turning directions ``a`` onto ``b`` (..., 3) the short way
+    (zero for a zero-length or opposite-degenerate pair)."""
+    na = np.linalg.norm(a, axis=-1, keepdims=True)
+    nb = np.linalg.norm(b, axis=-1, keepdims=True)
+    ua = np.divide(a, na, out=np.zeros_like(a), where=na > 1e-9)
+    ub = np.divide(b, nb, out=np.zeros_like(b), where=nb > 1e-9)
+    axis = np.cross(ua, ub)
+    s = np.linalg.norm(axis, axis=-1, keepdims=True)
+    c = np.sum(ua * ub, axis=-1, keepdims=True)
+    angle = np.arctan2(s, c)
+    return np.divide(axis, s, out=np.zeros_like(axis), where=s > 1e-12) * angle
+
+
+def _rotate(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Vectors ``v`` (..., 3) rotated by rotation vectors ``r`` (..., 3) (Rodrigues)."""
+    angle = np.linalg.norm(r, axis=-1, keepdims=True)
+    k = np.divide(r, angle, out=np.zeros_like(r), where=angle > 1e-12)
+    c, s = np.cos(angle), np.sin(angle)
+    return v * c + np.cross(k, v) * s + k * np.sum(k * v, axis=-1, keepdims=True) * (1.0 - c)
+
+
+def _bones(pose: np.ndarray, parents: Sequence[int]) -> np.ndarray:
+    """(..., J, 3) each joint's vector from its parent (the root's: zero)."""
+    p = np.asarray([max(q, 0) for q in parents])
+    b = pose - pose[..., p, :]
+    b[..., [j for j, q in enumerate(parents) if q < 0], :] = 0.0
+    return b
+
+
+def _rebuild(bones: np.ndarray, parents: Sequence[int], root: np.ndarray, order: Sequence[int]) -> np.ndarray:
+    """Joints from bone vectors (..., J, 3), the root joint at ``root`` (..., 3), parents before children."""
+    out = np.empty_like(bones)
+    for j in order:
+        q = parents[j]
+        out[..., j, :] = root if q < 0 else out[..., q, :] + bones[..., j, :]
+    return out
+
+
+def topological(parents: Sequence[int]) -> list[int]:
+    """Joint indices with every parent before its children."""
+    order: list[int] = []
+    placed: set[int] = set()
+    while len(order) < len(parents):
+        for j, q in enumerate(parents):
+            if j not in placed and (q < 0 or q in placed):
+                order.append(j)
+                placed.add(j)
+    return order
+
+
+def bone_inertialization(new: np.ndarray, last: np.ndarray, last_vel: np.ndarray, parents: Sequence[int],
+                         h0: np.ndarray, h1: np.ndarray, order: Sequence[int] | None = None) -> np.ndarray:
+    """(n, J, 3) root-relative joints: the new motion ``new`` (n, J, 3) joined to the old one, whose last frame
+    was ``last`` (J, 3) moving at ``last_vel`` (J, 3) per frame, by bone rotations that decay with the Hermite
+    weights (h0, h1) of engine.choreography.choreographer.inertial_weights.
+
+    At frame 0 each bone points where the old motion's would next (``last + last_vel``) and turns at the old
+    motion's rate; the offset rotation (per bone: its angle and its rate, clamped per component so it never
+    grows or overshoots, as inertial_offset does) decays to none at the end of the blend. The root joint stays
+    where the new motion has it; each bone's length starts at the old motion's last (its extrapolation would
+    stretch a bone that turns fast) and goes over to the new
+    motion's with the same weights (on a rig of fixed bones nothing changes). Frames past the blend are ``new``
+    exactly."""
+    n = new.shape[0]
+    b = int(np.count_nonzero(h0))
+    if b == 0 or n == 0:
+        return new.copy()
+    order = topological(parents) if order is None else order
+    bn = _bones(new, parents)  # (n, J, 3)
+    target = _bones(last + last_vel, parents)  # where the old bones would point next
+    before = _bones(last, parents)
+    r0 = _rotvec_between(bn[0], target)  # (J, 3) offset at the switch
+    w_old = _rotvec_between(before, target)  # the old bones' rotation per frame
+    w_new = _rotvec_between(bn[0], bn[1]) if n > 1 else np.zeros_like(r0)
+    rate = (w_old - w_new) * b
+    rate = np.where(r0 > 0, np.clip(rate, -3 * r0, 0.0), np.clip(rate, 0.0, -3 * r0))
+    off = h0[:, None, None] * r0[None] + h1[:, None, None] * (rate / b)[None]  # (n, J, 3)
+    k = min(b, n)
+    turned = _rotate(bn[:k], off[:k])
+    length = np.linalg.norm(bn[:k], axis=-1, keepdims=True)
+    want = length + h0[:k, None, None] * (np.linalg.norm(before, axis=-1, keepdims=True)[None] - length[:1])
+    turned = turned * np.divide(want, length, out=np.ones_like(length), where=length > 1e-9)
+    out = new.copy()
+    root = [j for j, q in enumerate(parents) if q < 0][0]
+    out[:k] = _rebuild(turned, parents, new[:k, root], order)
+    return out
