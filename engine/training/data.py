@@ -97,19 +97,33 @@ def yaw_rotate(x: np.ndarray, angle: float) -> np.ndarray:
 
 
 class WindowSampler:
-    """Random windows (any frame offset) from a set of performances with music (``with_music``) or from all
-    of them (their mel is then zeros for the motion-only ones; only motion-only stages use those), seeded."""
+    """Random windows from a set of performances with music (``with_music``) or from all of them (their mel is
+    then zeros for the motion-only ones; only motion-only stages use those), seeded. A window never holds a
+    frame the performance's cleaning marked as impossible motion (``CleanReport.bad_mask``: the library leaves
+    those clips out, so training does not learn them either); ``frames``: the longest window asked for."""
 
-    def __init__(self, lib: Library, perf_idx: list[int], norm: Norm, with_music: bool = True) -> None:
+    def __init__(self, lib: Library, perf_idx: list[int], norm: Norm, with_music: bool = True,
+                 frames: int | None = None) -> None:
         self.lib = lib
         self.norm = norm
-        self.perfs = [p for p in perf_idx if lib.mel[p] is not None or not with_music]
-        if not self.perfs:
-            self.perfs = [p for p in perf_idx]
+        perfs = [p for p in perf_idx if lib.mel[p] is not None or not with_music] or list(perf_idx)
+        self.frames = frames or lib.rates.clip_frames
+        self._starts: dict[int, np.ndarray] = {}  # per performance: the window starts that hold no bad frame
+        for p in perfs:
+            t = lib.joints[p].shape[0]
+            report = lib.cleaning.get(lib.names[p])
+            bad = report.bad_mask(t) if report is not None else np.zeros(t, bool)
+            cum = np.concatenate([[0], np.cumsum(bad)])
+            n = t - self.frames + 1
+            ok = np.flatnonzero(cum[self.frames: self.frames + n] - cum[:n] == 0) if n > 0 else np.zeros(0, np.int64)
+            if ok.size:
+                self._starts[p] = ok
+        self.perfs = [p for p in perfs if p in self._starts] or perfs
         genres = sorted({lib.genres[p] or "" for p in self.perfs})
         self.genre_ids = {g: i for i, g in enumerate(genres)}
         self.last_genres: list[int] = []
-        lengths = np.array([lib.joints[p].shape[0] for p in self.perfs], dtype=np.float64)
+        lengths = np.array([self._starts[p].shape[0] if p in self._starts else lib.joints[p].shape[0]
+                            for p in self.perfs], dtype=np.float64)
         self.weights = lengths / lengths.sum()
         self.mpf = lib.rates.mel_per_motion
 
@@ -134,7 +148,13 @@ class WindowSampler:
         for _ in range(batch):
             p = self.perfs[int(rng.choice(len(self.perfs), p=self.weights))]
             t = self.lib.joints[p].shape[0]
-            s = int(rng.integers(0, t - frames + 1))
+            ok = self._starts.get(p)
+            if ok is not None and frames <= self.frames:
+                # a start whose window of ``frames`` (no longer than the sampler's) holds no bad frame
+                s = int(ok[int(rng.integers(0, ok.shape[0]))]) + int(rng.integers(0, self.frames - frames + 1))
+                s = min(s, t - frames)
+            else:
+                s = int(rng.integers(0, t - frames + 1))
             j = self.lib.joints[p][s : s + frames]
             root = self.lib.root[p][s : s + frames]
             if augment:
