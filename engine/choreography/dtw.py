@@ -114,9 +114,9 @@ def _matvec(a: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _fit(pos: np.ndarray, smoother: np.ndarray, n_d: int, raw: np.ndarray, rate: np.ndarray) -> None:
+def _fit(pos: np.ndarray, smoother: np.ndarray, n_d: int, raw: np.ndarray, rate: np.ndarray, top_rate: float) -> None:
     """Replace the path ``pos`` (N,) by its smoothed map (``smoother`` @ pos), rate bounded to
-    [MIN_RATE, MAX_RATE], shifted to keep its mean and then into [0, n_d - 1]. raw, rate: (N,) scratch."""
+    [MIN_RATE, top_rate], shifted to keep its mean and then into [0, n_d - 1]. raw, rate: (N,) scratch."""
     n_q = pos.shape[0]
     for i in range(n_q):
         raw[i] = pos[i]
@@ -126,7 +126,7 @@ def _fit(pos: np.ndarray, smoother: np.ndarray, n_d: int, raw: np.ndarray, rate:
         mean_fit += pos[i]
     for i in range(n_q - 1):
         r = pos[i + 1] - pos[i]
-        rate[i] = min(max(r, MIN_RATE), MAX_RATE)
+        rate[i] = min(max(r, MIN_RATE), top_rate)
     pos[0] = 0.0
     for i in range(n_q - 1):
         pos[i + 1] = pos[i] + rate[i]
@@ -149,7 +149,7 @@ def _fit(pos: np.ndarray, smoother: np.ndarray, n_d: int, raw: np.ndarray, rate:
 
 @numba.njit(cache=True, nogil=True)
 def _batch(q: np.ndarray, d: np.ndarray, mul: np.ndarray, add: np.ndarray, smoother: np.ndarray,
-           cost: np.ndarray, start: np.ndarray, end: np.ndarray, pos: np.ndarray) -> None:
+           cost: np.ndarray, start: np.ndarray, end: np.ndarray, pos: np.ndarray, max_rate: np.ndarray) -> None:
     n_q, n_d = q.shape[0], d.shape[1]
     acc = np.empty((3, n_d))
     step = np.zeros((n_q, n_d), np.int8)
@@ -162,7 +162,7 @@ def _batch(q: np.ndarray, d: np.ndarray, mul: np.ndarray, add: np.ndarray, smoot
         start[k] = s
         end[k] = e
         if fit:
-            _fit(pos[k], smoother, n_d, raw, rate)
+            _fit(pos[k], smoother, n_d, raw, rate, min(MAX_RATE, max(MIN_RATE, max_rate[k])))
 
 
 def density_peaks(x: np.ndarray) -> np.ndarray:
@@ -207,12 +207,15 @@ def smoother_matrix(query: np.ndarray, smooth: float, peak_weight: float = 1.0, 
 def subsequence_dtw_batch(
     query: np.ndarray, sources: np.ndarray, step_penalty: float = 0.0, equal_frames: bool = False,
     smooth: float = 0.0, peak_weight: float = 1.0, steady: float = 0.0, taper: float = 0.0,
+    max_rate: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Align one query against K sources with cost |query[n] - source[m]|.
 
     query: (N,) target tempo-density (e.g. 80 samples); sources: (K, M) with M >= N / 2 (e.g. 160).
     step_penalty, equal_frames: the step weights (module docstring); smooth, steady, peak_weight, taper:
-    the time-map fit (smooth = steady = 0: positions are the DTW path itself).
+    the time-map fit (smooth = steady = 0: positions are the DTW path itself); max_rate: (K,) each source's
+    highest rate for the fitted map (within [MIN_RATE, MAX_RATE]; None: MAX_RATE for all), so a fast passage is
+    not played faster than a dancer moves.
     Returns (cost (K,), start (K,) int, end (K,) int, positions (K, N) float64): cost, start and end are
     the DTW path's (its accumulated cost and first and last source frame); positions[k, n] is the
     source frame played at query frame n: the path (fractional where a (2, 1) step skipped a row)
@@ -231,12 +234,16 @@ def subsequence_dtw_batch(
     start = np.empty(k, np.int64)
     end = np.empty(k, np.int64)
     pos = np.empty((k, q.shape[0]))
+    top = np.full(k, MAX_RATE) if max_rate is None else np.ascontiguousarray(max_rate, dtype=np.float64)
+    if top.shape != (k,):
+        raise ValueError(f"max_rate must be (K,) = ({k},), got {top.shape}")
     if k:
-        _batch(q, d, mul, add, np.ascontiguousarray(fit), cost, start, end, pos)
+        _batch(q, d, mul, add, np.ascontiguousarray(fit), cost, start, end, pos, top)
     return cost, start, end, pos
 
 
-def warp_batch(query: np.ndarray, sources: np.ndarray, cfg: EngineConfig) -> tuple[np.ndarray, ...]:
-    """``subsequence_dtw_batch`` with the engine's warp settings (``cfg.warp_*``)."""
+def warp_batch(query: np.ndarray, sources: np.ndarray, cfg: EngineConfig, max_rate: np.ndarray | None = None
+               ) -> tuple[np.ndarray, ...]:
+    """``subsequence_dtw_batch`` with the engine's warp settings (``cfg.warp_*``) and each source's highest rate."""
     return subsequence_dtw_batch(query, sources, cfg.warp_step_penalty, cfg.warp_equal_frames, cfg.warp_smooth,
-                                 cfg.warp_peak_weight, cfg.warp_steady, cfg.warp_taper)
+                                 cfg.warp_peak_weight, cfg.warp_steady, cfg.warp_taper, max_rate)

@@ -342,3 +342,22 @@ def test_config_rejects_negative_strengths(field: str) -> None:
         EngineConfig(**{field: -1.0})  # type: ignore[arg-type]
     with pytest.raises(ConfigError):
         EngineConfig(warp_peak_weight=0.0)
+
+
+def test_each_source_keeps_its_own_highest_rate() -> None:
+    """``max_rate``: a source whose passage is fast is never played faster than its bound; the others keep 2x."""
+    from engine.choreography.dtw import MAX_RATE, subsequence_dtw_batch
+
+    n = 80
+    q = np.sin(np.linspace(0, 16 * np.pi, n)) ** 2  # beats every 5 frames
+    src = np.sin(np.linspace(0, 16 * np.pi, 160)) ** 2  # the same beats every 10 frames: best played at 2x
+    sources = np.stack([src, src, src])
+    _, _, _, free = subsequence_dtw_batch(q, sources, 0.2, True, 3000.0, 1.0, 3.0, 10.0)
+    assert np.diff(free, axis=1).max() > 1.5  # unbounded, the fit speeds them up
+    bound = np.array([1.0, 1.3, MAX_RATE])
+    _, _, _, pos = subsequence_dtw_batch(q, sources, 0.2, True, 3000.0, 1.0, 3.0, 10.0, max_rate=bound)
+    rates = np.diff(pos, axis=1)
+    assert (rates.max(axis=1) <= bound + 1e-9).all()
+    np.testing.assert_array_equal(pos[2], free[2])
+    with pytest.raises(ValueError, match="max_rate"):
+        subsequence_dtw_batch(q, sources, max_rate=np.ones(2))
