@@ -13,11 +13,22 @@ import numpy as np
 from ..config import RATES, Rates
 from ..errors import InputError
 from ..motion.canonical import CANONICAL_SKELETON, is_canonical, retarget_world
-from ..motion.cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_motion, floor_curve
+from ..motion.cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_motion, floor_curve, spans_of, too_fast
 from ..motion.retarget import has_rig
 from ..motion.skeleton import Skeleton
 from ..music.features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
 from .idle import DEFAULT_IDLE, IdleConfig, find_idle_spans
+from .styles import BALLROOM, family_of
+
+FAMILY_CLEAN = {BALLROOM: dataclasses.replace(DEFAULT_CLEAN, distal_speed_max=10.0)}
+"""Cleaning limits per style family (engine.motion.cleaning's notes: ballroom's limbs move slower than
+street dance's); a family not listed (street, or none) keeps DEFAULT_CLEAN."""
+
+
+def clean_config_for(genre: str | None, source: str = "") -> CleanConfig:
+    """The cleaning limits of a performance of ``genre`` from ``source`` (FAMILY_CLEAN by its family)."""
+    fam = family_of(genre, source)
+    return FAMILY_CLEAN.get(fam, DEFAULT_CLEAN) if fam is not None else DEFAULT_CLEAN
 
 log = logging.getLogger(__name__)
 
@@ -177,12 +188,14 @@ def clip_starts(n_frames: int, rates: Rates = RATES) -> np.ndarray:
     return np.arange(0, last + 1, rates.clip_stride_seconds, dtype=np.int64)
 
 
-def clean_performance(perf: Performance, rates: Rates = RATES, cfg: CleanConfig = DEFAULT_CLEAN,
+def clean_performance(perf: Performance, rates: Rates = RATES, cfg: CleanConfig | None = None,
                       canonical: bool = True) -> Performance:
     """The performance on one floor (y = 0) with its short glitches repaired (engine.motion.cleaning), then,
     when its skeleton has the humanoid's joints and ``canonical``, retargeted onto the canonical rig
     (:func:`to_canonical`); a copy whose ``cleaning`` reports what was done and which frames are impossible
-    motion left as recorded. Every importer ends with this."""
+    motion left as recorded. ``cfg``: the limits (None: its family's, ``clean_config_for``). Every importer
+    ends with this."""
+    cfg = cfg or clean_config_for(perf.genre, perf.source)
     joints, root, report = clean_motion(perf.joints, perf.root, rates.motion_fps, cfg, perf.skeleton.parents)
     log.info("%s: floor %+.3f m (%+.3f..%+.3f), %d frames repaired, %d frames of impossible motion",
              perf.name, report.floor_offset_m, report.floor_min_m, report.floor_max_m, report.frames_repaired,
@@ -208,7 +221,14 @@ def to_canonical(perf: Performance, rates: Rates = RATES, cfg: CleanConfig = DEF
     joints = out - out[:, pelvis][:, None, :]
     report = perf.cleaning
     if report is not None:
-        report = dataclasses.replace(report, floor_offset_m=report.floor_offset_m + float(floor.mean()))
+        # the canonical limbs are not the dancer's: frames now faster than the family's limits are impossible too
+        fast = too_fast(root[:, None, :] + joints, rates.motion_fps, cfg, CANONICAL_SKELETON.parents)
+        before = report.bad_mask(perf.n_frames)
+        report = dataclasses.replace(report, floor_offset_m=report.floor_offset_m + float(floor.mean()),
+                                     bad_spans=spans_of(before | fast))
+        if (fast & ~before).any():
+            log.info("%s: %d more frames of impossible motion on the canonical rig", perf.name,
+                     int((fast & ~before).sum()))
     log.info("%s: retargeted onto the canonical rig (floor moved %+.3f m)", perf.name, float(floor.mean()))
     return dataclasses.replace(perf, skeleton=CANONICAL_SKELETON, joints=joints, root=root, cleaning=report)
 

@@ -20,6 +20,13 @@ Dance with Melody has: DANCE_T_5 (the only tango) has 287 over-fast frames at 20
 through the take, its limbs moving whole (0.7 m per frame kicks, the root at 4.5 m/s), and DANCE_C_4
 and DANCE_R_8 one arm or foot swing each just over the limit.
 
+**Per family** (``CleanConfig`` per style family, chosen by the library build): ballroom dance whips its
+limbs less than street dance does. In the Dance with Melody recordings on the canonical rig, the distal
+joints' 99.999th percentile speed is 10.1 m/s without the one tango, whose kicks pass 10 m/s in 0.6 % of
+its frames (up to 15.5 m/s); AIST++'s is 14.7 m/s. So ballroom's ``distal_speed_max`` is 10 m/s, street's
+14 m/s, and a retargeted performance is checked again on the canonical rig (``too_fast``: its limbs are
+not the dancer's, so a limit met on the recording may be passed on the rig).
+
 **Floor.** Recordings put the floor at different heights (the lowest joint's 5th percentile
 ranges -0.08..+0.08 m between Dance with Melody performances) and it drifts within one (DANCE_W_31's
 feet rise 0.5 m over its 65 s). The floor is taken from foot contacts: the lowest joint of each frame
@@ -212,6 +219,29 @@ def repair_glitches(joints: np.ndarray, root: np.ndarray, fps: float, cfg: Clean
     return world - root2[:, None, :], root2, fixed, bad
 
 
+def too_fast(world: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN,
+             parents: Sequence[int] | None = None) -> np.ndarray:
+    """(T,) bool: the frames at either end of a step where some joint moves faster than its limit
+    (``distal_speed_max`` for joints DISTAL_DEPTH or more bones from the root, else ``joint_speed_max``),
+    nothing repaired: the check a retargeted motion gets again (its limbs are not the recorded ones)."""
+    w = np.asarray(world, np.float64)
+    out = np.zeros(w.shape[0], bool)
+    if w.shape[0] < 2:
+        return out
+    depth = joint_depths(parents) if parents is not None else np.zeros(w.shape[1], np.int64)
+    limit = np.where(depth >= DISTAL_DEPTH, cfg.distal_speed_max, cfg.joint_speed_max) / fps
+    over = (np.linalg.norm(np.diff(w, axis=0), axis=-1) > limit[None]).any(axis=1)
+    out[:-1] |= over
+    out[1:] |= over
+    return out
+
+
+def spans_of(mask: np.ndarray) -> tuple[tuple[int, int], ...]:
+    """[start, end) runs of the True frames of ``mask`` (T,)."""
+    idx = np.flatnonzero(mask)
+    return tuple((a, b + 1) for a, b in _runs(idx, 1)) if idx.size else ()
+
+
 def floor_curve(world: np.ndarray, fps: float, cfg: CleanConfig = DEFAULT_CLEAN,
                 exclude: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The floor height under every frame from foot contacts (see the module notes).
@@ -265,8 +295,7 @@ def clean_motion(joints: np.ndarray, root: np.ndarray, fps: float, cfg: CleanCon
     floor, contact = floor_curve(j + r[:, None, :], fps, cfg, exclude=bad)
     r = r.copy()
     r[:, 1] -= floor
-    idx = np.flatnonzero(bad)
-    spans = tuple((a, b + 1) for a, b in _runs(idx, 1)) if idx.size else ()
+    spans = spans_of(bad)
     report = CleanReport(floor_offset_m=float(floor.mean()) if floor.size else 0.0,
                          floor_min_m=float(floor.min()) if floor.size else 0.0,
                          floor_max_m=float(floor.max()) if floor.size else 0.0,

@@ -170,3 +170,23 @@ def test_report_round_trip_and_config_checks() -> None:
         CleanConfig(joint_speed_max=0.0)
     with pytest.raises(InputError):
         CleanConfig(max_repair_s=-1.0)
+
+
+def test_limits_per_family_and_the_check_on_the_rig() -> None:
+    """A wrist at 12 m/s is a street move and an impossible ballroom one; too_fast finds the frames."""
+    from engine.choreography.library import clean_config_for
+    from engine.motion.canonical import CANONICAL_SKELETON
+    from engine.motion.cleaning import DEFAULT_CLEAN, too_fast
+
+    ballroom, street = clean_config_for("tango", "dance-with-melody"), clean_config_for("krump", "aist++")
+    assert ballroom.distal_speed_max == 10.0 and street == DEFAULT_CLEAN
+    assert clean_config_for(None, "bvh") == DEFAULT_CLEAN
+    fps = 20
+    w = np.zeros((40, CANONICAL_SKELETON.n_joints, 3))
+    wrist = CANONICAL_SKELETON.index("left_wrist")
+    w[20:, wrist, 0] = 12.0 / fps  # one step of 12 m/s between frames 19 and 20
+    parents = CANONICAL_SKELETON.parents
+    assert np.flatnonzero(too_fast(w, fps, ballroom, parents)).tolist() == [19, 20]
+    assert not too_fast(w, fps, street, parents).any()
+    w[30:, CANONICAL_SKELETON.root, 2] = 9.0 / fps  # the root (and everything with it) at 9 m/s: impossible for both
+    assert too_fast(w, fps, street, parents)[[29, 30]].all()
