@@ -6,8 +6,8 @@
 
 Starts a private nats-server with JetStream on a free port (unless --broker), one engine (`choreograph serve
 --replay SONG --loop --broker URL`) and --relays `choreograph relay` processes, all on loopback, and reports:
-- hop: the added latency of the broker hop, engine publish (the pose's ``sent``) to relay send (the relay's
-  offer to its viewers, GET /healthz ``broker_hop_ms``), p50/p99, with one viewer per relay; and the same
+- hop: the added latency of the broker latency, engine publish (the pose's ``sent``) to relay send (the relay's
+  offer to its viewers, GET /healthz ``broker_latency_ms``), p50/p99, with one viewer per relay; and the same
   viewer's end-to-end lateness through a relay next to a viewer of the engine itself;
 - fanout: --viewers viewers at --fps spread over the relays, from one load-generator process per relay
   (a minimal WebSocket client: one read, one header parse and one 8-byte float per frame): share of frames
@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
                             "--max-viewers", str(args.viewers + 100)], f"relay {i}", "Ctrl-C stops.")
                       for i in range(args.relays)]
             procs += relays
-            log(f"engine and {len(relays)} relay(s) up; broker hop for {args.hop_seconds:g} s")
+            log(f"engine and {len(relays)} relay(s) up; broker latency for {args.hop_seconds:g} s")
 
             async def hop() -> tuple[list[float], list[list[float]]]:
                 direct = asyncio.create_task(one_viewer(f"{eng.base()}/poses?fps={args.fps}", args.hop_seconds))
@@ -364,8 +364,8 @@ def main(argv: list[str] | None = None) -> int:
                 return await direct, [await v for v in via]
 
             direct, via = asyncio.run(hop())
-            hops = [r.health()["broker_hop_ms"] for r in relays]
-            emit(bench="broker_hop", what="engine publish (pose.sent) -> relay send, loopback, 1 viewer per relay",
+            hops = [r.health()["broker_latency_ms"] for r in relays]
+            emit(bench="broker_latency", what="engine publish (pose.sent) -> relay send, loopback, 1 viewer per relay",
                  fps=args.fps, relays=[{"p50_ms": h["p50_ms"], "p99_ms": h["p99_ms"]} for h in hops],
                  viewer_direct=pcts(direct), viewer_via_relay=pcts([x for v in via for x in v]), **env)
 

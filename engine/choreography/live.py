@@ -1,6 +1,6 @@
 """The live core, sans I/O: hops -> streaming mel -> one Choreographer step per second, at a set latency.
 
-No clock, thread or socket here: the server's engine thread (``stream``) calls ``LiveDancer.begin`` and
+No clock, thread or socket here: the server's worker thread (``stream.live``) calls ``LiveDancer.begin`` and
 ``LiveDancer.hop`` and times them; ``engine.choreography.session`` runs the same hops on an array."""
 
 from __future__ import annotations
@@ -334,7 +334,7 @@ def warm_up(chor: Choreographer, rates: Rates = RATES, seconds: int = 6, rig: Ri
     """Run the whole per-hop path once on synthetic audio (JIT, first inference, tempo estimate), dancing at
     latency 0 and idling at full latency (the listener hearing it, when given).
 
-    The server runs it in the engine thread before it accepts connections (and times it)."""
+    The server runs it on the room's worker before it accepts connections (and times it)."""
     rng = np.random.default_rng(0)
     n = rates.hop_samples
     clicks = np.zeros(seconds * n, np.float32)

@@ -6,7 +6,7 @@ end ``lead_s`` before a node falls due), the room's `LiveDancer` for the stream 
 `Timeline` of the chosen nodes. It answers pure questions: which hops a block of samples completes, which
 frames at a frame rate are due once the music is at a position, what frame ``i`` holds, and the stream's
 status. No clock, thread or socket: the server's driver (``stream.live``) runs ``begin``/``dance``/``recover``
-on its engine thread and everything else on its event loop, waits on its clocks and hands the frames to
+on its worker thread and everything else on its event loop, waits on its clocks and hands the frames to
 its sinks; ``choreograph dance`` runs the same session over an array (``dance_audio``).
 """
 

@@ -83,7 +83,7 @@ class Relay:
         self.static = StaticFiles(self.cfg.web_root)
         self.state = "starting"
         self.started_at = time.monotonic()
-        self.hop_ms: deque[float] = deque(maxlen=8192)  # engine publish -> relay offer, recent frames
+        self.broker_latency_ms: deque[float] = deque(maxlen=8192)  # engine publish -> relay offer, recent frames
         self.broker_reconnects = 0
         self.engine_restarts = 0  # engine instances that replaced another on a feed
         self.skipped = 0  # poses skipped because the relay fell behind the broker (all feeds)
@@ -301,7 +301,7 @@ class Relay:
         if kind == "pose":
             sent = pose_sent(data)
             if sent is not None:
-                self.hop_ms.append((time.time() - sent) * 1000.0)
+                self.broker_latency_ms.append((time.time() - sent) * 1000.0)
             sub = feed.sub
             if sub is not None and sub.pending_msgs > self.cfg.behind_frames:  # this relay fell behind: skip to
                 feed.skipped += 1  # the newest, as a slow subscriber's queue does (they see a seq gap)
@@ -365,8 +365,8 @@ class Relay:
     def n_subscribers(self) -> int:
         return sum(len(f.group.subs) for f in self.feeds.values())
 
-    def hop_percentiles(self) -> dict[str, float | None]:
-        return percentiles_ms(self.hop_ms, digits=3)
+    def broker_latency_percentiles(self) -> dict[str, float | None]:
+        return percentiles_ms(self.broker_latency_ms, digits=3)
 
     def health(self) -> dict[str, Any]:
         nc = self.nc
@@ -380,7 +380,8 @@ class Relay:
                 "subscribers_closed_stalled": self.stats.closed_stalled, "viewers_total": self.stats.subscribers_total,
                 "engine_restarts": self.engine_restarts, "frames_skipped_behind": self.skipped,
                 "refused": dict(self.admission.refused),
-                "broker_hop_ms": self.hop_percentiles(), "uptime_s": round(time.monotonic() - self.started_at, 3)}
+                "broker_latency_ms": self.broker_latency_percentiles(),
+                "uptime_s": round(time.monotonic() - self.started_at, 3)}
 
     def metrics_text(self) -> str:
         return relay_text(self.health())

@@ -38,14 +38,14 @@ class MusicClock:
     """Where the music is now, in music seconds, from when its samples arrived (sample counts, not wall time).
 
     Each arrival anchors the clock at (music position of the newest sample, clock time). Between arrivals
-    the position runs on with the clock, but at most ``lead_s`` past the newest sample while the source
+    the position runs on with the clock, but at most ``ahead_s`` past the newest sample while the source
     is live, so frames stop when the audio stops; after ``end`` it runs on freely (the last frames play
     out). The position never goes backwards.
     """
 
-    def __init__(self, clock: Clock, lead_s: float = 1.25) -> None:
+    def __init__(self, clock: Clock, ahead_s: float = 1.25) -> None:
         self.clock = clock
-        self.lead_s = lead_s
+        self.ahead_s = ahead_s
         now = clock.now()
         self._anchor_pos = 0.0
         self._anchor_at = now
@@ -77,7 +77,7 @@ class MusicClock:
         now = self.clock.now() if now is None else now
         p = self._anchor_pos + max(0.0, now - self._anchor_at)
         if self._live:
-            p = min(p, self._anchor_pos + self.lead_s)
+            p = min(p, self._anchor_pos + self.ahead_s)
         return max(p, self._floor)
 
     async def wait_until(self, music_pos: float) -> None:
@@ -87,7 +87,7 @@ class MusicClock:
             if self.position(now) >= music_pos:
                 return
             timeout: float | None = None
-            if not self._live or music_pos <= self._anchor_pos + self.lead_s:
+            if not self._live or music_pos <= self._anchor_pos + self.ahead_s:
                 timeout = self.clock.to_real(self._anchor_at + (music_pos - self._anchor_pos) - now)
             ev = self._changed
             try:

@@ -1,4 +1,4 @@
-"""The driver of a room's live sessions: blocks in, hops to the engine thread, frames paced on the music clock to
+"""The driver of a room's live sessions: blocks in, hops to the worker, frames paced on the music clock to
 each frame sink (one per frame rate). The session itself (engine.choreography.session) is pure; this module waits."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from engine.motion.retarget import Rig
 from engine.wire import Message, Pose, Status
 
 from .clock import Clock, MusicClock
-from .engine_thread import EngineThread, timed
+from .worker import Worker, timed
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +115,7 @@ class Pipeline:
     """The sink every source feeds (``begin``, ``feed``, ``end``) and the engine task that drives the dance.
 
     Sources await ``feed``: the hop queue is bounded, so a source that outruns the engine waits. The
-    engine thread owns the Choreographer (the dancer's state); this event loop only moves hops, nodes and
+    worker thread owns the Choreographer (the dancer's state); this event loop only moves hops, nodes and
     frames. ``sinks``: one FrameSink per frame rate; the frame counter ``seq`` of each rate is counted here
     (from the pipeline's start).
 
@@ -123,14 +123,14 @@ class Pipeline:
     t + latency - lead), so a hop's compute time never stalls the frames (0: at the moment it is due).
     """
 
-    def __init__(self, chor: Choreographer, engine: EngineThread, clock: Clock, latency_s: float,
+    def __init__(self, chor: Choreographer, worker: Worker, clock: Clock, latency_s: float,
                  sinks: dict[int, FrameSink], rates: Rates = RATES, hop_queue: int = 8, rig: Rig | None = None,
                  lead_s: float = 0.0, listener: ListenerModel | None = None, mode: str | None = None) -> None:
         self.rates = rates
         self.clock = clock
         self.latency_s = latency_s
         self.lead_s = lead_s
-        self.engine = engine
+        self.worker = worker
         self.dancer = LiveDancer(chor, latency_s, rates, rig=rig, lead_s=lead_s, listener=listener, mode=mode)
         self.seconds_heard: dict[str, int] = {}  # nodes streamed per thing heard (music, speech, quiet)
         self.seconds_danced = 0  # nodes streamed that danced (the rest idled)
@@ -142,7 +142,7 @@ class Pipeline:
         self.streams_started = 0
         self.predicted_frames = 0
         self.samples_repaired = 0  # NaN/Inf or overloaded input samples replaced, over every stream
-        self.hop_cpu_ms: deque[float] = deque(maxlen=2048)  # the engine thread's CPU time per hop (recent)
+        self.hop_cpu_ms: deque[float] = deque(maxlen=2048)  # the worker's CPU time per hop (recent)
         self._task: asyncio.Task[None] | None = None
         self._finishers: set[asyncio.Task[None]] = set()
         self._streams: dict[int, LiveStream] = {}
@@ -217,7 +217,7 @@ class Pipeline:
                 if isinstance(job, tuple):  # held nodes stand in for the hop's seconds: no pacer waits forever
                     s, hop = job
                     try:
-                        res, wall_s, _ = await self.engine.run(timed, s.session.recover, hop)
+                        res, wall_s, _ = await self.worker.run(timed, s.session.recover, hop)
                         self._take(s, res, wall_s)
                     except Exception:
                         log.exception("could not hold the pose for the failed hop")
@@ -231,7 +231,7 @@ class Pipeline:
             s = job.stream
             self.playing = s
             self.status(s, "started", 0.0)
-            self._take(s, *await self.engine.run(timed, s.session.begin))
+            self._take(s, *await self.worker.run(timed, s.session.begin))
             s.pacers = [asyncio.get_running_loop().create_task(self._pace(s, fps, sink), name=f"pacer-{s.id}-{fps}")
                         for fps, sink in self.sinks.items()]
         elif isinstance(job, _End):
@@ -240,10 +240,10 @@ class Pipeline:
             task.add_done_callback(self._finishers.discard)
         else:
             s, hop = job
-            self._take(s, *await self.engine.run(timed, s.session.dance, hop))
+            self._take(s, *await self.worker.run(timed, s.session.dance, hop))
 
     def _take(self, s: LiveStream, res: HopResult, wall_s: float, cpu_s: float | None = None) -> None:
-        self.engine.record(wall_s)
+        self.worker.record(wall_s)
         if cpu_s is not None:
             self.hop_cpu_ms.append(cpu_s * 1000.0)
         for node in res.nodes:

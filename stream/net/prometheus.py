@@ -97,8 +97,8 @@ def relay_text(h: dict[str, Any]) -> str:
                      [("", 1 if h["broker"]["connected"] else 0)])
     lines += _metric("choreograph_relay_viewers", "gauge", "Connected viewers.",
                      [(f'{{room="{f["room"]}",fps="{f["fps"]}"}}', f["viewers"]) for f in h["feeds"]])
-    lines += _quantiles("choreograph_relay_broker_hop_seconds", "Engine publish to relay offer (recent frames).",
-                        h["broker_hop_ms"])
+    lines += _quantiles("choreograph_relay_broker_latency_seconds", "Engine publish to relay offer (recent frames).",
+                        h["broker_latency_ms"])
     counters = (("frames_sent_total", h["frames_sent"], "Pose frames written to viewers."),
                 ("frames_dropped_total", h["frames_dropped"], "Pose frames a slow viewer missed."),
                 ("viewers_closed_stalled_total", h["subscribers_closed_stalled"], "Viewers closed stalled."),

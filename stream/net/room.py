@@ -1,4 +1,4 @@
-"""Rooms: one named performance each (its own source, engine thread, pipeline and subscriber groups)."""
+"""Rooms: one named performance each (its own source, worker, pipeline and subscriber groups)."""
 
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
 from ..live.clock import Clock
-from ..live.engine_thread import EngineThread, timed
 from ..live.pipeline import Pipeline
 from ..live.sources import Source
+from ..live.worker import Worker, timed
 from ..timings import percentiles_ms
 from .fanout import FanoutStats, Group
 from .ingest import IngestGate
@@ -43,7 +43,7 @@ class Avatar:
 
 
 class Room:
-    """One named performance: its own engine thread (which owns its Choreographer), pipeline, subscriber
+    """One named performance: its own worker (the thread that owns its Choreographer), pipeline, subscriber
     groups (one per frame rate), fan-out counters, and either a source or an ingest gate (or both idle)."""
 
     def __init__(self, name: str, chor: Choreographer, avatar: Avatar, clock: Clock, latency_s: float,
@@ -54,12 +54,12 @@ class Room:
         self.latency_s = latency_s
         self.on_demand = on_demand  # made by a publisher's first connection, not by the operator
         self.rates = rates
-        self.chor = chor  # owned by the engine thread: only ``engine.run`` calls touch it
-        self.engine = EngineThread()
+        self.chor = chor  # owned by the worker: only ``worker.run`` calls touch it
+        self.worker = Worker()
         self.groups = {f: Group(f) for f in POSE_FPS}
         self.stats = FanoutStats()
         self.listener = listener
-        self.pipeline = Pipeline(chor, self.engine, clock, latency_s, dict(self.groups), rates, hop_queue, avatar.rig,
+        self.pipeline = Pipeline(chor, self.worker, clock, latency_s, dict(self.groups), rates, hop_queue, avatar.rig,
                                  lead_s, listener, mode)
         self.gate = IngestGate(self.pipeline) if ingest else None
         self.source: Source | None = None
@@ -71,7 +71,7 @@ class Room:
     async def start(self, warm: bool = True) -> None:
         """Warm the engine up in its thread (JIT, first inference), then start the engine task."""
         if warm:
-            _, self.warm_up_s, _ = await self.engine.run(timed, warm_up, self.chor, self.rates, 3, self.avatar.rig,
+            _, self.warm_up_s, _ = await self.worker.run(timed, warm_up, self.chor, self.rates, 3, self.avatar.rig,
                                                          self.listener)
             log.info("room %s warmed up in %.2f s", self.name, self.warm_up_s)
         self.pipeline.start()
@@ -112,8 +112,8 @@ class Room:
         s = p.stream
         return {"state": p.state, "music_time_s": p.music_time(), "stream": s.id if s else 0,
                 "source": self.source_kind or None, "latency_s": self.latency_s, "lead_s": p.lead_s,
-                "hop_compute_ms": self.engine.percentiles(), "hop_cpu_ms": percentiles_ms(p.hop_cpu_ms),
-                "hops": self.engine.hops,
+                "hop_compute_ms": self.worker.percentiles(), "hop_cpu_ms": percentiles_ms(p.hop_cpu_ms),
+                "hops": self.worker.hops,
                 "subscribers": self.n_subscribers,
                 "subscribers_by_fps": {str(f): len(g.subs) for f, g in self.groups.items()},
                 "frames_sent": self.stats.frames_sent, "frames_dropped": self.stats.frames_dropped,
@@ -127,19 +127,19 @@ class Room:
 
     async def set_style(self, text: str) -> str:
         """Change the room's style (a genre, a family or auto) while it streams: ConfigError (naming the
-        library's styles) for one it lacks; else handed to the engine thread, which applies it between two
+        library's styles) for one it lacks; else handed to the worker, which applies it between two
         hops, so the next node is chosen with it and no frame is lost. Returns the setting as written."""
         ix = self.chor.index
         setting = parse_style(text, ix.genre, ix.family)
-        await self.engine.run(self.chor.set_style, setting)
+        await self.worker.run(self.chor.set_style, setting)
         log.info("room %s: style %s", self.name, setting.label)
         return setting.label
 
     async def set_mode(self, text: str) -> str:
-        """The operator's mode (auto, dance or idle): ConfigError naming them for another; else handed to the engine
-        thread, so the next node is chosen with it. Returns the mode."""
+        """The operator's mode (auto, dance or idle): ConfigError naming them for another; else handed to the
+        worker, so the next node is chosen with it. Returns the mode."""
         mode = check_mode(text)
-        await self.engine.run(self.pipeline.dancer.set_mode, mode)
+        await self.worker.run(self.pipeline.dancer.set_mode, mode)
         log.info("room %s: mode %s", self.name, mode)
         return mode
 
@@ -167,4 +167,4 @@ class Room:
         await self.pipeline.stop()
         subs = [s for g in self.groups.values() for s in g.subs]
         await asyncio.gather(*(s.ws.close(code, reason) for s in subs), return_exceptions=True)
-        await asyncio.get_running_loop().run_in_executor(None, self.engine.shutdown)
+        await asyncio.get_running_loop().run_in_executor(None, self.worker.shutdown)

@@ -257,9 +257,9 @@ async def test_viewers_on_two_relays_get_the_engines_frames_byte_for_byte(cluste
         assert r.seqs == sorted(r.seqs) and len(set(r.seqs)) == len(r.seqs)  # in order, never twice
     for relay_child in (cluster.a, cluster.b):
         h = await asyncio.to_thread(get_json, relay_child.http("/healthz"))
-        assert h["broker"]["connected"] and h["frames_sent"] >= 30 and h["broker_hop_ms"]["p50_ms"] is not None
+        assert h["broker"]["connected"] and h["frames_sent"] >= 30 and h["broker_latency_ms"]["p50_ms"] is not None
         metrics = await asyncio.to_thread(get_text, relay_child.http("/metrics"))
-        assert "choreograph_relay_broker_hop_seconds" in metrics
+        assert "choreograph_relay_broker_latency_seconds" in metrics
 
 
 async def test_a_late_viewer_gets_the_rooms_current_hello(cluster: Cluster, timeout: float):

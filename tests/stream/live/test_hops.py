@@ -89,7 +89,7 @@ def test_converter_at_the_engine_rate_passes_mono_through():
 
 async def test_music_clock_runs_with_the_clock_but_not_far_past_the_audio(timeout):
     clock = Clock(rate=200.0)  # 200x real time
-    m = MusicClock(clock, lead_s=1.0)
+    m = MusicClock(clock, ahead_s=1.0)
     m.advance(2.0)
     await asyncio.wait_for(m.wait_until(2.5), timeout)  # within the lead: reached by the clock alone
     assert 2.5 <= m.position() <= 3.0

@@ -462,7 +462,7 @@ async def test_a_publisher_that_vanishes_while_the_engine_is_busy_still_ends_its
     async with running(server_loaded, ingest=True, hop_queue=2) as server:
         watcher = await Watcher(server.url("/poses?fps=20")).start(timeout)
         hold = threading.Event()
-        held = asyncio.create_task(server.default.engine.run(hold.wait))
+        held = asyncio.create_task(server.default.worker.run(hold.wait))
         try:
             first = WebSocketSink(server.url("/ingest"))
             await first.begin("first", SR, 1)

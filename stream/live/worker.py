@@ -1,4 +1,5 @@
-"""The engine thread: the one worker thread that owns a room's engine, and the timing of what it runs."""
+"""The worker: the one thread that owns a room's engine state (its dancer and Choreographer), and the timing of
+what it runs."""
 
 from __future__ import annotations
 
@@ -22,8 +23,8 @@ def timed(fn: Callable[..., T], *args: object) -> tuple[T, float, float]:
     return res, time.perf_counter() - w, time.thread_time() - c
 
 
-class EngineThread:
-    """The one worker thread that owns the engine; the event loop hands it work and awaits the result."""
+class Worker:
+    """The one thread that owns a room's engine state; the event loop hands it work and awaits the result."""
 
     def __init__(self, keep: int = 2048) -> None:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="choreo-engine")
