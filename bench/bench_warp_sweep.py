@@ -191,8 +191,9 @@ def dance_metrics(loaded: Loaded, nodes: list[Any], world: np.ndarray, music_bea
     out["speed_cv"] = float(speed.std() / max(speed.mean(), 1e-9))
     # the same chosen material played at its own speed: the clip's speed at the source frames played
     ix = loaded.index
-    own = np.linalg.norm(np.diff(ix.joints, axis=1), axis=-1).mean(-1) * fps  # (C, 159)
-    src = np.concatenate([own[nd.clip, np.clip(np.floor(nd.source_pos).astype(int), 0, own.shape[1] - 1)]
+    own = np.linalg.norm(np.diff(ix.frames, axis=0), axis=-1).mean(-1) * fps  # (N-1,): frame f to f + 1
+    last = ix.clip_len - 2  # the last step inside a clip
+    src = np.concatenate([own[ix.clip_first[nd.clip] + np.clip(np.floor(nd.source_pos).astype(int), 0, last)]
                           for nd in nodes])[: speed.shape[0]]
     out["speed_vs_source"] = round(float(speed.mean() / max(src.mean(), 1e-9)), 4)
     out["cv_vs_source"] = round(float(out["speed_cv"] / max(src.std() / max(src.mean(), 1e-9), 1e-9)), 4)

@@ -338,8 +338,8 @@ class Choreographer:
         i1 = np.minimum(i0 + 1, self.rates.clip_frames - 1)
         w = (p - i0)[..., None, None]
         c = seg.clips[k][:, None]
-        j = self.index.joints
-        return j[c, i0] * (1 - w) + j[c, i1] * w
+        ix = self.index
+        return ix.joints_at(c, i0) * (1 - w) + ix.joints_at(c, i1) * w
 
     def _beat_masks(self, seg: Segment, k: np.ndarray, a: int) -> np.ndarray:
         """(n_k, 20) bool: which frames of node a of candidates k carry a (warped) source motion beat."""
@@ -408,10 +408,10 @@ class Choreographer:
         local = self._frames(seg, kk, frames[None])[0]  # (20, J, 3)
         p = seg.pos[k, frames]
         c = int(seg.clips[k])
-        src_root = sample_frames(self.index.root[c], p)
+        src_root = sample_frames(self.index.clip_root(c), p)
         # the step into the node's first frame follows the warp: from the segment's previous frame
         prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
-        before = sample_frames(self.index.root[c], np.array([max(prev_p, 0.0)]))[0]
+        before = sample_frames(self.index.clip_root(c), np.array([max(prev_p, 0.0)]))[0]
         cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k
         mask = self._beat_masks(seg, kk, a)[0]
         beats = np.flatnonzero(mask)

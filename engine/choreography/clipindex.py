@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -18,22 +19,25 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class ClipIndex:
-    """Arrays over the C library clips (8 s, 160 frames each).
+    """Arrays over the C library clips (8 s, F = 160 frames each).
 
-    joints (C, 160, J, 3) float32 metres root-relative; root (C, 160, 3) float32 metres;
-    style (C, 32) S_d of the middle 4 s; density (C, 160) T_d; mid_beats (C,) motion beats in the
-    middle 4 s (N_B of eq. 1); beat_cum (C, 161) int32 running count of motion beats, so the beats
+    frames (N, J, 3) float32 metres root-relative and frame_root (N, 3) float32 metres: the library's frames
+    (``Library.frames()``: views of the library's own arrays, not a copy per clip); clip_first (C,) int64 each
+    clip's first frame in them (``clip_joints``, ``clip_root``, ``joints_at``);
+    style (C, 32) S_d of the middle 4 s; density (C, F) T_d; mid_beats (C,) motion beats in the
+    middle 4 s (N_B of eq. 1); beat_cum (C, F + 1) int32 running count of motion beats, so the beats
     in source frames (a, b] are beat_cum[b + 1] - beat_cum[a + 1].
 
     For the style setting and the selection terms that transfer to any music: genre, family (C,) per clip
     (engine.choreography.styles); tempo (C,) bpm of the clip's performance (0: unknown); energy (C,) mean
-    joint speed of the middle 4 s (m/s); music_ref (R, 32) S_m of the library's music windows (every
-    ``music_ref_stride``-th clip's middle 4 s), music_ref_perf (R,) their performance, music_ref_tempo (R,),
-    music_ref_energy (R,) their onset energy (styles.music_energy). idle: the library's idle stretches.
+    joint speed of the middle 4 s (m/s; ``clip_energy``); music_ref (R, 32) S_m of the library's music windows
+    (every ``music_ref_stride``-th clip's middle 4 s), music_ref_perf (R,) their performance, music_ref_tempo
+    (R,), music_ref_energy (R,) their onset energy (styles.music_energy). idle: the library's idle stretches.
     """
 
-    joints: np.ndarray
-    root: np.ndarray
+    frames: np.ndarray
+    frame_root: np.ndarray
+    clip_first: np.ndarray
     style: np.ndarray
     density: np.ndarray
     mid_beats: np.ndarray
@@ -60,31 +64,61 @@ class ClipIndex:
         if self.tempo.shape[0] != n:
             self.tempo = np.zeros(n)
         if self.energy.shape[0] != n:
-            self.energy = motion_energy(self.joints[:, self.joints.shape[1] // 4: 3 * self.joints.shape[1] // 4],
-                                        20) if n else np.zeros(0)
+            self.energy = clip_energy(self.frames, self.clip_first, self.clip_len, 20)
+
+    @staticmethod
+    def from_clips(joints: np.ndarray, root: np.ndarray, **rest: Any) -> ClipIndex:
+        """An index over clips given as blocks: joints (C, F, J, 3), root (C, F, 3) (hand-made indexes, tests)."""
+        c, f = joints.shape[:2]
+        return ClipIndex(joints.reshape(c * f, *joints.shape[2:]), root.reshape(c * f, 3),
+                         np.arange(c, dtype=np.int64) * f, **rest)
 
     @property
     def n_clips(self) -> int:
-        return int(self.joints.shape[0])
+        return int(self.clip_first.shape[0])
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.frames.shape[1])
+
+    @property
+    def clip_len(self) -> int:
+        """F: frames per clip."""
+        return int(self.beat_cum.shape[1]) - 1
+
+    def clip_joints(self, c: int) -> np.ndarray:
+        """(F, J, 3) root-relative joints of clip c (a view)."""
+        f = int(self.clip_first[c])
+        return self.frames[f: f + self.clip_len]
+
+    def clip_root(self, c: int) -> np.ndarray:
+        """(F, 3) root trajectory of clip c (a view)."""
+        f = int(self.clip_first[c])
+        return self.frame_root[f: f + self.clip_len]
+
+    def joints_at(self, clips: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """(..., J, 3) joints of frames ``frames`` (0..F-1) of clips ``clips`` (broadcast together)."""
+        return self.frames[self.clip_first[clips] + frames]
 
     @staticmethod
     def learned_features(lib: Library, models: ModelBundle,
                          progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(style (C, 32), density (C, 160)): the model outputs per clip (the slow part of build).
 
-        Computed 256 clips at a time (the models' own batches, so the result does not depend on it);
+        Computed 256 clips at a time (the models' own batches, so the result does not depend on it; each batch's
+        frames gathered on its own, so the 300 MB of every clip's frames never exist at once);
         ``progress(done, C)`` after each."""
         r = lib.rates
-        joints = lib.all_clip_motion()
-        root = lib.all_clip_root()
         q = r.window_frames // 2
-        n, step = joints.shape[0], 256
+        n, step = lib.n_clips, 256
         if n == 0:
+            joints, root = lib.clip_batch(np.zeros(0, np.int64))
             return models.motion_style_of(joints[:, q : q + r.window_frames]), models.motion_density(joints, root)
         style, density = [], []
         for i in range(0, n, step):
-            style.append(models.motion_style_of(joints[i : i + step, q : q + r.window_frames], batch=step))
-            density.append(models.motion_density(joints[i : i + step], root[i : i + step], batch=step))
+            joints, root = lib.clip_batch(np.arange(i, min(i + step, n)))
+            style.append(models.motion_style_of(joints[:, q : q + r.window_frames], batch=step))
+            density.append(models.motion_density(joints, root, batch=step))
             if progress is not None:
                 progress(min(i + step, n), n)
         return np.concatenate(style), np.concatenate(density)
@@ -110,25 +144,32 @@ class ClipIndex:
     @staticmethod
     def build(lib: Library, models: ModelBundle, learned: tuple[np.ndarray, np.ndarray] | None = None,
               music_ref_stride: int = 2,
-              music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> ClipIndex:
-        """Index every clip; ``learned`` may supply cached ``learned_features`` and ``music_ref`` a cached
-        ``music_reference`` of the same library and models."""
+              music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+              energy: np.ndarray | None = None) -> ClipIndex:
+        """Index every clip; ``learned`` may supply cached ``learned_features``, ``music_ref`` a cached
+        ``music_reference`` and ``energy`` a cached ``clip_energy`` of the same library and models."""
         models.check_library(lib.skeleton, lib.rates, "library")
         r = lib.rates
-        joints = lib.all_clip_motion()
-        root = lib.all_clip_root()
+        frames, frame_root = lib.frames()
+        first = lib.clip_first_frame()
         style, density = learned if learned is not None else ClipIndex.learned_features(lib, models)
         if style.shape[0] != lib.n_clips or density.shape != (lib.n_clips, r.clip_frames):
             raise ValueError("cached clip features do not match the library")
+        if energy is None:
+            energy = clip_energy(frames, first, r.clip_frames, r.motion_fps)
+        elif energy.shape != (lib.n_clips,):
+            raise ValueError("cached clip energy does not match the library")
         mask = np.zeros((lib.n_clips, r.clip_frames), np.int32)
         for c in range(lib.n_clips):
             mask[c, lib.clip_motion_beats(c)] = 1
         beat_cum = np.concatenate(
             [np.zeros((lib.n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1
         )
+        del mask
         return ClipIndex(
-            joints,
-            root,
+            frames,
+            frame_root,
+            first,
             style,
             density,
             lib.clip_mid_beats.astype(np.float32),
@@ -139,10 +180,18 @@ class ClipIndex:
             genre=[lib.genres[p] for p in lib.clip_perf],
             family=[family_of(lib.genres[p], lib.sources[p]) for p in lib.clip_perf],
             tempo=np.array([float(lib.tempo[p] or 0.0) for p in lib.clip_perf]),
-            energy=motion_energy(joints[:, r.window_frames // 2: r.window_frames // 2 + r.window_frames],
-                                 r.motion_fps),
+            energy=energy,
             idle=IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps, lib.skeleton),
             **dict(zip(("music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy"),
                        music_ref if music_ref is not None else ClipIndex.music_reference(lib, models, music_ref_stride),
                        strict=True)),
         )
+
+
+def clip_energy(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int, step: int = 256) -> np.ndarray:
+    """(C,) mean joint speed (m/s, styles.motion_energy) of the middle half of every clip: frames (N, J, 3),
+    first (C,) each clip's first frame, ``step`` clips at a time (each clip on its own: the same result)."""
+    lo, hi = clip_len // 4, 3 * clip_len // 4
+    span = np.arange(lo, hi)
+    out = [motion_energy(frames[first[i: i + step, None] + span], fps) for i in range(0, first.shape[0], step)]
+    return np.concatenate(out) if out else np.zeros(0)

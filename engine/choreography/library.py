@@ -151,19 +151,25 @@ class Library:
         b = b[(b >= s) & (b < s + self.rates.clip_seconds)]
         return b - s
 
-    def _clip_frame_index(self) -> np.ndarray:
-        """(C, 160) indices of every clip frame into the performances' concatenated frames."""
-        offsets = np.concatenate([[0], np.cumsum([j.shape[0] for j in self.joints])])[:-1]
-        start = offsets[self.clip_perf] + self.clip_start * self.rates.motion_fps
-        return start[:, None] + np.arange(self.rates.clip_frames)
+    def frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(joints (N, J, 3), root (N, 3)) float32: every performance's frames, one after the other. No copy for a
+        library read from its file (its performances are consecutive views of one array); else concatenated."""
+        return _joined(self.joints), _joined(self.root)
+
+    def clip_first_frame(self) -> np.ndarray:
+        """(C,) int64 each clip's first frame in ``frames()``."""
+        offsets = np.concatenate([[0], np.cumsum([j.shape[0] for j in self.joints])])[:-1].astype(np.int64)
+        return offsets[self.clip_perf] + self.clip_start * self.rates.motion_fps
+
+    def clip_batch(self, clips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(joints (n, 160, J, 3), root (n, 160, 3)) float32 of the clips ``clips`` (n,) (a copy)."""
+        joints, root = self.frames()
+        i = self.clip_first_frame()[np.asarray(clips, np.int64)][:, None] + np.arange(self.rates.clip_frames)
+        return joints[i].astype(np.float32, copy=False), root[i].astype(np.float32, copy=False)
 
     def all_clip_motion(self) -> np.ndarray:
-        """(C, 160, J, 3) float32 root-relative joints of every clip (one gather, a copy)."""
-        return np.concatenate(self.joints).astype(np.float32, copy=False)[self._clip_frame_index()]
-
-    def all_clip_root(self) -> np.ndarray:
-        """(C, 160, 3) float32 root trajectory of every clip."""
-        return np.concatenate(self.root).astype(np.float32, copy=False)[self._clip_frame_index()]
+        """(C, 160, J, 3) float32 root-relative joints of every clip (a copy: 300 MB for the default library)."""
+        return self.clip_batch(np.arange(self.n_clips))[0]
 
     def fingerprint(self) -> str:
         """Short hash of the library's content (names, clip index, motion and root), for checkpoints and caches."""
@@ -177,6 +183,24 @@ class Library:
         for r in self.root:
             h.update(np.ascontiguousarray(r[::97]).astype(np.float16).tobytes())
         return h.hexdigest()[:16]
+
+
+def _joined(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """The parts (each (T_p, ...)) as one array: their common base when they are consecutive C-contiguous views
+    of it, in order (no copy), else ``np.concatenate``."""
+    if not parts:
+        return np.concatenate(parts)
+    base = parts[0].base
+    if isinstance(base, np.ndarray) and base.flags.c_contiguous and base.shape[1:] == parts[0].shape[1:] \
+            and base.dtype == parts[0].dtype and base.shape[0] == sum(p.shape[0] for p in parts):
+        at = int(base.__array_interface__["data"][0])
+        for p in parts:
+            if p.base is not base or not p.flags.c_contiguous or int(p.__array_interface__["data"][0]) != at:
+                break
+            at += p.nbytes
+        else:
+            return base
+    return np.concatenate(parts)
 
 
 def clip_starts(n_frames: int, rates: Rates = RATES) -> np.ndarray:

@@ -157,8 +157,8 @@ class LiveDancer:
         """(J, 3) float32: the pose a stream shows before its first node exists (the first frame of the
         library's first clip, root above the origin)."""
         ix = self.chor.index
-        pose = ix.joints[0, 0].astype(np.float64).copy()
-        pose[:, 1] += float(ix.root[0, 0, 1])
+        pose = ix.clip_joints(0)[0].astype(np.float64)
+        pose[:, 1] += float(ix.clip_root(0)[0, 1])
         return pose.astype(np.float32)
 
     def hop(self, hop: Hop) -> HopResult:

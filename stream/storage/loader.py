@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from engine.choreography.choreographer import Choreographer, EngineConfig
-from engine.choreography.clipindex import ClipIndex
+from engine.choreography.clipindex import ClipIndex, clip_energy
 from engine.choreography.library import Library
 from engine.models.bundle import ModelBundle
 from engine.models.listen import ListenerModel
@@ -86,8 +86,8 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     if build_threads is not None:
         torch.set_num_threads(build_threads)
-    learned, music_ref = _cached_features(lib, bundle, lp, mp, say)
-    index = ClipIndex.build(lib, bundle, learned, music_ref=music_ref)
+    learned, music_ref, energy = _cached_features(lib, bundle, lp, mp, say)
+    index = ClipIndex.build(lib, bundle, learned, music_ref=music_ref, energy=energy)
     torch.set_num_threads(inference_threads)
     limit_blas_threads(inference_threads)
     dt = time.monotonic() - t0
@@ -115,27 +115,58 @@ def _file_key(*paths: Path) -> str:
     return h.hexdigest()[:20]
 
 
-def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path, say: Report
-                     ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """((S_d, T_d) of every clip, the music reference (ClipIndex.music_reference)), from the cache when the
-    library and model files are unchanged."""
-    path = cache_dir() / f"clipfeatures-v2-{lib.fingerprint()}-{_file_key(lp, mp / STYLE_FILE, mp / TEMPO_FILE)}.npz"
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                return (z["style"], z["density"]), (z["music_ref"], z["music_ref_perf"], z["music_ref_tempo"],
-                                                    z["music_ref_energy"])
-        except (OSError, ValueError, KeyError) as exc:
-            log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
+Features = tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""((S_d, T_d) of every clip, the music reference (ClipIndex.music_reference), every clip's energy
+(clipindex.clip_energy)): what ClipIndex.build derives from the library and models that takes time."""
+FEATURES_CACHE = "clipfeatures-v3"
+SHIPPED_FEATURES = "clipfeatures.npz"
+"""The default models' folder ships the cache of the default library (key inside), so a first start skips it."""
+
+
+def _read_features(path: Path, key: str | None = None) -> Features | None:
+    """The cached features in ``path`` (when it holds ``key``, if given), or None."""
+    try:
+        with np.load(path) as z:
+            if key is not None and ("key" not in z.files or bytes(z["key"]).decode() != key):
+                return None
+            return ((z["style"], z["density"]), (z["music_ref"], z["music_ref_perf"], z["music_ref_tempo"],
+                                                 z["music_ref_energy"]), z["energy"])
+    except (OSError, ValueError, KeyError) as exc:
+        log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
+        return None
+
+
+def write_features(path: Path, key: str, features: Features) -> None:
+    """Save ``features`` under ``key`` (atomically, compressed)."""
+    (style, density), ref, energy = features
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, key=np.frombuffer(key.encode(), np.uint8), style=style, density=density,
+                            music_ref=ref[0], music_ref_perf=ref[1], music_ref_tempo=ref[2], music_ref_energy=ref[3],
+                            energy=energy)
+
+
+def features_key(lib: Library, lp: Path, mp: Path) -> str:
+    """What the cached features depend on: the cache's version, the library's content and file, the two models."""
+    return f"{FEATURES_CACHE}-{lib.fingerprint()}-{_file_key(lp, mp / STYLE_FILE, mp / TEMPO_FILE)}"
+
+
+def _cached_features(lib: Library, bundle: ModelBundle, lp: Path, mp: Path, say: Report) -> Features:
+    """The features ClipIndex.build needs, from the cache (or the one the models' folder ships) when the library
+    and model files are unchanged; else computed (with progress) and cached."""
+    key = features_key(lib, lp, mp)
+    path = cache_dir() / f"{key}.npz"
+    for where, need in ((path, None), (mp / SHIPPED_FEATURES, key)):
+        if where.is_file() and (got := _read_features(where, need)) is not None:
+            return got
     what = "building the clip-index cache (once per library and models)"
     say(what, f"0/{lib.n_clips} clips", 0.0)
-    style, density = ClipIndex.learned_features(lib, bundle, lambda done, n: say(what, f"{done}/{n} clips", done / n))
+    learned = ClipIndex.learned_features(lib, bundle, lambda done, n: say(what, f"{done}/{n} clips", done / n))
     say(what, "the music reference (S_m of the library's music)", 1.0)
     ref = ClipIndex.music_reference(lib, bundle)
+    frames, _ = lib.frames()
+    features = (learned, ref, clip_energy(frames, lib.clip_first_frame(), lib.rates.clip_frames, lib.rates.motion_fps))
     try:
-        with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, style=style, density=density, music_ref=ref[0], music_ref_perf=ref[1], music_ref_tempo=ref[2],
-                     music_ref_energy=ref[3])
+        write_features(path, key, features)
     except OSError as exc:
         log.warning("could not write the feature cache %s (%s)", path, exc)
-    return (style, density), ref
+    return features

@@ -55,7 +55,7 @@ def test_n_output_frames() -> None:
 def test_output_lasts_as_long_as_the_music(tiny_index, random_models, seconds: float) -> None:
     """Shorter than a window (padded), whole seconds, and a fraction of a second at the end."""
     res = dance(tiny_index, random_models, seconds)
-    check(res, seconds, tiny_index.joints.shape[2])
+    check(res, seconds, tiny_index.n_joints)
     assert res.duration_s == pytest.approx(seconds, abs=1e-6)
     assert [n.t for n in res.nodes] == list(range(len(res.nodes)))
 
@@ -71,7 +71,7 @@ def test_padded_means_shorter_than_a_window(tiny_index, random_models, seconds: 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_every_variant_runs(tiny_index, random_models, variant: str) -> None:
     res = dance(tiny_index, random_models, 6.5, variant=variant)
-    check(res, 6.5, tiny_index.joints.shape[2])
+    check(res, 6.5, tiny_index.n_joints)
     for n in res.nodes:
         assert 0 <= n.clip < tiny_index.n_clips
         assert n.segment_t + n.node_index == n.t
@@ -113,7 +113,7 @@ def test_k_larger_than_the_library_is_clamped(tiny_index, random_models) -> None
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=10 * tiny_index.n_clips))
     assert chor.k == tiny_index.n_clips
     res = dance_array(chor, click_audio(5.0))
-    check(res, 5.0, tiny_index.joints.shape[2])
+    check(res, 5.0, tiny_index.n_joints)
     assert res.nodes[-1].candidates == 4 * tiny_index.n_clips
 
 
@@ -121,7 +121,7 @@ def test_k_larger_than_the_library_is_clamped(tiny_index, random_models) -> None
 def test_silence_gives_a_finite_moving_dance(tiny_index, random_models, variant: str) -> None:
     silent = np.zeros(int(6.0 * RATES.sample_rate), np.float32)
     res = dance(tiny_index, random_models, 6.0, audio=silent, variant=variant)
-    check(res, 6.0, tiny_index.joints.shape[2])
+    check(res, 6.0, tiny_index.n_joints)
     assert np.linalg.norm(np.diff(res.world, axis=0), axis=2).mean() > 1e-3  # keeps dancing
 
 
@@ -129,7 +129,7 @@ def test_nan_audio_gives_finite_output(tiny_index, random_models) -> None:
     y = click_audio(4.5)
     y[1000:5000] = np.nan
     res = dance(tiny_index, random_models, 4.5, audio=y)
-    check(res, 4.5, tiny_index.joints.shape[2])
+    check(res, 4.5, tiny_index.n_joints)
 
 
 def test_result_views(tiny_index, random_models) -> None:
@@ -157,7 +157,7 @@ def test_variants_with_trained_models(tiny_library, trained_models) -> None:
     assert np.isfinite(index.style).all() and np.isfinite(index.density).all()
     for variant in VARIANTS:
         res = dance(index, trained_models, 8.25, variant=variant)
-        check(res, 8.25, index.joints.shape[2])
+        check(res, 8.25, index.n_joints)
 
 
 # ----------------------------------------------------------------------------- the tracked beats and the tempo target

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from conftest import dance_array
 
+from engine.motion.skeleton import Skeleton
 from engine.choreography.choreographer import Choreographer, EngineConfig, Node, Segment
 from engine.choreography.clipindex import ClipIndex
 from engine.config import RATES
@@ -31,6 +32,8 @@ STYLE_DIM = 32
 class StubModels:
     """Stands in for ModelBundle: s_m is row 0 of the mel window (first 32 bands), T_m row 1 (first
     80 bands), the predicted beat count row 2 band 0."""
+
+    skeleton = Skeleton("hand", ("root", "elbow", "hand"), (-1, 0, 1))  # the hand index's three joints, a chain
 
     def music_style_and_beats(self, mel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return mel[:, 0, :STYLE_DIM].astype(np.float32), mel[:, 2, 0].astype(np.float32)
@@ -76,11 +79,17 @@ def hand_index(n_clips: int = 6, seed: int = 0, beats: list[list[int]] | None = 
     beat_cum = np.concatenate([np.zeros((n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1)
     if style is None:
         style = rng.normal(size=(n_clips, STYLE_DIM)).astype(np.float32)
-    return ClipIndex(joints=joints, root=root, style=np.asarray(style, np.float32),
+    return ClipIndex.from_clips(joints, root, style=np.asarray(style, np.float32),
                      density=rng.random((n_clips, F)).astype(np.float32),
                      mid_beats=mask[:, MID: MID + RATES.window_frames].sum(axis=1).astype(np.float32),
                      beat_cum=beat_cum, clip_perf=np.zeros(n_clips, np.int64), clip_start=np.arange(n_clips),
                      names=["hand"])
+
+
+def blocks(ix: ClipIndex) -> tuple[np.ndarray, np.ndarray]:
+    """(joints (C, F, J, 3), root (C, F, 3)): every clip's frames as blocks (a copy; small indexes only)."""
+    i = ix.clip_first[:, None] + np.arange(ix.clip_len)
+    return ix.frames[i], ix.frame_root[i]
 
 
 def engine(ix: ClipIndex, **cfg: object) -> Choreographer:
@@ -110,7 +119,7 @@ def frame_at(ix: ClipIndex, clip: int, pos: float) -> np.ndarray:
     i0 = int(np.floor(pos))
     i1 = min(i0 + 1, F - 1)
     w = pos - i0
-    return ix.joints[clip, i0] * (1 - w) + ix.joints[clip, i1] * w
+    return ix.joints_at(clip, i0) * (1 - w) + ix.joints_at(clip, i1) * w
 
 
 def reference_costs(ix: ClipIndex, cfg: EngineConfig, segs: list[Segment], t: int, s_m: np.ndarray,
@@ -209,7 +218,7 @@ def test_transition_cost_is_the_joint_distance() -> None:
     prev = chor.step(window(ix.style[0]))
     node = chor.step(window(ix.style[0]))
     # every candidate's first frame: segment 0 node 1 starts at source frame 60, segment 1 node 0 at 40
-    first = np.concatenate([ix.joints[:, MID + FPS], ix.joints[:, MID]])
+    first = np.concatenate([blocks(ix)[0][:, MID + FPS], blocks(ix)[0][:, MID]])
     d = np.linalg.norm((first - prev.local[-1]).reshape(first.shape[0], -1), axis=1)
     assert node.cost == pytest.approx(float(d.min()), rel=1e-5)
     assert node.cost > 0
@@ -383,7 +392,7 @@ def test_inertialization_keeps_pose_and_velocity_continuous_at_a_switch() -> Non
     assert pop > 0.2
     # the velocity goes on: its change into the second frame is a small part of the pop (the offset's
     # own decay over 6 frames must move it some), and no larger than the clips' own acceleration allows
-    acc = np.abs(np.diff(ix.joints.astype(np.float64), n=2, axis=1)).max()
+    acc = np.abs(np.diff(blocks(ix)[0].astype(np.float64), n=2, axis=1)).max()
     dv = np.abs(local[FPS + 1] - local[FPS] - v_prev).max()
     assert dv < 0.25 * pop and dv < 2 * acc
     b = round(0.3 * FPS)
@@ -478,7 +487,7 @@ def test_root_is_continuous_when_switching_clips(tiny_index, random_models, clic
     res = dance_array(chor, clicks30)
     sw = [n.t * FPS for p, n in zip(res.nodes, res.nodes[1:], strict=False) if n.clip != p.clip]
     assert sw, "the run needs clip switches"
-    src_step = np.linalg.norm(np.diff(tiny_index.root, axis=1), axis=2).max() * slope
+    src_step = np.linalg.norm(np.diff(blocks(tiny_index)[1], axis=1), axis=2).max() * slope
     step = np.linalg.norm(np.diff(res.root, axis=0), axis=1)
     assert max(step[f - 1] for f in sw) <= src_step
     assert step.max() <= src_step + 1e-6
@@ -491,7 +500,7 @@ def test_dancer_stays_near_the_origin(tiny_index, random_models) -> None:
     chor = Choreographer(tiny_index, random_models, cfg)
     res = dance_array(chor, clicks(120.0, bpm=100.0, seed=1))
     dist = np.linalg.norm(res.root[:, [0, 2]], axis=1)
-    v = np.linalg.norm(np.diff(tiny_index.root[..., [0, 2]], axis=1), axis=2).max()
+    v = np.linalg.norm(np.diff(blocks(tiny_index)[1][..., [0, 2]], axis=1), axis=2).max()
     assert dist.max() <= v * cfg.root_tau_s * FPS
     assert dist.max() <= 4.0
     assert np.isfinite(res.world).all()
