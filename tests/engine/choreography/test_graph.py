@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from conftest import dance_array
 
-from engine.motion.skeleton import Skeleton
 from engine.choreography.choreographer import Choreographer, EngineConfig, Node, Segment
 from engine.choreography.clipindex import ClipIndex
 from engine.config import RATES
 from engine.models.bundle import ModelBundle
+from engine.motion.skeleton import Skeleton
 
 FPS = RATES.motion_fps  # 20 frames per node
 F = RATES.clip_frames  # 160
