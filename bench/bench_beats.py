@@ -379,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def stream(audio: np.ndarray, lat: float, mod) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
         with use_tracker(mod):
-            world, nodes = dance_live(LiveDancer(loaded.engine(EngineConfig(k=args.k)), lat, rates, lead_s=args.lead_s),
+            chor = loaded.choreographer(EngineConfig(k=args.k))
+            world, nodes = dance_live(LiveDancer(chor, lat, rates, lead_s=args.lead_s),
                                       audio)
         return world, streamed_beats(nodes)
 
@@ -449,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
             dur = audio.shape[0] / sr
             period = 60.0 / bpm
             for target in ("tm", "fused", "tracker"):
-                chor = loaded.engine(EngineConfig(k=args.dance_k, tempo_target=target))
+                chor = loaded.choreographer(EngineConfig(k=args.dance_k, tempo_target=target))
                 res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, rates, keep_nodes=True), audio)
                 mb = res.motion_beats_s()
                 mb = mb[mb >= first]

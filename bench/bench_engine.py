@@ -42,7 +42,7 @@ def bench_steps(args: argparse.Namespace) -> None:
     wins = MelWindows(loaded.library.rates)
     wins.extend(LogMel(loaded.library.rates).offline(audio))
     wins.close()
-    chor = loaded.engine(EngineConfig(k=args.k))
+    chor = loaded.choreographer(EngineConfig(k=args.k))
     for t in range(3):  # warm-up (JIT, first inference)
         chor.step(wins.window(t))
     chor.reset()

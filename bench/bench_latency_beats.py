@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         pieces = []
         t0 = time.monotonic()
         for name, audio, beats in music:
-            chor = loaded.engine(engine_config(args))
+            chor = loaded.choreographer(engine_config(args))
             world, _ = dance_live(LiveDancer(chor, lat), audio)
             pieces.append(Piece(name, world, beats, np.zeros(0, np.int64)))
         rows[lat] = beats_row(pieces, fps, lib.beat_config)

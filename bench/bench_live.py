@@ -13,9 +13,14 @@ where there are several, and every new figure has its same-run baseline:
   thread's CPU time, which a busy machine does not inflate) and the server's CPU (process time / wall
   time). Baseline: the same with `--lead 0` (the node computed when it is due, as before this change).
 - idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
-- start: `python -c "import torch, librosa, numba"` (the imports) and `choreograph serve`'s ready time on
-  a warm machine, --starts runs each, interleaved; ready - imports is the start's own cost.
-- cold: one first start after installing (empty numba and clip-index caches): ready time and what it said.
+- start: `python -c "import torch, librosa, numba"` (the imports) and, on a warm machine, `choreograph serve`'s
+  ready time (its "ready" line) and streaming time (the first pose frame a viewer connected at once receives),
+  both from launch; --starts runs each, interleaved; streaming - imports is the start's own cost (the issue's
+  figure: at most 1 s), printed on stderr too.
+- cold: one first start after installing (empty numba and clip-index caches): ready and streaming time and
+  what it said.
+- memory: `choreograph serve` with 1, 2 and 3 rooms and no viewer, --warm seconds after ready: VmRSS, RssAnon,
+  RssFile and VmHWM (the most it ever held, its start included) from /proc/PID/status, and each room's cost.
 """
 
 from __future__ import annotations
@@ -51,6 +56,16 @@ def q(a: np.ndarray, p: float) -> float | None:
     return round(float(np.percentile(a, p)), 1) if a.size else None
 
 
+def proc_memory(pid: int) -> dict[str, int]:
+    """VmRSS, RssAnon, RssFile and VmHWM of process ``pid`` (/proc/PID/status), MB."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "RssAnon", "RssFile", "VmHWM"):
+            out[key] = int(value.split()[0]) // 1024
+    return out
+
+
 class Server:
     """`choreograph serve` in a subprocess; ``url(path)`` once it printed its ready line."""
 
@@ -76,6 +91,24 @@ class Server:
                 break
         if not self.base:
             raise SystemExit(f"server did not start (exit {self.proc.wait()})")
+
+    def first_pose_s(self) -> float:
+        """Seconds from launch to the first pose frame of the default room (a viewer connecting now)."""
+
+        async def first() -> float:
+            from websockets.asyncio.client import connect
+
+            async with connect(self.poses("default", 30), compression=None, max_size=None, open_timeout=60) as ws:
+                async for data in ws:
+                    if isinstance(from_wire(data), Pose):
+                        return time.monotonic() - self.t0
+            return float("nan")
+
+        return asyncio.run(first())
+
+    def memory(self) -> dict[str, int]:
+        """VmRSS, RssAnon, RssFile and VmHWM of the server process, MB."""
+        return proc_memory(self.proc.pid)
 
     def health(self) -> dict[str, Any]:
         return json.loads(urllib.request.urlopen(f"{self.base}/healthz", timeout=10).read())
@@ -177,19 +210,25 @@ def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
 
 
 def bench_start(args: argparse.Namespace, env: dict[str, Any]) -> None:
-    imports, ready = [], []
+    imports, ready, streaming = [], [], []
     for i in range(args.starts):
         t = time.monotonic()
         subprocess.run([sys.executable, "-c", "import torch, librosa, numba"], cwd=REPO, check=True)
         imports.append(time.monotonic() - t)
         srv = Server(args, 1, [])
         ready.append(srv.ready_s or float("nan"))
+        streaming.append(srv.first_pose_s())
         srv.stop()
-        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s, ready {ready[-1]:.2f} s")
-    imp, rdy = float(np.median(imports)), float(np.median(ready))
+        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s, ready {ready[-1]:.2f} s, "
+            f"streaming {streaming[-1]:.2f} s")
+    imp, rdy, stm = float(np.median(imports)), float(np.median(ready)), float(np.median(streaming))
+    log(f"start (median of {args.starts}): imports {imp:.2f} s, streaming {stm:.2f} s: the start's own cost "
+        f"{stm - imp:.2f} s (issue 23: at most 1 s)")
     emit(bench="start", runs=args.starts, imports_s=round(imp, 2), ready_s=round(rdy, 2),
-         ready_minus_imports_s=round(rdy - imp, 2), imports_runs=[round(x, 2) for x in imports],
-         ready_runs=[round(x, 2) for x in ready], loadavg=loadavg(), **env)
+         streaming_s=round(stm, 2), ready_minus_imports_s=round(rdy - imp, 2),
+         streaming_minus_imports_s=round(stm - imp, 2), imports_runs=[round(x, 2) for x in imports],
+         ready_runs=[round(x, 2) for x in ready], streaming_runs=[round(x, 2) for x in streaming],
+         loadavg=loadavg(), **env)
 
 
 def bench_cold(args: argparse.Namespace, env: dict[str, Any]) -> None:
@@ -201,11 +240,33 @@ def bench_cold(args: argparse.Namespace, env: dict[str, Any]) -> None:
         log("cold start: empty numba and clip-index caches")
         with open(f"{tmp}/stderr.txt", "w+") as err:
             srv = Server(args, 1, [], cold, err)
+            streaming = srv.first_pose_s()
             srv.stop()
             err.seek(0)
             said = [line.strip() for line in err if line.startswith("choreograph serve:")]
-    emit(bench="cold_start", ready_s=round(srv.ready_s or float("nan"), 2), lines_on_stderr=len(said),
-         first_lines=said[:3], progress_lines=[ln for ln in said if "%" in ln], loadavg=loadavg(), **env)
+    log(f"cold start: ready {srv.ready_s or float('nan'):.1f} s, streaming {streaming:.1f} s")
+    emit(bench="cold_start", ready_s=round(srv.ready_s or float("nan"), 2), streaming_s=round(streaming, 2),
+         lines_on_stderr=len(said), first_lines=said[:3], progress_lines=[ln for ln in said if "%" in ln],
+         loadavg=loadavg(), **env)
+
+
+def bench_memory(args: argparse.Namespace, env: dict[str, Any]) -> None:
+    """The server's memory with 1..3 rooms (no viewer), --warm seconds after ready, and each room's cost."""
+    rows = {}
+    for rooms in sorted({1, *args.rooms, 2}):
+        srv = Server(args, rooms, [])
+        try:
+            time.sleep(args.warm)
+            rows[rooms] = srv.memory()
+        finally:
+            srv.stop()
+        log(f"memory: {rooms} room(s): {rows[rooms]}")
+    n = sorted(rows)
+    per_room = (rows[n[-1]]["VmRSS"] - rows[n[0]]["VmRSS"]) / max(n[-1] - n[0], 1)
+    log(f"memory: one room {rows[1]['VmRSS']} MB resident (VmHWM {rows[1]['VmHWM']} MB), each room more "
+        f"{per_room:.0f} MB")
+    emit(bench="memory", warm_s=args.warm, per_rooms={str(k): v for k, v in rows.items()},
+         per_room_mb=round(per_room, 1), **env)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,15 +277,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warm", type=float, default=3.0, help="seconds after ready before measuring (default 3)")
     ap.add_argument("--rooms", type=int, nargs="+", default=[1, 3])
     ap.add_argument("--starts", type=int, default=3)
-    ap.add_argument("--only", choices=("stream", "idle", "start", "cold"), action="append")
+    ap.add_argument("--only", choices=("stream", "idle", "start", "cold", "memory"), action="append")
     args = ap.parse_args(argv)
     env = {"machine": platform.node(), "cpus": os.cpu_count(), "k": args.k, "song": args.song.name,
            "seconds": args.seconds}
-    only = set(args.only or ("stream", "idle", "start", "cold"))
+    only = set(args.only or ("stream", "idle", "start", "cold", "memory"))
     if "cold" in only:
         bench_cold(args, env)
     if "start" in only:
         bench_start(args, env)
+    if "memory" in only:
+        bench_memory(args, env)
     if "idle" in only:
         bench_idle(args, env)
     if "stream" in only:

@@ -29,7 +29,7 @@ from engine.choreography.choreographer import EngineConfig  # noqa: E402
 from engine.choreography.live import LiveDancer  # noqa: E402
 from engine.choreography.session import dance_audio  # noqa: E402
 from engine.config import FULL_LATENCY_S  # noqa: E402
-from engine.motion.retarget import forward_kinematics  # noqa: E402
+from engine.motion.bones import forward_kinematics  # noqa: E402
 from stream.net.server import library_rig  # noqa: E402
 from stream.storage.audio_io import load_audio  # noqa: E402
 from stream.storage.loader import load_all  # noqa: E402
@@ -73,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         log(f"dancing {song.name}")
         audio = load_audio(song)[: int(args.seconds * rates.sample_rate)]
         # the same dance (no listener: every second dances) off and on the rig
-        raw = dance_audio(LiveDancer(loaded.engine(EngineConfig()), FULL_LATENCY_S, keep_nodes=True), audio)
-        on = dance_audio(LiveDancer(loaded.engine(EngineConfig()), FULL_LATENCY_S, rig=rig, keep_nodes=True), audio)
+        raw = dance_audio(LiveDancer(loaded.choreographer(EngineConfig()), FULL_LATENCY_S, keep_nodes=True), audio)
+        on = dance_audio(LiveDancer(loaded.choreographer(EngineConfig()), FULL_LATENCY_S, rig=rig, keep_nodes=True),
+                         audio)
         assert on.rotations is not None
         fk, _ = forward_kinematics(rig, on.rotations, on.world[:, lib.skeleton.root])
         fk_err = np.linalg.norm(fk - on.world, axis=-1)

@@ -221,7 +221,7 @@ def run(loaded: Loaded, cfg: EngineConfig, mel: np.ndarray, seconds: float,
     bump curve of the beats ``beats_target`` (s) as the warper's target. Returns the recorded warper
     calls, the clips of every segment, the nodes and the world."""
     r = loaded.library.rates
-    chor = loaded.engine(cfg)
+    chor = loaded.choreographer(cfg)
     rec = Recorder()
     clips: list[np.ndarray] = []
     orig_insert = chor._insert

@@ -13,8 +13,8 @@ import numpy as np
 
 from engine.errors import InputError
 from engine.export.formats import RIG_FORMATS, output_format, rig_bytes, rig_motion
+from engine.motion.bones import BONE_NAMES, nlerp
 from engine.motion.bvh import positions_to_bvh
-from engine.motion.retarget import BONE_NAMES, nlerp
 from engine.motion.skeleton import Skeleton
 from engine.wire import Hello
 

@@ -7,14 +7,15 @@ import hashlib
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 
 from ..config import RATES, Rates
 from ..errors import InputError
+from ..motion.bones import has_rig
 from ..motion.canonical import CANONICAL_SKELETON, is_canonical, retarget_world
 from ..motion.cleaning import DEFAULT_CLEAN, CleanConfig, CleanReport, clean_motion, floor_curve, spans_of, too_fast
-from ..motion.retarget import has_rig
 from ..motion.skeleton import Skeleton
 from ..music.features import FEATURES_VERSION, LogMel, MotionBeatConfig, motion_beats, music_beats, onset_strength
 from .idle import DEFAULT_IDLE, IdleConfig, find_idle_spans
@@ -76,7 +77,8 @@ class Library:
 
     Per performance p (frames at rates.motion_fps, mel at rates.mel_fps):
       joints[p]: (T_p, J, 3) float32 metres root-relative; root[p]: (T_p, 3) float32 metres;
-      mel[p]: (T_p * 3, 96) float32 dB or None; onset[p]: (T_p * 3,) float32 or None;
+      mel[p]: (T_p * 3, 96) float32 dB or None (read from a file: a QuantizedMel); onset[p]: (T_p * 3,) float32 or
+      None (None exactly where mel is: ``has_music``);
       music_beats[p]: (B,) seconds; motion_beats[p]: (B',) frame indices.
     Clips: clip_perf (C,) int, clip_start (C,) int seconds, clip_mid_beats (C,) int (motion beats in
     the middle 4 s), clip_has_music (C,) bool. cleaning: per performance name, what import cleaning did
@@ -92,7 +94,7 @@ class Library:
     credits: list[str]
     joints: list[np.ndarray]
     root: list[np.ndarray]
-    mel: list[np.ndarray | None]
+    mel: Sequence[np.ndarray | None]
     onset: list[np.ndarray | None]
     tempo: list[float]
     music_beats: list[np.ndarray]
@@ -109,9 +111,13 @@ class Library:
     def n_clips(self) -> int:
         return int(self.clip_perf.shape[0])
 
+    def has_music(self, p: int) -> bool:
+        """Whether performance p has music (asked of its onsets: a QuantizedMel stays quantized)."""
+        return self.onset[p] is not None
+
     @property
     def clip_has_music(self) -> np.ndarray:
-        return np.array([self.mel[p] is not None for p in self.clip_perf], dtype=bool)
+        return np.array([self.onset[p] is not None for p in self.clip_perf], dtype=bool)
 
     @property
     def genre_names(self) -> list[str]:
@@ -183,6 +189,39 @@ class Library:
         for r in self.root:
             h.update(np.ascontiguousarray(r[::97]).astype(np.float16).tobytes())
         return h.hexdigest()[:16]
+
+
+class QuantizedMel(Sequence["np.ndarray | None"]):
+    """Every performance's mel (T_p * 3, 96) float32 dB, held as it is stored (``q`` (M, 96) uint8 steps; ``spans``
+    [a, b) rows of q per performance, None for one without music) and dequantized, all at once, when one is first
+    read: a server that never reads the library's music holds 15 MB of it, not 59 MB."""
+
+    def __init__(self, q: np.ndarray, spans: Sequence[tuple[int, int] | None],
+                 dequantize: Callable[[np.ndarray], np.ndarray]) -> None:
+        self._q: np.ndarray | None = q
+        self._spans = list(spans)
+        self._dequantize = dequantize
+        self._mel: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self._spans)
+
+    @overload
+    def __getitem__(self, i: int) -> np.ndarray | None: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[np.ndarray | None]: ...
+
+    def __getitem__(self, i: int | slice) -> np.ndarray | None | list[np.ndarray | None]:
+        if isinstance(i, slice):
+            return [self[j] for j in range(len(self))[i]]
+        span = self._spans[i]
+        if span is None:
+            return None
+        if self._mel is None:
+            assert self._q is not None
+            self._mel, self._q = self._dequantize(self._q), None
+        return self._mel[span[0]: span[1]]
 
 
 def _joined(parts: Sequence[np.ndarray]) -> np.ndarray:
@@ -303,8 +342,9 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
             raise InputError(f"{other.name}: skeleton {other.skeleton.name} differs from {skel.name}; "
                              "build one library per skeleton")
     logmel = LogMel(rates)
+    mels: list[np.ndarray | None] = []
     lib = Library(skeleton=skel, rates=rates, names=[], genres=[], sources=[], credits=[], joints=[], root=[],
-                  mel=[], onset=[], tempo=[], music_beats=[], motion_beats=[],
+                  mel=mels, onset=[], tempo=[], music_beats=[], motion_beats=[],
                   clip_perf=np.zeros(0, np.int64), clip_start=np.zeros(0, np.int64),
                   clip_mid_beats=np.zeros(0, np.int64), beat_config=beat_config)
     cp: list[np.ndarray] = []
@@ -348,7 +388,7 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
         lib.credits.append(perf.credit)
         lib.joints.append(joints)
         lib.root.append(root)
-        lib.mel.append(mel)
+        mels.append(mel)
         lib.onset.append(onset)
         lib.tempo.append(tempo)
         lib.music_beats.append(mbeats)

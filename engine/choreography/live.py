@@ -15,8 +15,8 @@ import numpy as np
 from ..config import FULL_LATENCY_S, MODES, RATES, Rates, check_latency
 from ..errors import ConfigError
 from ..models.listen import CLASSES, QUIET, ListenerModel
+from ..motion.bones import Rig
 from ..motion.canonical import RigProjector
-from ..motion.retarget import Rig
 from ..music.listener import Hearing, ListenConfig, Listener
 from ..music.streaming import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
 from .choreographer import HELD, IDLE, Choreographer, Node
@@ -90,7 +90,7 @@ class LiveDancer:
         self.rates = rates
         self.rebase_after = rebase_after_s * rates.mel_fps
         self.keep = keep_s * rates.mel_fps
-        self.retarget = RigProjector(rig) if rig is not None else None
+        self.projector = RigProjector(rig) if rig is not None else None
         self.n_bones = len(rig.bone_names) if rig is not None else 0
         self.music = MusicTracker(rates)  # the causal beat tracker: its tempo and phase carry from hop to hop
         self.listener = Listener(listener, rates, listen_cfg or ListenConfig()) if listener is not None else None
@@ -113,8 +113,8 @@ class LiveDancer:
         self.music.reset()
         if self.listener is not None:
             self.listener.reset()
-        if self.retarget is not None:
-            self.retarget.reset()
+        if self.projector is not None:
+            self.projector.reset()
         self.mel = StreamingMel(self.rates)
         self.wins = MelWindows(self.rates)
         self.next_t = 0
@@ -249,12 +249,12 @@ class LiveDancer:
             self._failed(t, "the music-beat tracker")
             beats = np.zeros(0)
         rot = None
-        if self.retarget is not None:
+        if self.projector is not None:
             try:
                 # the positions streamed are the rig's pose: forward kinematics of the rotations streamed,
                 # so an avatar driven by the rotations shows what the positions show (blending moves joints
                 # independently and would leave bones a little longer or shorter than the rig's)
-                on_rig, rot = self.retarget(world)
+                on_rig, rot = self.projector(world)
                 if not np.isfinite(rot).all():
                     raise FloatingPointError("non-finite rotations")
                 world = on_rig
@@ -297,14 +297,14 @@ class LiveDancer:
 
     def _held_rotations(self, world: np.ndarray) -> np.ndarray | None:
         """(20, B, 4) rotations for a held node: the last streamed, else solved for ``world``, else identity."""
-        if self.retarget is None:
+        if self.projector is None:
             return None
         n = world.shape[0]
         last = self._last
         if last is not None and last.rotations is not None:
             return np.repeat(last.rotations[-1:], n, axis=0)
         try:
-            rot = self.retarget.solve(world)
+            rot = self.projector.solve(world)
             if np.isfinite(rot).all():
                 return rot
         except Exception:

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..config import RATES, Rates
-from ..motion.retarget import nlerp
+from ..motion.bones import nlerp
 from .dance import n_output_frames
 from .live import NodeFrames
 

@@ -1,6 +1,6 @@
 """BVH on a bone rig: the rig's T-pose as the OFFSETs, the bones' local rotations as the only channels.
 
-The hierarchy is the rig's VRM bones (engine/motion/retarget.py) plus one leaf joint for every skeleton
+The hierarchy is the rig's VRM bones (engine/motion/bones.py) plus one leaf joint for every skeleton
 joint that is not a bone's head (the ear points, the hand points, heels and toes). A joint is named after
 the skeleton joint at its head where there is one (``pelvis`` for the hips, ``left_knee`` for the left lower
 leg, ...), else after its VRM bone (``spine``, ``chest``, ``neck``, ``head``, ``leftShoulder``,
@@ -19,8 +19,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
+from ..motion.bones import Rig
 from ..motion.bvh import bvh_text
-from ..motion.retarget import Rig
 from .humanoid import check_motion
 
 _END = 0.03  # End Site length, metres

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..motion.bones import BONE_NAMES, has_rig, solve_rotations
 from ..motion.bvh import positions_to_bvh
 from ..motion.canonical import CANONICAL_RIG, hip_height, is_canonical, retarget_world
-from ..motion.retarget import BONE_NAMES, has_rig, solve_rotations
 from ..motion.skeleton import Skeleton
 from .bvh_rig import rotations_to_bvh
 from .mannequin import mannequin_glb

@@ -1,10 +1,10 @@
 """The VRM humanoid as glTF: bone nodes in the T-pose rest and the dance as one glTF animation on them.
 
-The rest pose is VRM 1.0's normalised T-pose (engine/motion/retarget.py): every bone node has identity
+The rest pose is VRM 1.0's normalised T-pose (engine/motion/bones.py): every bone node has identity
 rotation and unit scale, its translation is its head's offset from the parent bone's head (the hips':
 its head in the scene), so a bone's glTF local rotation is exactly the stream's local rotation (x, y, z, w
 in both) and glTF's node transform ``T(t) R(q)`` gives ``head_b = head_p + W_p (rest_b - rest_p)``, the
-forward kinematics of :func:`engine.motion.retarget.forward_kinematics`.
+forward kinematics of :func:`engine.motion.bones.forward_kinematics`.
 """
 
 from __future__ import annotations

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..motion.bones import Rig
 from ..motion.canonical import CANONICAL_RIG
-from ..motion.retarget import Rig
 from .gltf import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, GltfBuilder
 from .humanoid import add_animation, add_bone_nodes
 

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..motion.retarget import BONE_NAMES, BONE_PARENTS
+from ..motion.bones import BONE_NAMES, BONE_PARENTS
 from .gltf import GltfBuilder
 from .humanoid import add_animation, add_bone_nodes
 

@@ -11,7 +11,7 @@ The rig
 -------
 The joints are the Dance with Melody names (:data:`engine.motion.skeleton.DWM_SKELETON`'s 21 joints:
 two head points at the ears, pelvis, shoulders, elbows, wrists, hands, hips, knees, ankles, heels, toes)
-on the VRM 1.0 humanoid bones of :mod:`engine.motion.retarget`. The T-pose proportions are Drillis and
+on the VRM 1.0 humanoid bones of :mod:`engine.motion.bones`. The T-pose proportions are Drillis and
 Contini's segment lengths as fractions of the standing height H (D. A. Winter, *Biomechanics and Motor
 Control of Human Movement*, fig. 4.1), for H = 1.70 m: ankle height 0.039 H, shank 0.246 H, thigh
 0.245 H (hip joint at 0.530 H), shoulder joint at 0.818 H, upper arm 0.186 H, forearm 0.146 H, ear height
@@ -21,7 +21,7 @@ the dancer's left at +x.
 Retargeting
 -----------
 :func:`retarget_world` solves the source's bone rotations on a rig built from its own poses
-(:func:`engine.motion.retarget.build_rig`: each source dancer keeps their own proportions while solving),
+(:func:`engine.motion.bones.build_rig`: each source dancer keeps their own proportions while solving),
 then poses the canonical rig with them. The hips follow the source's, scaled by the ratio of the two
 rigs' hip heights (a shorter leg takes shorter steps and sits lower), about the floor y = 0.
 """
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .retarget import Retargeter, Rig, build_rig, forward_kinematics, has_rig, solve_rotations
+from .bones import BoneSolver, Rig, build_rig, forward_kinematics, has_rig, solve_rotations
 from .skeleton import DWM_SKELETON, Skeleton
 
 CANONICAL_HEIGHT_M = 1.70
@@ -133,12 +133,12 @@ class RigProjector:
 
     def __init__(self, rig: Rig) -> None:
         self.rig = rig
-        self.solve = Retargeter(rig)
+        self.solve = BoneSolver(rig)
 
     def __call__(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(world (T, J, 3) float32 on the rig, rotations (T, B, 4) float32) of positions (T, J, 3)."""
         world = np.asarray(world, np.float32)  # the same bits whether the caller held float32 or float64
-        rot = self.solve(world)  # the stream's Retargeter: quaternions continuous across batches
+        rot = self.solve(world)  # the stream's BoneSolver: quaternions continuous across batches
         out, _ = forward_kinematics(self.rig, rot, world[:, self.rig.skeleton.root])
         return out.astype(np.float32), rot
 

@@ -95,7 +95,7 @@ def choreograph_audio(
         )
     if not np.any(np.abs(audio) > 1e-4):
         log.warning("%s is silent: the dancer keeps the models' default tempo", music)
-    chor = loaded.engine(cfg)
+    chor = loaded.choreographer(cfg)
     bar = Progress(
         -(-int(round(duration * rates.motion_fps)) // rates.motion_fps),
         f"dancing {Path(music).name}",

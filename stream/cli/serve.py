@@ -241,7 +241,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     say("importing torch, librosa and numba", "and reading the library beside it")
     _, lib = await asyncio.gather(asyncio.to_thread(_import_engine), asyncio.to_thread(_read_library, args.library))
     from ..net.server import ChoreoServer
-    from ..storage.loader import load_all
+    from ..storage.loader import load_all, release_freed_memory
 
     loaded = await asyncio.to_thread(load_all, args.library, args.models, 1, say, None if kernels is None else 1,
                                      lib)
@@ -279,6 +279,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     except BaseException:
         await server.stop()
         raise
+    release_freed_memory()  # the warm-up's temporaries
     stop = asyncio.Event()
     sigs = install_signals(stop, "serve", "closing subscribers")
     print(f"choreograph serve: ready in {time.monotonic() - t0:.1f} s "

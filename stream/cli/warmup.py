@@ -88,7 +88,7 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
     stand_in = (rng.standard_normal((c, bundle.style_cfg.style_dim)).astype(np.float32),
                 rng.random((c, lib.rates.clip_frames)).astype(np.float32))
     loaded = Loaded(lib, bundle, ClipIndex.build(lib, bundle, stand_in), lp, mp, 0.0)
-    warm_up(loaded.engine(EngineConfig()), lib.rates, 3, library_rig(loaded))
+    warm_up(loaded.choreographer(EngineConfig()), lib.rates, 3, library_rig(loaded))
     mark_kernels()
     return time.monotonic() - t0
 

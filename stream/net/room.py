@@ -17,7 +17,7 @@ from engine.choreography.styles import parse_style
 from engine.config import Rates
 from engine.errors import ConfigError
 from engine.models.listen import ListenerModel
-from engine.motion.retarget import Rig
+from engine.motion.bones import Rig
 from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 

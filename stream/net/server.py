@@ -21,7 +21,7 @@ from websockets.http11 import Request, Response
 from engine.choreography.choreographer import EngineConfig
 from engine.choreography.live import check_mode
 from engine.errors import ConfigError
-from engine.motion.retarget import Rig
+from engine.motion.bones import Rig
 from engine.motion.skeleton import Skeleton
 from engine.wire import POSE_FPS, Hello
 
@@ -101,7 +101,7 @@ class ChoreoServer:
         cfg = self.engine_cfg if style is None else dataclasses.replace(self.engine_cfg, style=style)
         if mode is not None:
             cfg = dataclasses.replace(cfg, mode=check_mode(mode))
-        return Room(name, self.loaded.engine(cfg), self.avatar, self.clock,
+        return Room(name, self.loaded.choreographer(cfg), self.avatar, self.clock,
                     self.cfg.latency_s if latency_s is None else latency_s, ingest, self.rates, self.cfg.hop_queue,
                     on_demand, self.cfg.lead_s, self.loaded.listener)
 

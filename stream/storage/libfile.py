@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from engine.choreography.library import FORMAT_VERSION, Library, library_idle_spans
+from engine.choreography.library import FORMAT_VERSION, Library, QuantizedMel, library_idle_spans
 from engine.config import Rates
 from engine.errors import ChoreoError, ConfigError, LibraryFormatError
 from engine.motion.cleaning import CleanReport
@@ -127,26 +127,27 @@ def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where:
         rates = Rates.from_dict(header["rates"])
         perfs = header["performances"]
         fo = _offsets([int(q["frames"]) for q in perfs])
-        joints_all = a["joints"].astype(np.float32)
+        joints_all = a.pop("joints").astype(np.float32)  # the float16 copy goes now, not when the load ends
         root_all = a["root"]
         if joints_all.shape != (fo[-1], skel.n_joints, 3) or root_all.shape != (fo[-1], 3):
             raise LibraryFormatError(f"{where}: motion arrays do not match the header")
-        mel_all = _dequantize_mel(a["mel"])
-        onset_all = a["onset"].astype(np.float32)
-        mel: list[np.ndarray | None] = []
+        mel_q = a.pop("mel")
+        onset_all = a.pop("onset").astype(np.float32)
+        mel_spans: list[tuple[int, int] | None] = []
         onset: list[np.ndarray | None] = []
         m0 = 0
         for q in perfs:
             if q["has_music"]:
                 n = int(q["frames"]) * rates.mel_per_motion
-                mel.append(mel_all[m0: m0 + n])
+                mel_spans.append((m0, m0 + n))
                 onset.append(onset_all[m0: m0 + n])
                 m0 += n
             else:
-                mel.append(None)
+                mel_spans.append(None)
                 onset.append(None)
-        if m0 != mel_all.shape[0]:
+        if m0 != mel_q.shape[0] or (m0 and mel_q.shape[1:] != (rates.n_mels,)):
             raise LibraryFormatError(f"{where}: mel array does not match the header")
+        mel = QuantizedMel(mel_q, mel_spans, _dequantize_mel)
         mbo, dbo = a["music_beat_offsets"], a["motion_beat_offsets"]
         lib = Library(
             skeleton=skel, rates=rates,
@@ -192,7 +193,7 @@ def library_summary(lib: Library, header: dict[str, Any] | None = None) -> dict[
         e = sources.setdefault(src, {"performances": 0, "minutes": 0.0, "clips": 0, "with_music": 0})
         e["performances"] += 1
         e["minutes"] += lib.joints[p].shape[0] / lib.rates.motion_fps / 60.0
-        e["with_music"] += lib.mel[p] is not None
+        e["with_music"] += lib.has_music(p)
     for p in lib.clip_perf:
         sources[lib.sources[int(p)]]["clips"] += 1
     for e in sources.values():

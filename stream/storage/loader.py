@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import hashlib
 import logging
 import time
@@ -18,8 +20,8 @@ from engine.choreography.clipindex import ClipIndex, clip_energy
 from engine.choreography.library import Library
 from engine.models.bundle import ModelBundle
 from engine.models.listen import ListenerModel
+from engine.motion.bones import Rig, has_rig
 from engine.motion.canonical import is_canonical, rig_for
-from engine.motion.retarget import Rig, has_rig
 
 from .fileio import atomic_path, cache_dir
 from .libfile import DEFAULT_LIBRARY, load_library
@@ -42,7 +44,8 @@ class Loaded:
     seconds: float
     listener: ListenerModel | None = None  # what tells music from speech and quiet (None: always dance)
 
-    def engine(self, cfg: EngineConfig) -> Choreographer:
+    def choreographer(self, cfg: EngineConfig) -> Choreographer:
+        """A Choreographer (it chooses and blends one node per second) over this index and models, set by ``cfg``."""
         return Choreographer(self.index, self.models, cfg, self.library.rates)
 
     @cached_property
@@ -90,9 +93,21 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     index = ClipIndex.build(lib, bundle, learned, music_ref=music_ref, energy=energy)
     torch.set_num_threads(inference_threads)
     limit_blas_threads(inference_threads)
+    release_freed_memory()
     dt = time.monotonic() - t0
     log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
     return Loaded(lib, bundle, index, lp, mp, dt, listener)
+
+
+def release_freed_memory() -> None:
+    """Give the memory that loading freed back to the OS (glibc's ``malloc_trim``: freed temporaries below its
+    mmap threshold otherwise stay resident; 17-30 MB after a load). Nothing elsewhere."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return
+    trim(0)
 
 
 def limit_blas_threads(n: int) -> None:

@@ -21,7 +21,7 @@ from clients.record import assemble, record, save
 from clients.subscribe import Frame, Subscription, pose_url, subscribe
 from clients.vmc import VmcEncoder, osc_bundle, osc_message, run_bridge, to_unity_position, to_unity_rotation
 from engine.choreography.choreographer import EngineConfig
-from engine.motion.retarget import BONE_NAMES, forward_kinematics, solve_rotations
+from engine.motion.bones import BONE_NAMES, forward_kinematics, solve_rotations
 from engine.wire import Hello
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource

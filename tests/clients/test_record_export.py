@@ -11,8 +11,8 @@ import pytest
 
 from clients.record import Recording, save
 from engine.errors import ConfigError
+from engine.motion.bones import BONE_NAMES, BONE_PARENTS, forward_kinematics
 from engine.motion.canonical import CANONICAL_RIG, CANONICAL_SKELETON
-from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics
 from engine.wire import Hello
 
 TESTS = Path(__file__).resolve().parents[1]

@@ -29,7 +29,7 @@ import pytest
 import soundfile as sf
 
 from engine.choreography.choreographer import EngineConfig
-from engine.motion.retarget import BONE_NAMES, BONE_PARENTS
+from engine.motion.bones import BONE_NAMES, BONE_PARENTS
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
 from stream.net.config import ServerConfig

@@ -25,8 +25,8 @@ from clients.vmc import (
     unity_bone_name,
 )
 from engine.errors import ConfigError
+from engine.motion.bones import BONE_NAMES, BONE_PARENTS, forward_kinematics
 from engine.motion.canonical import CANONICAL_RIG
-from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics
 from engine.wire import Hello
 
 FLOOR_Y = 0.25  # the stream's floor height (the rig's rest pose stands on y = 0)

@@ -8,8 +8,8 @@ from engine.choreography.choreographer import EngineConfig
 from engine.choreography.hops import HopScheduler
 from engine.choreography.live import LiveDancer
 from engine.config import FULL_LATENCY_S
+from engine.motion.bones import forward_kinematics
 from engine.motion.canonical import CANONICAL_RIG, CANONICAL_SKELETON, is_canonical
-from engine.motion.retarget import forward_kinematics
 from stream.net.server import library_rig
 
 
@@ -17,7 +17,7 @@ def test_the_default_library_streams_poses_its_rotations_reproduce(server_loaded
     assert is_canonical(server_loaded.library.skeleton)
     rig = library_rig(server_loaded)
     assert rig is CANONICAL_RIG and rig.floor_y == 0.0
-    dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig)
+    dancer = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig)
     nodes = list(dancer.begin().nodes)
     sched = HopScheduler()
     for hop in [*sched.feed(server_song), sched.finish()]:

@@ -13,8 +13,8 @@ from engine.errors import InputError
 from engine.export.bvh_rig import rig_joint_names, rotations_to_bvh
 from engine.export.formats import bvh_text, rig_motion
 from engine.motion import bvh
+from engine.motion.bones import BONE_NAMES
 from engine.motion.canonical import CANONICAL_RIG, CANONICAL_SKELETON, retarget_world
-from engine.motion.retarget import BONE_NAMES
 from engine.motion.skeleton import DWM_SKELETON
 
 

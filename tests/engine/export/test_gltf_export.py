@@ -16,8 +16,8 @@ from engine.export.formats import FORMATS, output_format, rig_bytes, rig_motion
 from engine.export.gltf import ARRAY_BUFFER, GltfBuilder, accessor_array, read_glb
 from engine.export.mannequin import mannequin_glb, mannequin_vrm
 from engine.export.vrma import vrma_bytes
+from engine.motion.bones import BONE_NAMES, BONE_PARENTS, forward_kinematics, quat_matrix
 from engine.motion.canonical import CANONICAL_RIG, CANONICAL_SKELETON, project_to_rig
-from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics, quat_matrix
 
 _spec = importlib.util.spec_from_file_location("gltf_validator", Path(__file__).with_name("gltf_validator.py"))
 assert _spec is not None and _spec.loader is not None

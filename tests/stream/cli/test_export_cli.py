@@ -12,8 +12,8 @@ from conftest import cut_song
 
 from engine.choreography.dance import n_output_frames
 from engine.export.formats import FORMATS, rig_motion
+from engine.motion.bones import forward_kinematics
 from engine.motion.canonical import CANONICAL_RIG
-from engine.motion.retarget import forward_kinematics
 from stream.cli.avatar import SHIPPED
 from stream.cli.main import main
 

@@ -28,7 +28,7 @@ from engine.choreography.hops import HopScheduler
 from engine.choreography.live import LiveDancer, NodeFrames
 from engine.config import FULL_LATENCY_S
 from engine.errors import InputError
-from engine.motion.retarget import Retargeter
+from engine.motion.bones import BoneSolver
 from engine.wire import Hello, Pose, Status, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import MicSource, ReplaySource
@@ -84,13 +84,13 @@ def steps(world: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def reference(server_loaded, server_song) -> list[NodeFrames]:
     """The 12-s song at full latency, k=64, nothing failing."""
-    return run_dancer(LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S), server_song)
+    return run_dancer(LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), FULL_LATENCY_S), server_song)
 
 
 @pytest.mark.parametrize("how", ["raise", "nan"])
 def test_a_failed_engine_second_is_held_and_the_stream_goes_on(server_loaded, server_song, reference, monkeypatch,
                                                                caplog, how):
-    dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S)
+    dancer = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), FULL_LATENCY_S)
     fail_steps(monkeypatch, {3}, how)
     with caplog.at_level(logging.ERROR, "engine.choreography.live"):
         nodes = run_dancer(dancer, server_song)
@@ -111,7 +111,7 @@ def test_a_failed_engine_second_is_held_and_the_stream_goes_on(server_loaded, se
 
 def test_a_stream_that_fails_on_its_first_node_stands_in_the_rest_pose(server_loaded, server_song, monkeypatch):
     rig = library_rig(server_loaded)
-    dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0, rig=rig)
+    dancer = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0, rig=rig)
     fail_steps(monkeypatch, {0})
     nodes = run_dancer(dancer, server_song[: 6 * SR])
     rest = dancer.rest_pose()
@@ -125,7 +125,7 @@ def test_a_stream_that_fails_on_its_first_node_stands_in_the_rest_pose(server_lo
 
 
 def test_repeated_failures_log_the_traceback_once_then_one_line_each(server_loaded, server_song, monkeypatch, caplog):
-    dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0)
+    dancer = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0)
     fail_steps(monkeypatch, {2, 3, 7})
     with caplog.at_level(logging.ERROR, "engine.choreography.live"):
         nodes = run_dancer(dancer, server_song[: 9 * SR])
@@ -141,8 +141,9 @@ def test_a_failing_beat_tracker_or_rotation_solve_loses_only_that_part(server_lo
     import engine.choreography.live as live
 
     rig = library_rig(server_loaded)
-    on_rig = run_dancer(LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig), server_song)
-    real_beats, real_solve = live.node_music_beats, Retargeter.__call__
+    chor = server_loaded.choreographer(EngineConfig(k=64))
+    on_rig = run_dancer(LiveDancer(chor, FULL_LATENCY_S, rig=rig), server_song)
+    real_beats, real_solve = live.node_music_beats, BoneSolver.__call__
     count = {"beats": 0, "solve": 0}
 
     def beats(*args: Any, **kw: Any) -> np.ndarray:
@@ -151,15 +152,15 @@ def test_a_failing_beat_tracker_or_rotation_solve_loses_only_that_part(server_lo
             raise ValueError("injected beat-tracker failure")
         return real_beats(*args, **kw)
 
-    def solve(self: Retargeter, world: np.ndarray) -> np.ndarray:
+    def solve(self: BoneSolver, world: np.ndarray) -> np.ndarray:
         count["solve"] += 1
         if count["solve"] == 7:
             raise FloatingPointError("injected rotation failure")
         return real_solve(self, world)
 
     monkeypatch.setattr(live, "node_music_beats", beats)
-    monkeypatch.setattr(Retargeter, "__call__", solve)
-    dancer = LiveDancer(server_loaded.engine(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig)
+    monkeypatch.setattr(BoneSolver, "__call__", solve)
+    dancer = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), FULL_LATENCY_S, rig=rig)
     nodes = run_dancer(dancer, server_song)
     # the dance itself is untouched: every second as without the failures (on the rig), but the one whose
     # rotations failed streams its blended pose as it is (not put on the rig: as a dancer without a rig does)

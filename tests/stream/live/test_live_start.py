@@ -56,7 +56,7 @@ def test_the_engine_chooses_each_node_lead_seconds_before_it_is_due(server_loade
     rates = server_loaded.library.rates
     audio = server_song[: 6 * rates.sample_rate]
     for lead in (0.3, 0.0):
-        d = LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0, rates, lead_s=lead)
+        d = LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0, rates, lead_s=lead)
         assert [n.t for n in d.begin().nodes] == [0]
         sched = HopScheduler(rates, engine_first_hop(0.0, lead, rates))
         for hop in sched.feed(audio):
@@ -65,7 +65,7 @@ def test_the_engine_chooses_each_node_lead_seconds_before_it_is_due(server_loade
             assert end == pytest.approx(hop.index + 1 - lead)
             assert got == [hop.index + 1]  # due at music time index + 1, chosen at index + 1 - lead
     with pytest.raises(ValueError):
-        LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0, rates, lead_s=1.0)
+        LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0, rates, lead_s=1.0)
 
 
 def test_hops_with_a_short_first_hop_do_not_depend_on_block_sizes():

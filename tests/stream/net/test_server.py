@@ -322,10 +322,10 @@ def test_the_server_hop_path_without_sockets_equals_the_offline_dance(server_loa
     from stream.net.server import library_rig
 
     rig = library_rig(server_loaded)  # the server's rig: the offline dance is on it too
-    world, nodes = dance_live(LiveDancer(server_loaded.engine(EngineConfig()), FULL_LATENCY_S, rig=rig,
+    world, nodes = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig()), FULL_LATENCY_S, rig=rig,
                                          listener=server_loaded.listener), server_song)
     assert np.array_equal(world, offline.world) and all(n.predicted == 0 for n in nodes)
-    live, nodes0 = dance_live(LiveDancer(server_loaded.engine(EngineConfig()), 0.0), server_song)
+    live, nodes0 = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig()), 0.0), server_song)
     assert live.shape == offline.world.shape and np.isfinite(live).all()
     assert nodes0[0].predicted == 240 and sum(n.predicted for n in nodes0) > 0
 
@@ -336,7 +336,7 @@ def test_a_long_stream_drops_old_mel_without_changing_the_dance(server_loaded, s
     from engine.choreography.session import dance_live
 
     audio = np.concatenate([server_song, server_song[::-1]])  # 24 s
-    ref, _ = dance_live(LiveDancer(server_loaded.engine(EngineConfig(k=64)), latency, rebase_after_s=1e9), audio)
-    got, _ = dance_live(LiveDancer(server_loaded.engine(EngineConfig(k=64)), latency, rebase_after_s=13, keep_s=12),
-                        audio)
+    ref, _ = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), latency, rebase_after_s=1e9), audio)
+    chor = server_loaded.choreographer(EngineConfig(k=64))
+    got, _ = dance_live(LiveDancer(chor, latency, rebase_after_s=13, keep_s=12), audio)
     assert np.array_equal(got, ref)

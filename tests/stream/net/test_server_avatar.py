@@ -12,7 +12,7 @@ import pytest
 import soundfile as sf
 
 from engine.choreography.choreographer import EngineConfig
-from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics, nlerp, solve_rotations
+from engine.motion.bones import BONE_NAMES, BONE_PARENTS, forward_kinematics, nlerp, solve_rotations
 from engine.wire import Hello, Pose, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource

@@ -222,7 +222,7 @@ def test_hard_clipping_is_danced_as_it_sounds(server_loaded):
     music = clicks(120, 12)
     clipped = np.clip(music * 50.0, -1.0, 1.0)  # square-ish clicks at full scale
     assert np.mean(np.abs(clipped) == 1.0) > 0.005  # every click flattened at full scale
-    world, nodes = dance_live(LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0), clipped)
+    world, nodes = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0), clipped)
     assert np.isfinite(world).all() and world.shape[0] == n_output_frames(12.0, 20)
     beats = np.concatenate([n.t + n.music_beats for n in nodes])
     assert np.median(np.diff(beats[beats > 4])) == pytest.approx(0.5, abs=0.02)  # still 120 bpm
@@ -256,7 +256,7 @@ def test_silence_with_a_dc_offset_is_silent_but_a_change_of_dc_is_heard():
 def test_minutes_of_silence_keep_the_dancer_moving_at_the_default_tempo_then_music_resumes(server_loaded):
     silence, music = 150, clicks(100, 12)
     audio = np.concatenate([np.zeros(silence * SR, np.float32), music])
-    world, nodes = dance_live(LiveDancer(server_loaded.engine(EngineConfig(k=64)), 0.0), audio)
+    world, nodes = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), 0.0), audio)
     assert np.isfinite(world).all() and world.shape[0] == n_output_frames(audio.shape[0] / SR, 20)
     quiet = world[20: silence * 20 + 1]
     speed = np.linalg.norm(np.diff(quiet, axis=0), axis=2).mean(axis=1) * 20  # m/s per frame
@@ -272,7 +272,7 @@ def test_minutes_of_silence_keep_the_dancer_moving_at_the_default_tempo_then_mus
 @pytest.mark.parametrize("latency", [0.0, FULL_LATENCY_S])
 def test_an_abrupt_tempo_change_is_followed_by_the_music_beats(server_loaded, latency):
     audio = np.concatenate([clicks(90, 20, seed=1), clicks(150, 20, seed=2)])
-    world, nodes = dance_live(LiveDancer(server_loaded.engine(EngineConfig(k=64)), latency), audio)
+    world, nodes = dance_live(LiveDancer(server_loaded.choreographer(EngineConfig(k=64)), latency), audio)
     assert np.isfinite(world).all() and world.shape[0] == 800
     beats = np.concatenate([n.t + n.music_beats for n in nodes])
     before, after = beats[(beats >= 6) & (beats < 19)], beats[(beats >= 28) & (beats < 39)]

@@ -8,10 +8,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from engine.errors import ConfigError
-from engine.motion.retarget import (
+from engine.motion.bones import (
     BONE_NAMES,
     BONE_PARENTS,
-    Retargeter,
+    BoneSolver,
     Rig,
     build_rig,
     forward_kinematics,
@@ -112,7 +112,7 @@ def test_quaternions_are_unit_and_hemisphere_continuous_also_across_batches(rig,
     assert q.dtype == np.float32 and q.shape == (world.shape[0], len(BONE_NAMES), 4)
     assert np.abs(np.linalg.norm(q, axis=-1) - 1).max() < 1e-5
     assert (np.sum(q[1:] * q[:-1], axis=-1) >= 0).all()
-    rt = Retargeter(rig)
+    rt = BoneSolver(rig)
     parts = np.concatenate([rt(world[i:i + 20]) for i in range(0, world.shape[0], 20)])
     assert np.allclose(parts, q, atol=1e-6)
     flipped = solve_rotations(rig, world[1:], previous=-q[0].astype(np.float64))

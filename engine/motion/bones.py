@@ -317,7 +317,7 @@ def solve_rotations(rig: Rig, world: np.ndarray, previous: np.ndarray | None = N
     return q.astype(np.float32)
 
 
-class Retargeter:
+class BoneSolver:
     """``solve_rotations`` over a stream, frame batches in order: keeps the hemisphere across batches."""
 
     def __init__(self, rig: Rig) -> None:
