@@ -83,27 +83,27 @@ def bank_for(music: dict[str, np.ndarray], speech: dict[str, np.ndarray], cfg: L
     path = cache_dir() / f"listen-bank-{h.hexdigest()[:16]}.npz"
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
-            names = [str(n) for n in z["names"]]
             bank = FeatureBank()
-            for i, n in enumerate(names):
-                bank.add(n, z[f"x{i}"], int(z["labels"][i]), str(z["groups"][i]))
+            for i, n in enumerate(str(n) for n in z["names"]):
+                bank.add(n, z[f"x{i}"], z[f"y{i}"], str(z["groups"][i]).split("\x1f"))
             return bank
     log(f"building the feature bank ({len(music)} pieces of music, {len(speech)} speech) -> {path}")
-    bank = build_bank(music, speech, cfg, progress=lambda i, n, name: log(f"  bank {i}/{n} {name}") if i % 10 == 0
+    bank = build_bank(music, speech, cfg, progress=lambda i, n, name: log(f"  bank {i}/{n} {name}") if i % 20 == 0
                       else None)
     names = list(bank.frames)
-    np.savez(path, names=np.array(names), labels=np.array([bank.label[n] for n in names]),
-             groups=np.array([bank.group[n] for n in names]), **{f"x{i}": bank.frames[n] for i, n in enumerate(names)})
+    arrays = {f"x{i}": bank.frames[n] for i, n in enumerate(names)}
+    arrays.update({f"y{i}": bank.labels[n] for i, n in enumerate(names)})
+    np.savez(path, names=np.array(names), groups=np.array(["\x1f".join(bank.groups[n]) for n in names]), **arrays)
     return bank
 
 
 def loo_model(banks: tuple[FeatureBank, FeatureBank], leave: list[str], half: int, cfg: ListenTrainConfig
               ) -> ListenerModel:
     """The listener fitted on the music bank without ``leave`` and on half ``half`` (0, 1) of the speech."""
-    xm, ym = banks[0].arrays([*leave, *(g for g in set(banks[0].group.values()) if g.startswith("speech:"))])
-    xs, ys = banks[1].arrays([g for g in set(banks[1].group.values()) if g != f"speech:half{half}"])
-    keep = ys == 1
-    return fit_listener(np.concatenate([xm, xs[keep]]), np.concatenate([ym, ys[keep]]), cfg,
+    xm, ym = banks[0].arrays(leave)
+    other = {g for gs in banks[1].groups.values() for g in gs if g.startswith("speech:") and g != f"speech:half{half}"}
+    xs, ys = banks[1].arrays(sorted(other))  # the training half's speech, its babble and the room sounds
+    return fit_listener(np.concatenate([xm, xs]), np.concatenate([ym, ys]), cfg,
                         meta={"left_out": leave, "speech_half": half})
 
 

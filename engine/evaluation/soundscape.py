@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import butter, lfilter
+from scipy.signal import butter, fftconvolve, lfilter
 
 from ..config import RATES
 from ..models.listen import CLASSES
@@ -53,7 +53,7 @@ def quiet_sound(kind: str, seconds: float, rng: np.random.Generator, db: float =
         x = _shaped(n, rng, 1.0, None, sr)
     elif kind == "brown":
         x = _shaped(n, rng, 2.0, None, sr)
-        x -= np.convolve(x, np.ones(sr // 10) / (sr // 10), "same")  # no DC drift
+        x -= fftconvolve(x, np.ones(sr // 10) / (sr // 10), "same")  # no DC drift
     elif kind == "room":
         x = _shaped(n, rng, rng.uniform(0.3, 1.0), rng.uniform(200.0, 1000.0), sr)
     elif kind == "hum":
@@ -61,13 +61,15 @@ def quiet_sound(kind: str, seconds: float, rng: np.random.Generator, db: float =
         x = sum(np.sin(2 * np.pi * f0 * k * t + rng.uniform(0, 2 * np.pi)) / k ** rng.uniform(0.5, 1.5)
                 for k in range(1, 9)) + 0.02 * rng.standard_normal(n)
     elif kind == "hvac":
-        x = _shaped(n, rng, 0.0, rng.uniform(80.0, 600.0), sr) * (1.0 + 0.2 * np.sin(2 * np.pi * rng.uniform(0.1, 0.5) * t))
+        sway = 1.0 + 0.2 * np.sin(2 * np.pi * rng.uniform(0.1, 0.5) * t)
+        x = _shaped(n, rng, 0.0, rng.uniform(80.0, 600.0), sr) * sway
     elif kind == "clicks":  # keys or a mouse: short bursts at irregular times
         x = 0.001 * rng.standard_normal(n)
         burst = int(0.008 * sr)
         at = np.cumsum(rng.exponential(0.35 * sr, int(seconds / 0.35) + 4)).astype(np.int64)
         for p in at[at < n - burst]:
-            x[p: p + burst] += rng.uniform(0.2, 1.0) * np.exp(-np.arange(burst) / (burst / 6)) * rng.standard_normal(burst)
+            env = np.exp(-np.arange(burst) / (burst / 6))
+            x[p: p + burst] += rng.uniform(0.2, 1.0) * env * rng.standard_normal(burst)
     elif kind == "applause":  # many people clapping, each at their own rate
         x = np.zeros(n)
         burst = int(0.012 * sr)
@@ -104,7 +106,7 @@ def syllables(y: np.ndarray, sr: int = RATES.sample_rate) -> list[tuple[int, int
     cuts, _ = find_peaks(-env, distance=8, prominence=3.0)
     edges = np.concatenate([[0], cuts, [n]]) * hop
     top = float(env.max())
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)
             if b - a >= 4 * hop and float(env[a // hop: b // hop].max()) > top - 35.0]
 
 
@@ -175,7 +177,7 @@ def vary_speech(y: np.ndarray, rng: np.random.Generator, variant: int, sr: int =
         m = int(0.6 * sr)
         ir = rng.standard_normal(m) * np.exp(-np.arange(m) / (sr * rng.uniform(0.03, 0.12)))
         ir[0] = rng.uniform(1.0, 4.0)
-        x = np.convolve(x, ir / np.sqrt(np.sum(ir ** 2)))[: x.shape[0]]
+        x = fftconvolve(x, ir / np.sqrt(np.sum(ir ** 2)))[: x.shape[0]]
     x = at_db(x, rng.uniform(-45.0, -8.0)).astype(np.float64)
     dyn = rng.uniform()
     if dyn < 0.15:  # shouted into a mic that clips

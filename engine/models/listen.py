@@ -20,18 +20,30 @@ MUSIC, SPEECH, QUIET = range(3)
 
 @dataclass(frozen=True)
 class ListenerHead:
-    """p(class | features) = softmax(W z + b) over the features named ``columns``, z standardised by the training
-    mean and std: mean, std (F,); weight (3, F); bias (3,)."""
+    """p(class | features) = softmax(W h + b) over the features named ``columns``, z standardised by the training
+    mean and std, h = z (logistic) or h = tanh(W1 z + b1) (one hidden layer): mean, std (F,); weight (3, H);
+    bias (3,); w1 (H, F) and b1 (H,), or both None."""
 
     columns: tuple[str, ...]
     mean: np.ndarray
     std: np.ndarray
     weight: np.ndarray
     bias: np.ndarray
+    w1: np.ndarray | None = None
+    b1: np.ndarray | None = None
+
+    @property
+    def hidden(self) -> int:
+        """Hidden units (0: logistic)."""
+        return 0 if self.w1 is None else int(self.w1.shape[0])
 
     def __post_init__(self) -> None:
         f = len(self.columns)
-        if self.mean.shape != (f,) or self.std.shape != (f,) or self.weight.shape != (len(CLASSES), f) \
+        h = self.hidden or f
+        if (self.w1 is None) != (self.b1 is None) or (self.w1 is not None and self.b1 is not None and (
+                self.w1.shape != (h, f) or self.b1.shape != (h,))):
+            raise CheckpointError(f"listener head: hidden layer shapes do not fit {f} features")
+        if self.mean.shape != (f,) or self.std.shape != (f,) or self.weight.shape != (len(CLASSES), h) \
                 or self.bias.shape != (len(CLASSES),):
             raise CheckpointError(f"listener head: shapes {self.mean.shape} {self.std.shape} {self.weight.shape} "
                                   f"{self.bias.shape} do not fit {f} features and {len(CLASSES)} classes")
@@ -42,6 +54,8 @@ class ListenerHead:
         """(n, N_FEATURES) -> (n, 3) logits."""
         cols = [FEATURE_NAMES.index(c) for c in self.columns]
         z = (np.asarray(x, np.float64)[:, cols] - self.mean) / self.std
+        if self.w1 is not None and self.b1 is not None:
+            z = np.tanh(z @ self.w1.T + self.b1)
         return z @ self.weight.T + self.bias
 
 
@@ -75,10 +89,10 @@ class ListenerModel:
     def to_checkpoint(self) -> dict[str, Any]:
         """Format version, config and plain tensors (torch.save; load with weights_only=True)."""
         t = {f"{i}.{k}": torch.from_numpy(np.ascontiguousarray(getattr(h, k), np.float32))
-             for i, h in enumerate(self.heads) for k in ("mean", "std", "weight", "bias")}
+             for i, h in enumerate(self.heads) for k in _keys(h.hidden)}
         return {"format": LISTENER_FORMAT, "version": LISTENER_VERSION,
                 "config": {"features": list(self.features), "classes": list(CLASSES),
-                           "heads": [list(h.columns) for h in self.heads]},
+                           "heads": [{"columns": list(h.columns), "hidden": h.hidden} for h in self.heads]},
                 "tensors": t, "meta": dict(self.meta or {})}
 
     @staticmethod
@@ -97,8 +111,11 @@ class ListenerModel:
         heads_cfg = cfg.get("heads")
         if not isinstance(heads_cfg, list) or not heads_cfg:
             raise CheckpointError(f"{where}: no heads")
+        if not all(isinstance(h, dict) and isinstance(h.get("columns"), list) and isinstance(h.get("hidden"), int)
+                   for h in heads_cfg):
+            raise CheckpointError(f"{where}: heads must name their columns and hidden units")
         t = ck.get("tensors") or {}
-        keys = {f"{i}.{k}" for i in range(len(heads_cfg)) for k in ("mean", "std", "weight", "bias")}
+        keys = {f"{i}.{k}" for i, h in enumerate(heads_cfg) for k in _keys(h["hidden"])}
         if set(t) != keys:
             raise CheckpointError(f"{where}: tensors {sorted(t)}, expected {sorted(keys)}")
         try:
@@ -108,6 +125,11 @@ class ListenerModel:
         if not all(np.isfinite(a).all() for a in arrays.values()) \
                 or any((arrays[f"{i}.std"] <= 0).any() for i in range(len(heads_cfg))):
             raise CheckpointError(f"{where}: non-finite weights or a std <= 0")
-        heads = tuple(ListenerHead(tuple(str(c) for c in cols), *(arrays[f"{i}.{k}"] for k in
-                                   ("mean", "std", "weight", "bias"))) for i, cols in enumerate(heads_cfg))
+        heads = tuple(ListenerHead(tuple(str(c) for c in h["columns"]),
+                                   **{k: arrays[f"{i}.{k}"] for k in _keys(h["hidden"])})
+                      for i, h in enumerate(heads_cfg))
         return ListenerModel(heads, feats, dict(ck.get("meta") or {}))
+
+
+def _keys(hidden: int) -> tuple[str, ...]:
+    return ("mean", "std", "weight", "bias") + (("w1", "b1") if hidden else ())

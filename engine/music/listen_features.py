@@ -10,37 +10,35 @@ import numpy as np
 from ..config import RATES, Rates
 
 FEATURE_NAMES = (
-    # level against the running noise floor, and its steadiness (never clipped: they carry the quiet itself)
+    # level against the running noise floor (never restarted: they carry the quiet itself)
     "excess",  # mean dB of the last 0.5 s above the noise floor, over the bands (0 for a steady hiss)
-    "full",  # share of the bands 10 dB above the noise floor over the last 0.5 s (music fills the spectrum)
+    "full",  # share of the bands 10 dB above the noise floor over the last 0.5 s
+    # content, over the current sound (windows restart where it starts; NaN while too short)
     "evar",  # std of the 0.1-s energy (dB) over the last 2 s (a steady noise barely varies)
-    # content, over the current sound (windows restart at a sound onset; NaN while too short)
     "gap05",  # share of the last 0.5 s's frames 6 dB below its mean power (syllable gaps)
     "gap1",  # the same over the last second
     "gap2",  # share of the last 2 s's frames 10 dB below its mean power (pauses)
     "gap4",  # the same over the last 4 s (phrase pauses)
     "deep",  # share of the last 2 s's frames 20 dB below its mean power (speech falls silent, music rarely)
     "midgap",  # gap1 of the 300-4000 Hz band alone (the voice's band dips between syllables)
-    "mod",  # share of the 2-s energy envelope's 0.5-15 Hz modulation that lies at 3-6 Hz (syllable rate)
-    "midmod",  # the same of the 300-4000 Hz band
     "flux05",  # mean onset (positive log-mel difference, dB per frame) over the last 0.5 s
     "flux",  # the same over the last second
     "pulse2",  # the onsets' normalised autocorrelation peak at beat lags (0.3-1 s) over the last 2 s
     "pulse",  # the same over the last 3 s
     "pulse4",  # the same over the last 4 s
     "prep",  # the 3-s autocorrelation at twice the peak's lag (a beat repeats, a syllable rhythm does not)
-    "lowflux",  # mean onset below 150 Hz over the last 2 s (kicks)
-    "lowpulse",  # pulse of the onsets below 150 Hz over the last 3 s
+    "lowgap",  # share of the last second's frames 10 dB below the mean power below 150 Hz (a bass holds)
+    "specstab",  # mean |dB| change of the band-mean-free spectrum between the last two 0.5-s halves (timbre holds)
     "low",  # energy below 150 Hz relative to all energy, dB, over the last second (kick and bass)
     "high",  # energy above 4 kHz relative to all energy, dB, over the last second (fricatives, hi-hats)
     "censd",  # std of the spectral centroid (octaves) over the last second (voiced/unvoiced alternation)
     "hfsd",  # std of the high share (dB) over the last second (fricatives come and go)
-    "sustain05",  # correlation, 0.1 s apart, of the last 0.5 s's spectra less band and frame means (held notes)
-    "sustain",  # the same over the last second
-    "sustlo",  # the same below 1 kHz, 0.05 s apart (harmonics that hold, against a voice's gliding pitch)
+    "hold05",  # share of the spectral peaks below 1 kHz still there 0.1 s later, over the last 0.5 s (held notes)
+    "hold",  # the same over the last second
+    "glide",  # share of those peaks found one band off 0.1 s later instead (a voice's pitch glides)
 )
 N_FEATURES = len(FEATURE_NAMES)
-N_LEVEL = 3  # the first N_LEVEL features are never clipped (never NaN once a floor block is heard)
+N_LEVEL = 2  # the first N_LEVEL features are never restarted (never NaN once a floor block is heard)
 
 
 @dataclass(frozen=True)
@@ -53,20 +51,29 @@ class ListenFeatureConfig:
     floor_blocks: int = 10  # ... the last this many blocks (5 s)
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
-    jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there
+    jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
+    drop_run: int = 5  # so do this many steady listener frames ...
+    drop_db: float = 15.0  # ... this many dB below the steady_run frames before them (a sound that stopped)
     low_hz: float = 150.0
     high_hz: float = 4000.0
     mid_hz: tuple[float, float] = (300.0, 4000.0)
-    sustlo_hz: float = 1000.0
+    peak_hz: float = 1000.0  # spectral peaks are looked for below this (where the bands resolve harmonics) ...
+    peak_db: float = 25.0  # ... within this many dB of the frame's highest band there
+    peak_lag: int = 6  # mel frames between the spectra compared for held peaks
     onset_max_hz: float = 6000.0  # the beat tracker's onset bands
 
 
-# (name, window in mel frames at 60 fps, shortest clipped window it is defined on)
-_W = {"gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60), "gap4": (240, 120), "deep": (120, 60), "midgap": (60, 30),
-      "mod": (120, 60), "midmod": (120, 60), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
-      "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowflux": (120, 60), "lowpulse": (180, 120),
-      "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "sustain05": (30, 18),
-      "sustain": (60, 30), "sustlo": (60, 30)}
+# window in mel frames at 60 fps, shortest (restarted) window it is defined on
+_W = {"evar": (120, 30), "gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60), "gap4": (240, 120),
+      "deep": (120, 60), "midgap": (60, 30), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
+      "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowgap": (60, 30), "specstab": (60, 36),
+      "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "hold05": (30, 18),
+      "hold": (60, 30), "glide": (60, 30)}
+
+
+def ready_s(name: str, rates: Rates = RATES) -> float:
+    """Seconds of a sound before content feature ``name`` is defined (0 for the level features)."""
+    return _W[name][1] / 60.0 if name in _W else 0.0
 
 
 class ListenFeatures:
@@ -76,8 +83,9 @@ class ListenFeatures:
     come in, so the vectors after frames [0, n) do not depend on how they were fed. Every feature is a difference
     or ratio of levels, so a gain change of the input changes none of them (except around the moment it happens).
     The content features look at the current sound only: a level jump after a steady stretch (a song after a
-    pause or a room's hiss, a voice after silence) restarts their windows, so a song is judged on the song alone;
-    a content feature whose window is not yet long enough is NaN (the model leaves it out)."""
+    pause or a room's hiss, a voice after silence) or a steady drop well below what played (a sound that stopped)
+    restarts their windows, so a song is judged on the song alone; a content feature whose window is not yet
+    long enough is NaN (the model leaves it out)."""
 
     def __init__(self, rates: Rates = RATES, cfg: ListenFeatureConfig = ListenFeatureConfig()) -> None:
         import librosa
@@ -89,7 +97,7 @@ class ListenFeatures:
         self._low = freqs < cfg.low_hz
         self._high = freqs > cfg.high_hz
         self._mid = (freqs > cfg.mid_hz[0]) & (freqs < cfg.mid_hz[1])
-        self._slo = freqs < cfg.sustlo_hz
+        self._npk = max(int(np.sum(freqs < cfg.peak_hz)), 3)
         self._onset = freqs < cfg.onset_max_hz
         self._logf = np.log2(freqs)
         scale = rates.mel_fps / 60.0
@@ -101,7 +109,10 @@ class ListenFeatures:
     def reset(self) -> None:
         n, c = self.rates.n_mels, self._cap
         self._mel = np.zeros((c, n), np.float64)
-        self._q = np.zeros((c, 7), np.float64)  # per frame: energy, onset, centroid, low, high, mid dB, low onset
+        # per frame: energy dB, onset, centroid, low share dB, high share dB, mid dB, low dB, energy power,
+        # peaks, peaks held, peaks one band off
+        self._q = np.zeros((c, 11), np.float64)
+        self._pk = np.zeros((c, self._npk - 2), bool)
         self._len = 0  # frames in the buffers
         self._pending = np.zeros((0, n), np.float64)  # frames of an unfinished listener frame
         self._prev: np.ndarray | None = None
@@ -109,7 +120,7 @@ class ListenFeatures:
         self._block = np.zeros(n)  # running power sum of the current floor block
         self._blocks: list[np.ndarray] = []  # dB means of the last floor blocks
         self._seg = 0  # mel frame the content windows start at
-        self._levels: list[float] = []  # dB of the last listener frames (for the jump rule)
+        self._levels: list[float] = []  # dB of the last listener frames (for the restarts)
 
     @property
     def n_frames(self) -> int:
@@ -141,37 +152,62 @@ class ListenFeatures:
 
     def _push(self, m: np.ndarray) -> None:
         """Per-frame quantities of one listener frame's mel frames ``m`` (frame_hop, n_mels) into the buffers."""
-        f = m.shape[0]
+        cfg, f = self.cfg, m.shape[0]
         if self._len + f > self._cap:
-            keep = self.cfg.history
+            keep = cfg.history
             self._mel[:keep] = self._mel[self._len - keep: self._len]
             self._q[:keep] = self._q[self._len - keep: self._len]
+            self._pk[:keep] = self._pk[self._len - keep: self._len]
             self._len = keep
         p = np.power(10.0, m / 10.0)
         tot = p.sum(axis=1) + 1e-12
         prev = np.vstack([(self._prev if self._prev is not None else m[0])[None], m[:-1]])
         d = np.maximum(m - prev, 0.0)
-        q = self._q[self._len: self._len + f]
+        j = self._len
+        q = self._q[j: j + f]
         q[:, 0] = 10.0 * np.log10(tot)
         q[:, 1] = d[:, self._onset].mean(axis=1)
         q[:, 2] = (p * self._logf).sum(axis=1) / tot
-        q[:, 3] = 10.0 * np.log10(p[:, self._low].sum(axis=1) + 1e-12) - q[:, 0]
+        low = 10.0 * np.log10(p[:, self._low].sum(axis=1) + 1e-12)
+        q[:, 3] = low - q[:, 0]
         q[:, 4] = 10.0 * np.log10(p[:, self._high].sum(axis=1) + 1e-12) - q[:, 0]
         q[:, 5] = 10.0 * np.log10(p[:, self._mid].sum(axis=1) + 1e-12)
-        q[:, 6] = d[:, self._low].mean(axis=1)
-        self._mel[self._len: self._len + f] = m
+        q[:, 6] = low
+        q[:, 7] = tot
+        lo = m[:, : self._npk]
+        pk = (lo[:, 1:-1] > lo[:, :-2]) & (lo[:, 1:-1] >= lo[:, 2:]) \
+            & (lo[:, 1:-1] > lo.max(axis=1, keepdims=True) - cfg.peak_db)
+        self._pk[j: j + f] = pk
+        q[:, 8] = pk.sum(axis=1)
+        lag = cfg.peak_lag
+        if j >= lag:
+            before = self._pk[j - lag: j + f - lag]
+            near = pk.copy()
+            near[:, 1:] |= pk[:, :-1]
+            near[:, :-1] |= pk[:, 1:]
+            q[:, 9] = (before & pk).sum(axis=1)
+            q[:, 10] = (before & near & ~pk).sum(axis=1)
+        else:
+            q[:, 9:11] = 0.0
+        self._mel[j: j + f] = m
         self._len += f
         self._prev = m[-1].copy()
         self._block += p.sum(axis=0)
         self._n += f
-        # a jump above a steady stretch starts a new sound
-        level = 10.0 * math.log10(float(tot.mean()))
-        run = self.cfg.steady_run
-        ref = self._levels[-run:]
-        if len(ref) == run and max(ref) - min(ref) < self.cfg.steady_db and level > max(ref) + self.cfg.jump_db:
-            self._seg = self._n - f
-        self._levels.append(level)
-        del self._levels[: -run]
+        # a jump above a steady stretch, or a steady drop well below what played, starts a new sound
+        lv = self._levels
+        lv.append(10.0 * math.log10(float(tot.mean())))
+        run, drop = cfg.steady_run, cfg.drop_run
+        if len(lv) > run:
+            ref = lv[-run - 1: -1]
+            if max(ref) - min(ref) < cfg.steady_db and lv[-1] > max(ref) + cfg.jump_db:
+                self._seg = self._n - f
+        if len(lv) >= run + drop:
+            now, ref = lv[-drop:], lv[-run - drop: -drop]
+            if max(now) - min(now) < cfg.steady_db and ref[-1] > max(now) + cfg.steady_db \
+                    and max(now) < _mean_db(np.array(ref)) - cfg.drop_db:
+                self._seg = max(self._seg, self._n - drop * f)
+        del lv[: -(run + drop)]
 
     def _vector(self) -> np.ndarray:
         """The feature vector at the current frame (a listener frame boundary)."""
@@ -185,31 +221,26 @@ class ListenFeatures:
             cur = 10.0 * np.log10(np.power(10.0, mel[n - h:] / 10.0).mean(axis=0) + 1e-12)
             v[0] = float(np.maximum(cur - floor, 0.0).mean())
             v[1] = float(np.mean(cur - floor > 10.0))
-        tenth = fps // 10
-        k10 = min(n, 2 * fps) // tenth
-        if k10 > 1:
-            v[2] = float(np.std(_db_means(e[n - k10 * tenth:].reshape(k10, tenth))))
         age = self._n - self._seg
-        ix = self._idx
+        ix, wins = self._idx, self._w
 
         def win(name: str) -> int:
-            w, least = self._w[name]
+            w, least = wins[name]
             w = min(w, age, n)
             return w if w >= least else 0
 
+        tenth = fps // 10
+        w = win("evar") // tenth
+        if w:
+            v[ix["evar"]] = float(np.std(10.0 * np.log10(q[n - w * tenth: n, 7].reshape(w, tenth).mean(axis=1))))
         for name, thr in (("gap05", 6.0), ("gap1", 6.0), ("gap2", 10.0), ("gap4", 10.0), ("deep", 20.0)):
             w = win(name)
             if w:
                 x = e[n - w:]
-                v[ix[name]] = float(np.mean(x < _mean_db(x) - thr))
+                v[ix[name]] = float(np.count_nonzero(x < 10.0 * math.log10(float(q[n - w:, 7].mean())) - thr)) / w
         w = win("midgap")
         if w:
-            x = q[n - w:, 5]
-            v[ix["midgap"]] = float(np.mean(x < _mean_db(x) - 6.0))
-        w = win("mod")
-        if w:
-            v[ix["mod"]] = _modulation_share(e[n - w:], fps)
-            v[ix["midmod"]] = _modulation_share(q[n - w:, 5], fps)
+            v[ix["midgap"]] = _gap_share(q[n - w:, 5], 6.0)
         for name in ("flux05", "flux"):
             w = win(name)
             if w:
@@ -221,26 +252,37 @@ class ListenFeatures:
                 v[ix[name]] = pk
                 if name == "pulse" and win("prep"):
                     v[ix["prep"]] = rep
-        w = win("lowflux")
+        w = win("lowgap")
         if w:
-            v[ix["lowflux"]] = float(q[n - w:, 6].mean())
-        w = win("lowpulse")
+            v[ix["lowgap"]] = _gap_share(q[n - w:, 6], 10.0)
+        w = win("specstab")
         if w:
-            v[ix["lowpulse"]] = _pulse(q[n - w:, 6], fps)[0]
+            h = w // 2
+            a = 10.0 * np.log10(np.power(10.0, mel[n - h:] / 10.0).mean(axis=0) + 1e-12)
+            b = 10.0 * np.log10(np.power(10.0, mel[n - 2 * h: n - h] / 10.0).mean(axis=0) + 1e-12)
+            d = (a - a.mean()) - (b - b.mean())
+            v[ix["specstab"]] = float(np.abs(d).mean())
         w = win("low")
         if w:
             v[ix["low"]] = _mean_db(q[n - w:, 3])
             v[ix["high"]] = _mean_db(q[n - w:, 4])
             v[ix["censd"]] = float(q[n - w:, 2].std())
             v[ix["hfsd"]] = float(q[n - w:, 4].std())
-        w = win("sustain05")
-        if w:
-            v[ix["sustain05"]] = _sustain(mel[n - w:], max(fps // 10, 1))
-        w = win("sustain")
-        if w:
-            v[ix["sustain"]] = _sustain(mel[n - w:], max(fps // 10, 1))
-            v[ix["sustlo"]] = _sustain(mel[n - w:, self._slo], max(fps // 20, 1))
+        lag = self.cfg.peak_lag
+        for name in ("hold05", "hold"):
+            w = win(name)
+            if w:
+                base = float(q[n - w: n - lag, 8].sum())
+                held = float(q[n - w + lag: n, 9].sum())
+                v[ix[name]] = held / base if base > 0 else 0.0
+                if name == "hold":
+                    v[ix["glide"]] = float(q[n - w + lag: n, 10].sum()) / base if base > 0 else 0.0
         return v
+
+
+def _gap_share(x: np.ndarray, db: float) -> float:
+    """Share of levels ``x`` (dB) more than ``db`` below their mean power."""
+    return float(np.count_nonzero(x < _mean_db(x) - db)) / x.shape[0]
 
 
 def _mean_db(e: np.ndarray) -> float:
@@ -253,15 +295,6 @@ def _db_means(e: np.ndarray) -> np.ndarray:
     """(k, m) levels (dB) -> (k,) dB of each row's mean power."""
     top = e.max(axis=1, keepdims=True)
     return (top + 10.0 * np.log10(np.mean(np.power(10.0, (e - top) / 10.0), axis=1, keepdims=True)))[:, 0]
-
-
-def _modulation_share(e: np.ndarray, fps: int) -> float:
-    """The share of the envelope's 0.5-15 Hz modulation power that lies at 3-6 Hz."""
-    env = (e - e.mean()) * np.hanning(e.shape[0])
-    s = np.abs(np.fft.rfft(env)) ** 2
-    f = np.fft.rfftfreq(e.shape[0], 1.0 / fps)
-    tot = float(s[(f >= 0.5) & (f <= 15.0)].sum())
-    return float(s[(f >= 3.0) & (f <= 6.0)].sum()) / tot if tot > 1e-9 else 0.0
 
 
 def _pulse(o: np.ndarray, fps: int) -> tuple[float, float]:
@@ -277,15 +310,3 @@ def _pulse(o: np.ndarray, fps: int) -> tuple[float, float]:
     acf = np.correlate(x, x, "full")[n - 1: n + top] / (n - np.arange(top + 1)) * (n / e)
     k = lo + int(np.argmax(acf[lo: hi + 1]))
     return float(acf[k]), float(acf[2 * k]) if 2 * k <= top else 0.0
-
-
-def _sustain(m: np.ndarray, lag: int) -> float:
-    """Correlation of the spectra ``lag`` frames apart after removing each band's and each frame's mean: held
-    notes keep their deviation from the average spectrum, a noise's deviations are new every frame."""
-    if m.shape[0] <= lag + 1:
-        return 0.0
-    d = m - m.mean(axis=0, keepdims=True)
-    d = d - d.mean(axis=1, keepdims=True)
-    a, b = d[:-lag], d[lag:]
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return float((a * b).sum()) / den if den > 1e-9 else 0.0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
@@ -14,23 +15,21 @@ from ..config import RATES, Rates
 from ..evaluation.soundscape import QUIET_KINDS, at_db, quiet_sound, rms_db, vary_speech
 from ..models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerHead, ListenerModel
 from ..music.features import LogMel
-from ..music.listen_features import FEATURE_NAMES, ListenFeatures
+from ..music.listen_features import FEATURE_NAMES, ListenFeatures, ready_s
 
 log = logging.getLogger(__name__)
 
-HEADS = (
-    ("excess", "full", "evar"),
-    ("excess", "full", "evar", "gap05", "flux05", "sustain05"),
-    ("excess", "full", "evar", "gap05", "flux05", "sustain05", "gap1", "midgap", "flux", "low", "censd", "hfsd",
-     "sustain", "sustlo"),
-    ("excess", "full", "evar", "gap05", "flux05", "sustain05", "gap1", "midgap", "flux", "low", "censd", "hfsd",
-     "sustain", "sustlo", "gap2", "deep", "mod", "midmod", "pulse2", "lowflux"),
-    ("excess", "full", "evar", "gap05", "flux05", "sustain05", "gap1", "midgap", "flux", "low", "censd", "hfsd",
-     "sustain", "sustlo", "gap2", "deep", "mod", "midmod", "pulse2", "lowflux", "pulse", "prep", "lowpulse"),
-    ("excess", "full", "evar", "gap05", "flux05", "sustain05", "gap1", "midgap", "flux", "low", "censd", "hfsd",
-     "sustain", "sustlo", "gap2", "deep", "mod", "midmod", "pulse2", "lowflux", "pulse", "prep", "lowpulse",
-     "gap4", "pulse4"),
-)
+HEAD_READY_S = (0.0, 0.3, 0.6, 1.0, 1.5, 2.5, 3.0)
+"""A head per age of the current sound: each judges on every feature defined by then."""
+LEFT_OUT = ("high",)  # computed, not used: it made a low-passed fan look like music
+
+
+def default_heads(ready: Sequence[float] = HEAD_READY_S) -> tuple[tuple[str, ...], ...]:
+    """The features of each head: those defined once the current sound has lasted ``ready`` seconds."""
+    return tuple(tuple(f for f in FEATURE_NAMES if ready_s(f) <= r + 1e-9 and f not in LEFT_OUT) for r in ready)
+
+
+HEADS = default_heads()
 """The default heads, shortest windows first (each a superset of the one before)."""
 
 
@@ -50,6 +49,7 @@ class ListenTrainConfig:
     settle_s: float = 0.2  # frames this soon after a change of sound are left out (they still hear the last one)
     l2: float = 1e-3  # weight decay of the fit
     steps: int = 200  # LBFGS iterations
+    hidden: int = 0  # hidden units of each head (0: logistic)
     heads: tuple[tuple[str, ...], ...] = HEADS
 
 
@@ -98,24 +98,33 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
     rng = np.random.default_rng(cfg.seed)
     sr = rates.sample_rate
     items: list[tuple[str, Callable[[], _Piece]]] = []
+
+    def music_piece(y: np.ndarray, at: int, seg: int, name: str) -> _Piece:
+        return _Piece(at_db(y[at: at + seg], rng.uniform(-30.0, -8.0)), MUSIC, (name,))
+
+    def speech_piece(y: np.ndarray, v: int, name: str) -> _Piece:
+        return _Piece(vary_speech(y, rng, v, sr, cfg.speech_seconds), SPEECH, (f"speech:{name}",))
+
+    def quiet_piece(kind: str, db: float, voices: np.ndarray | None, groups: tuple[str, ...]) -> _Piece:
+        return _Piece(quiet_sound(kind, cfg.quiet_seconds, rng, db, voices, sr), QUIET, groups)
+
     for name, y in music.items():
         seg = min(int(cfg.music_segment_s * sr), y.shape[0])
         for j in range(cfg.music_segments):
             hi = max(y.shape[0] - seg, 0)
             at = int(hi * (j + rng.uniform(0.2, 0.8)) / cfg.music_segments)
-            items.append((f"{name}@{j}", lambda y=y, at=at, seg=seg, name=name: _Piece(
-                at_db(y[at: at + seg], rng.uniform(-30.0, -8.0)), MUSIC, (name,))))
+            items.append((f"{name}@{j}", partial(music_piece, y, at, seg, name)))
     for name, y in speech.items():
         for v in range(cfg.speech_variants):
-            items.append((f"{name}#{v}", lambda y=y, v=v, name=name: _Piece(
-                vary_speech(y, rng, v, sr, cfg.speech_seconds), SPEECH, (f"speech:{name}",))))
+            items.append((f"{name}#{v}", partial(speech_piece, y, v, name)))
     for kind in QUIET_KINDS:
-        sources = [(n, np.asarray(y, np.float32)) for n, y in speech.items()] if kind == "babble" else [("", None)]
+        sources: list[tuple[str, np.ndarray | None]] = [(n, np.asarray(y, np.float32)) for n, y in speech.items()] \
+            if kind == "babble" else [("", None)]
         for src, voices in sources:
             for db in cfg.quiet_levels:
                 groups = (f"quiet:{kind}",) + ((f"speech:{src}",) if src else ())
-                items.append((f"{kind}{'/' + src if src else ''}@{db:g}", lambda k=kind, d=db, v=voices, g=groups:
-                              _Piece(quiet_sound(k, cfg.quiet_seconds, rng, d, v, sr), QUIET, g)))
+                label = f"{kind}{'/' + src if src else ''}@{db:g}"
+                items.append((label, partial(quiet_piece, kind, db, voices, groups)))
     others = {MUSIC: [n for n in music], SPEECH: [n for n in speech]}
     bank = FeatureBank()
     logmel = LogMel(rates)
@@ -191,27 +200,37 @@ def fit_listener(x: np.ndarray, y: np.ndarray, cfg: ListenTrainConfig = ListenTr
                                                        "train_accuracy": accs, **(meta or {})})
 
 
-def _fit_head(x: np.ndarray, y: np.ndarray, cols: tuple[str, ...], cfg: ListenTrainConfig) -> tuple[ListenerHead, float]:
+def _fit_head(x: np.ndarray, y: np.ndarray, cols: tuple[str, ...],
+              cfg: ListenTrainConfig) -> tuple[ListenerHead, float]:
     mean = x.mean(axis=0)
     std = np.maximum(x.std(axis=0), 1e-6)
     z = torch.from_numpy((x - mean) / std)
     t = torch.from_numpy(y)
     counts = np.bincount(y, minlength=len(CLASSES)).astype(np.float64)
     w = torch.from_numpy((counts.sum() / (len(CLASSES) * counts))[y])
-    torch.manual_seed(cfg.seed)
-    weight = torch.zeros(len(CLASSES), x.shape[1], dtype=torch.float64, requires_grad=True)
-    bias = torch.zeros(len(CLASSES), dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([weight, bias], max_iter=cfg.steps, line_search_fn="strong_wolfe")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    f, h = x.shape[1], cfg.hidden
+    params: dict[str, torch.Tensor] = {}
+    if h:
+        params["w1"] = (torch.randn(h, f, generator=gen, dtype=torch.float64) / np.sqrt(f)).requires_grad_()
+        params["b1"] = torch.zeros(h, dtype=torch.float64, requires_grad=True)
+    params["weight"] = torch.zeros(len(CLASSES), h or f, dtype=torch.float64, requires_grad=True)
+    params["bias"] = torch.zeros(len(CLASSES), dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS(list(params.values()), max_iter=cfg.steps, line_search_fn="strong_wolfe")
+
+    def logits() -> torch.Tensor:
+        a = torch.tanh(z @ params["w1"].T + params["b1"]) if h else z
+        return a @ params["weight"].T + params["bias"]
 
     def closure() -> torch.Tensor:
         opt.zero_grad()
-        logits = z @ weight.T + bias
-        loss = (torch.nn.functional.cross_entropy(logits, t, reduction="none") * w).sum() / w.sum()
-        loss = loss + cfg.l2 * (weight ** 2).sum()
+        loss = (torch.nn.functional.cross_entropy(logits(), t, reduction="none") * w).sum() / w.sum()
+        loss = loss + cfg.l2 * sum((p ** 2).sum() for k, p in params.items() if k in ("weight", "w1"))
         loss.backward()
         return loss
 
     opt.step(closure)
     with torch.no_grad():
-        acc = float(((z @ weight.T + bias).argmax(dim=1) == t).double().mul(w).sum() / w.sum())
-    return ListenerHead(cols, mean, std, weight.detach().numpy().copy(), bias.detach().numpy().copy()), acc
+        acc = float((logits().argmax(dim=1) == t).double().mul(w).sum() / w.sum())
+    arrays = {k: p.detach().numpy().copy() for k, p in params.items()}
+    return ListenerHead(cols, mean, std, **arrays), acc

@@ -62,6 +62,7 @@ class LiveStream:
     def __init__(self, info: StreamInfo, dancer: LiveDancer, clock: Clock, sample_rate: int, channels: int,
                  expected_s: float | None = None) -> None:
         self.info = info
+        self._event = asyncio.Event()  # before the session: it reports its first change while it starts
         name = f"stream {info.id} ({info.kind}{': ' + info.name if info.name else ''})"
         self.session = LiveSession(dancer, sample_rate, channels, name, expected_s, self._changed)
         self.music = MusicClock(clock)
@@ -69,7 +70,6 @@ class LiveStream:
         self.progress: dict[int, int] = {}
         self.ended = False
         self.done = asyncio.Event()
-        self._event = asyncio.Event()
 
     @property
     def id(self) -> int:

@@ -84,7 +84,14 @@ class Room:
         self.audio_file = source.path
         self._source_task = asyncio.get_running_loop().create_task(source.run(self.pipeline),
                                                                    name=f"source-{self.name}")
+        self._source_task.add_done_callback(self._source_done)
         return self._source_task
+
+    def _source_done(self, task: asyncio.Task[None]) -> None:
+        """A source that failed is said in the log (its task is not awaited by anyone while the room runs)."""
+        if not task.cancelled() and task.exception() is not None:
+            exc = task.exception()
+            log.error("room %s: the source %s failed: %s", self.name, self.source_kind, exc, exc_info=exc)
 
     @property
     def source_kind(self) -> str:

@@ -22,7 +22,7 @@ from clients.subscribe import Frame, Subscription, pose_url, subscribe
 from clients.vmc import VmcEncoder, osc_bundle, osc_message, run_bridge, to_unity_position, to_unity_rotation
 from engine.choreography.choreographer import EngineConfig
 from engine.motion.retarget import BONE_NAMES, forward_kinematics, solve_rotations
-from engine.wire import Hello
+from engine.wire import Hello, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
 from stream.net.config import ServerConfig
@@ -98,7 +98,7 @@ async def test_missed_frames_are_counted_and_the_client_reconnects(server_loaded
 
         def tap(data: bytes, is_frame: bool) -> None:
             if is_frame and dropped.is_set() and not three_gone.is_set():
-                gone.append(group.seq)
+                gone.append(from_wire(data).seq)
                 if len(gone) == 3:
                     three_gone.set()
 
