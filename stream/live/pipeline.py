@@ -20,7 +20,7 @@ from engine.choreography.timeline import frame_node
 from engine.config import RATES, Rates
 from engine.errors import InputError
 from engine.models.listen import ListenerModel
-from engine.motion.retarget import Rig
+from engine.motion.bones import Rig
 from engine.wire import Message, Pose, Status
 
 from .clock import Clock, MusicClock
