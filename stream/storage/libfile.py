@@ -118,21 +118,25 @@ def load_library(path: str | Path | None = None) -> Library:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, zlib.error, json.JSONDecodeError, EOFError) as exc:
         raise LibraryFormatError(f"{p}: corrupt library file ({exc.__class__.__name__}: {exc})") from exc
-    return library_from_arrays(header, a, str(p))
+    return library_from_arrays(header, a, str(p), consume=True)
 
 
-def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where: str) -> Library:
+def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where: str,
+                        consume: bool = False) -> Library:
+    """The library of a file's header and arrays; ``consume``: take the big stored arrays out of ``a`` as they are
+    converted (each stored copy freed at once, not when the load ends)."""
+    take = a.pop if consume else a.__getitem__
     try:
         skel = Skeleton.from_json(header["skeleton"])
         rates = Rates.from_dict(header["rates"])
         perfs = header["performances"]
         fo = _offsets([int(q["frames"]) for q in perfs])
-        joints_all = a.pop("joints").astype(np.float32)  # the float16 copy goes now, not when the load ends
+        joints_all = take("joints").astype(np.float32)
         root_all = a["root"]
         if joints_all.shape != (fo[-1], skel.n_joints, 3) or root_all.shape != (fo[-1], 3):
             raise LibraryFormatError(f"{where}: motion arrays do not match the header")
-        mel_q = a.pop("mel")
-        onset_all = a.pop("onset").astype(np.float32)
+        mel_q = take("mel")
+        onset_all = take("onset").astype(np.float32)
         mel_spans: list[tuple[int, int] | None] = []
         onset: list[np.ndarray | None] = []
         m0 = 0
