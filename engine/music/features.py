@@ -6,8 +6,6 @@ from dataclasses import dataclass
 
 import librosa
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
-from scipy.signal import find_peaks
 
 from ..config import RATES, Rates
 
@@ -17,6 +15,21 @@ FEATURES_VERSION = 3
 # Log-mel values are decibels of mel power of float audio in [-1, 1], clamped to this range.
 DB_MIN = -100.0
 DB_MAX = 40.0
+
+
+def mel_filterbank(rates: Rates = RATES) -> np.ndarray:
+    """(n_mels, 1 + n_fft // 2) float32: librosa.filters.mel's Slaney-normalised triangles, the same numbers
+    (tests/engine/music/test_features.py compares them), computed here so that serving never imports
+    librosa.filters, and scipy.signal and scipy.stats with it (about a second of every start)."""
+    fftfreqs = np.fft.rfftfreq(n=rates.n_fft, d=1.0 / rates.sample_rate)
+    mel_f = librosa.mel_frequencies(rates.n_mels + 2, fmin=rates.fmin, fmax=rates.fmax)
+    fdiff = np.diff(mel_f)
+    ramps = np.subtract.outer(mel_f, fftfreqs)
+    weights = np.zeros((rates.n_mels, fftfreqs.shape[0]), np.float32)
+    for i in range(rates.n_mels):
+        weights[i] = np.maximum(0, np.minimum(-ramps[i] / fdiff[i], ramps[i + 2] / fdiff[i + 1]))
+    weights *= (2.0 / (mel_f[2: rates.n_mels + 2] - mel_f[: rates.n_mels]))[:, np.newaxis]
+    return weights
 
 
 class LogMel:
@@ -29,8 +42,7 @@ class LogMel:
 
     def __init__(self, rates: Rates = RATES) -> None:
         self.rates = rates
-        self.fb = librosa.filters.mel(sr=rates.sample_rate, n_fft=rates.n_fft, n_mels=rates.n_mels,
-                                      fmin=rates.fmin, fmax=rates.fmax).astype(np.float32)
+        self.fb = mel_filterbank(rates)
         self.window = np.hanning(rates.n_fft + 1)[:-1].astype(np.float32)
 
     def n_frames(self, n_samples: int) -> int:
@@ -136,7 +148,11 @@ def motion_beats(world: np.ndarray, fps: float, cfg: MotionBeatConfig = MotionBe
     if speed.shape[0] < 3:
         return np.zeros(0, np.int64)
     if cfg.smooth_sigma_frames > 0:
+        from scipy.ndimage import gaussian_filter1d  # imported here, as find_peaks: a server never needs them
+
         speed = gaussian_filter1d(speed, cfg.smooth_sigma_frames, mode="nearest")
+    from scipy.signal import find_peaks
+
     peaks, _ = find_peaks(-speed, distance=max(1, int(round(cfg.min_distance_s * fps))),
                           prominence=cfg.prominence)
     return peaks.astype(np.int64)

@@ -203,3 +203,17 @@ def test_motion_beats_respect_distance_and_prominence():
     assert motion_beats(shallow, 20.0).shape == (0,)
     assert motion_beats(shallow, 20.0, MotionBeatConfig(prominence=0.001)).tolist() == [50]
     assert motion_beats(np.zeros((2, 5, 3)), 20.0).shape == (0,)
+
+
+def test_the_mel_filterbank_is_librosas() -> None:
+    """LogMel's own filterbank is librosa.filters.mel's, number for number (so the library's mel, computed
+    before, and the models trained on it see the same frames)."""
+    import librosa.filters
+
+    from engine.music.features import mel_filterbank
+
+    ref = librosa.filters.mel(sr=RATES.sample_rate, n_fft=RATES.n_fft, n_mels=RATES.n_mels, fmin=RATES.fmin,
+                              fmax=RATES.fmax).astype(np.float32)
+    got = mel_filterbank(RATES)
+    assert got.dtype == np.float32 and got.shape == ref.shape
+    np.testing.assert_array_equal(got, ref)
