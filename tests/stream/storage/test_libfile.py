@@ -264,7 +264,8 @@ def test_wrong_magic(tiny_library: Library, tmp_path: Path):
 def test_wrong_version(tiny_library: Library, tmp_path: Path):
     header, arrays = arrays_of(tiny_library)
     p = write_npz(tmp_path / "future.npz", {**header, "version": FORMAT_VERSION + 1}, arrays)
-    with pytest.raises(LibraryFormatError, match=rf"version {FORMAT_VERSION + 1}.*reads 2, 3, {FORMAT_VERSION}.*rebuild"):
+    with pytest.raises(LibraryFormatError,
+                       match=rf"version {FORMAT_VERSION + 1}.*reads 2, 3, {FORMAT_VERSION}.*rebuild"):
         load_library(p)
 
 
