@@ -95,13 +95,14 @@ class LoopSource:
 
 
 class GraphProbe:
-    """Wraps the choreographer's ``step`` (it runs in the engine thread): every step's candidate count (the
-    nodes it chose among) and the candidate nodes the graph holds after it."""
+    """Wraps the choreographer's ``step`` and ``idle_step`` (they run in the engine thread): every step's candidate
+    count (the nodes it chose among) and the candidate nodes the graph holds after it; the idle steps counted."""
 
     def __init__(self, chor: Choreographer) -> None:
         self.chor = chor
         self.k = chor.k
-        self.steps = 0
+        self.steps = 0  # nodes chosen: dance steps and idle ones
+        self.idle_steps = 0
         self.max_candidates = 0
         self.max_held = 0
         self.window_max = 0  # the most held since the last sample
@@ -117,6 +118,14 @@ class GraphProbe:
             return node
 
         chor.step = step  # type: ignore[method-assign]
+        idle = chor.idle_step
+
+        def idle_step() -> Node:  # a second the listener heard no music in: a node too, from the idle
+            self.steps += 1
+            self.idle_steps += 1
+            return idle()
+
+        chor.idle_step = idle_step  # type: ignore[method-assign]
 
     def take_window(self) -> int:
         m, self.window_max = self.window_max, 0
@@ -191,7 +200,7 @@ async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | 
         s = p.current or p.playing
         drift = 0
         if s is not None and p.current is s:  # still being fed: what the server counted vs what was fed
-            drift = max(abs(s.scheduler.samples - source.fed), abs(round(s.music.received_s * sr) - source.fed))
+            drift = max(abs(s.session.cutter.samples - source.fed), abs(round(s.music.received_s * sr) - source.fed))
         row = {"event": event, "music_s": round(music_s, 3), "wall_s": round(time.perf_counter() - t0, 2),
                "rss_mb": rss_mb(), "graph_nodes": graph_nodes(probe.chor), "graph_nodes_max": probe.take_window(),
                "candidates_max": probe.max_candidates, "limit_4k": 4 * probe.k, "drift_samples": drift,
@@ -233,7 +242,8 @@ async def run_soak(loaded: Any, cfg: SoakConfig, song: np.ndarray, emit: Emit | 
         "event": "report", "minutes": cfg.minutes, "music_s": duration, "wall_s": round(time.perf_counter() - t0, 1),
         "speed_x": round(duration / max(1e-9, time.perf_counter() - t0), 2), "k": probe.k,
         "limit_4k": 4 * probe.k, "max_graph_nodes": probe.max_held, "max_candidates": probe.max_candidates,
-        "steps": probe.steps, "max_drift_samples": max([end_drift, *(r["drift_samples"] for r in rows)]),
+        "steps": probe.steps, "idle_steps": probe.idle_steps,
+        "max_drift_samples": max([end_drift, *(r["drift_samples"] for r in rows)]),
         "frames": {str(c.fps): c.frames for c in subs}, "frames_expected": {str(f): n for f, n in expected.items()},
         "frames_lost": {str(c.fps): c.lost(expected[c.fps]) for c in subs},
         "bad_t": {str(c.fps): c.bad_t for c in subs}, "final_states": [c.final.state if c.final else None

@@ -15,8 +15,8 @@ from .errors import InputError
 PROTOCOL_VERSION = 3
 """Bumped on any change a client must know about; messages of another version are rejected.
 2: bone rotations in ``pose`` (``rotations``, ``music_beat``) and the bones' rest pose in ``hello``.
-3: what the room hears and whether it dances, in every ``pose`` (``hearing``, ``dancing``) and in ``hello``
-(``hearing``, ``dancing``, ``mode``)."""
+3: what the room hears and whether it dances, in every ``pose`` (``hearing``, ``dancing``), and the operator's mode
+in ``hello`` (``mode``)."""
 
 QUATERNION_ORDER = "xyzw"
 """Rotations are unit quaternions (x, y, z, w), scalar last."""
@@ -190,13 +190,11 @@ class Hello(_Wire):
     bone_rest: np.ndarray = field(default_factory=lambda: _no_rows(3))  # (B, 3) T-pose bone heads, metres
     floor_y: float = 0.0  # the height of the floor the positions stand on (world y)
     audio: str = ""  # path of the replayed file on this server's HTTP port ("" when there is none)
-    hearing: str = "quiet"  # what the room hears now (HEARING)
-    dancing: bool = False  # whether it dances now (False: the idle, or no stream)
-    mode: str = "auto"  # the operator's mode (MODES)
+    mode: str = "auto"  # the operator's mode (MODES); what the room hears and whether it dances ride in every pose
     version: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
-        _check_listening(self.hearing, self.mode, "hello message")
+        _check_listening("quiet", self.mode, "hello message")
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": self.TYPE, "v": self.version, "fps": self.fps,
@@ -208,7 +206,7 @@ class Hello(_Wire):
                 "units": self.units, "axes": {"up": self.up, "handedness": self.handedness},
                 "floor_y": self.floor_y, "audio": self.audio,
                 "latency_s": self.latency_s, "state": self.state, "source": self.source, "stream": self.stream,
-                "epoch_t0": self.epoch_t0, "hearing": self.hearing, "dancing": self.dancing, "mode": self.mode}
+                "epoch_t0": self.epoch_t0, "mode": self.mode}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Hello:
@@ -234,8 +232,8 @@ class Hello(_Wire):
                    source=m.text("source", ""), stream=m.integer("stream", 0), epoch_t0=m.real("epoch_t0", 0.0),
                    units=m.text("units"), up=axes.text("up"), handedness=axes.text("handedness"),
                    bone_names=bone_names, bone_parents=bone_parents, bone_rest=rest,
-                   floor_y=m.real("floor_y", 0.0), audio=m.text("audio", ""), hearing=m.text("hearing", "quiet"),
-                   dancing=m.flag("dancing", False), mode=m.text("mode", "auto"), version=m.integer("v"))
+                   floor_y=m.real("floor_y", 0.0), audio=m.text("audio", ""),
+                   mode=m.text("mode", "auto"), version=m.integer("v"))
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ class ListenConfig:
     history_s: float = 12.0  # listener frames kept for the smoother
     music_share: float = 0.5  # a second dances when at least this share of it is heard as music
     bridge_s: float = 2.0  # a break shorter than this between two heard stretches of music is still the song
-    align_s: float = 0.0  # a heard second is judged on the frames this much later (the features look back)
+    align_s: float = 0.5  # a heard second is judged on the frames this much later (the features look back)
 
     def __post_init__(self) -> None:
         if min(self.switch_cost, self.music_on_cost, self.music_off_cost) < 0 or not 0 < self.evidence_weight \

@@ -257,6 +257,11 @@ class Pipeline:
         await asyncio.gather(*s.pacers, return_exceptions=True)
         s.ended = True
         dur = s.session.timeline.duration_s
+        if dur is not None:  # nodes chosen ahead for seconds past the end (latency 0) were never heard or streamed
+            for t, node in s.session.timeline.nodes.items():
+                if t * self.rates.hop_seconds >= dur:
+                    self.seconds_heard[node.hearing] -= 1
+                    self.seconds_danced -= node.dancing
         self.status(s, "lost" if job.lost else "ended", dur or 0.0, duration_s=dur, detail=job.detail)
         log.info("stream %d %s after %.2f s of music", s.id, "lost" if job.lost else "ended", dur or 0.0)
         s.done.set()

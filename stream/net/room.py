@@ -112,7 +112,7 @@ class Room:
                      bone_names=rig.bone_names if rig else (), bone_parents=rig.bone_parents if rig else (),
                      bone_rest=rig.rest_heads.astype(np.float32) if rig else np.zeros((0, 3), np.float32),
                      floor_y=rig.floor_y if rig else 0.0, audio=audio_path(self.name) if self.audio_file else "",
-                     hearing=p.dancer.hearing.state, dancing=p.dancer.dancing and s is not None, mode=p.dancer.mode)
+                     mode=p.dancer.mode)
 
     def health(self) -> dict[str, Any]:
         p = self.pipeline

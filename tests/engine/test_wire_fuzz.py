@@ -137,7 +137,7 @@ def _sample_messages() -> list[Message]:
               rest_offsets=rng.standard_normal((3, 3)).astype(np.float32), latency_s=0.5, state="streaming",
               skeleton="s", source="ingest", stream=3, epoch_t0=1.7e9, bone_names=("hips", "spine"),
               bone_parents=(-1, 0), bone_rest=rng.standard_normal((2, 3)).astype(np.float32), floor_y=-0.1,
-              audio="/audio", hearing="speech", dancing=False, mode="dance"),
+              audio="/audio", mode="dance"),
         Pose(seq=9, t=0.45, sent=1.7e9, positions=rng.standard_normal((3, 3)).astype(np.float32), frame=9, stream=3,
              beat=True, rotations=rng.standard_normal((2, 4)).astype(np.float32), music_beat=True, hearing="quiet",
              dancing=False),

@@ -358,8 +358,8 @@ function onMessage(m) {
   if (m.type === "hello") {
     S.hello = m;
     lastSeq = null;
-    S.hearing = m.hearing;
-    S.dancing = m.dancing;
+    S.hearing = null;  // until the first pose says what the room hears
+    S.dancing = false;
     S.roomMode = m.roomMode;
     buildFigure(m);
     if (S.avatar) S.avatarBones = S.avatar.bones(m.boneNames);

@@ -21,7 +21,7 @@ export function decodeMessage(buffer) {
       boneNames: bones.names || [], boneParents: bones.parents || [],
       boneRest: bones.rest_positions ? unpackArray(bones.rest_positions).data : new Float32Array(0),
       floorY: m.floor_y || 0, audio: m.audio || "", latency: m.latency_s, state: m.state, source: m.source,
-      stream: m.stream, hearing: m.hearing || "quiet", dancing: !!m.dancing, roomMode: m.mode || "auto",
+      stream: m.stream, roomMode: m.mode || "auto",
     };
   }
   if (m.type === "pose") {

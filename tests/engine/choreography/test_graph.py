@@ -20,6 +20,7 @@ from engine.choreography.choreographer import Choreographer, EngineConfig, Node,
 from engine.choreography.clipindex import ClipIndex
 from engine.config import RATES
 from engine.models.bundle import ModelBundle
+from engine.motion.skeleton import Skeleton
 
 FPS = RATES.motion_fps  # 20 frames per node
 F = RATES.clip_frames  # 160
@@ -30,7 +31,9 @@ STYLE_DIM = 32
 # ------------------------------------------------------------------------------ hand-built pieces
 class StubModels:
     """Stands in for ModelBundle: s_m is row 0 of the mel window (first 32 bands), T_m row 1 (first
-    80 bands), the predicted beat count row 2 band 0."""
+    80 bands), the predicted beat count row 2 band 0; the figure is a root with a hand and a foot on it."""
+
+    skeleton = Skeleton("stub", ("root", "hand", "foot"), (-1, 0, 0))
 
     def music_style_and_beats(self, mel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return mel[:, 0, :STYLE_DIM].astype(np.float32), mel[:, 2, 0].astype(np.float32)
@@ -361,9 +364,9 @@ def test_inertial_weights() -> None:
 
 
 def test_inertialization_keeps_pose_and_velocity_continuous_at_a_switch() -> None:
-    """A switch between two moving clips: the first frame after it continues the old motion (its
-    offset from the previous frame is the old motion's last step), the step after that is still that
-    velocity (up to the motions' own acceleration), the offset to the new clip is gone after
+    """A switch between two moving clips: the first frame after it continues the old motion (each bone turned
+    on by the old motion's last step, at its old length), the velocity changes little, the offset to the new clip
+    is gone after
     inertia_s (the output is then the new clip, as after a hard switch), and the root's horizontal
     step and height go on without a jump."""
     style = np.zeros((2, STYLE_DIM), np.float32)
@@ -375,17 +378,22 @@ def test_inertialization_keeps_pose_and_velocity_continuous_at_a_switch() -> Non
         runs[s] = [chor.step(window(style[0])), chor.step(window(style[1])), chor.step(window(style[1]))]
     hard, soft = runs[0.0], runs[0.3]
     assert [n.clip for n in soft] == [0, 1, 1] == [n.clip for n in hard]
-    local = np.concatenate([n.local for n in soft])
+    local = np.concatenate([n.local for n in soft]).astype(np.float64)
     v_prev = local[FPS - 1] - local[FPS - 2]
-    np.testing.assert_allclose(local[FPS] - local[FPS - 1], v_prev, atol=1e-9)
+    # switches turn bones (here root -> hand and root -> foot): the first frame's bones point where the old
+    # motion's would next, as long as the old motion's last
+    bones = local[:, 1:] - local[:, :1]
+    ahead = (local[FPS - 1] + v_prev)[1:] - (local[FPS - 1] + v_prev)[:1]
+    unit = bones[FPS] / np.linalg.norm(bones[FPS], axis=-1, keepdims=True)
+    np.testing.assert_allclose(unit, ahead / np.linalg.norm(ahead, axis=-1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(bones[FPS], axis=-1), np.linalg.norm(bones[FPS - 1], axis=-1),
+                               atol=1e-6)
     hard_local = np.concatenate([n.local for n in hard])
     pop = np.abs(hard_local[FPS] - local[FPS - 1] - v_prev).max()  # what a hard switch changes in one frame
     assert pop > 0.2
-    # the velocity goes on: its change into the second frame is a small part of the pop (the offset's
-    # own decay over 6 frames must move it some), and no larger than the clips' own acceleration allows
-    acc = np.abs(np.diff(ix.joints.astype(np.float64), n=2, axis=1)).max()
-    dv = np.abs(local[FPS + 1] - local[FPS] - v_prev).max()
-    assert dv < 0.25 * pop and dv < 2 * acc
+    # the velocity nearly goes on: its change into the switch frame and the next is a small part of the pop
+    for f in (FPS, FPS + 1):
+        assert np.abs(local[f] - 2 * local[f - 1] + local[f - 2]).max() < 0.25 * pop
     b = round(0.3 * FPS)
     np.testing.assert_allclose(local[FPS + b:], hard_local[FPS + b:], atol=1e-9)
     assert np.abs(local[FPS + b - 1] - hard_local[FPS + b - 1]).max() < 0.1 * np.abs(local[FPS] - hard_local[FPS]).max()
@@ -441,9 +449,9 @@ def switch_frames(nodes: list[Node]) -> list[int]:
 
 
 def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, clicks30) -> None:
-    """Real motion, 30 s with switches: with inertialization every joint moves into a switch frame by
-    its step into the frame before (no change of velocity: the second difference is 0), where a hard
-    switch changes it by the pose difference; after inertia_s the two runs are the same motion."""
+    """Real motion, 30 s with switches: with inertialization every joint moves into a switch frame nearly by its
+    step into the frame before, where a hard switch changes it by the pose difference, and every bone keeps its
+    length on the rig; after inertia_s the two runs are the same motion."""
     runs = {}
     for s in (0.0, EngineConfig.inertia_s):
         chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, inertia_s=s, lambda_s=0.2))
@@ -460,7 +468,20 @@ def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, 
         return np.array([np.linalg.norm(w[f] - 2 * w[f - 1] + w[f - 2], axis=1).max() for f in sw])
 
     p_hard, p_soft = pops(hard.world), pops(soft.world)
-    assert p_soft.max() < 1e-3, p_soft  # (the root's decay to the origin, root_tau_s, bends its path a little)
+    # switches turn bones (blend.py): the first frame goes on along each bone's old turn, keeping the bones'
+    # lengths, so a joint's velocity changes a little at the switch (exactly 0 only for offsets added to joints,
+    # which pull them off the rig); measured 0.02-0.23 of a hard switch's change, median 0.025
+    assert (p_soft < 0.25 * p_hard).all() and np.median(p_soft / p_hard) < 0.05, (p_soft, p_hard)
+    parents = random_models.skeleton.parents
+    bone = [j for j, q in enumerate(parents) if q >= 0]
+
+    def lengths(world: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(world[:, bone] - world[:, [parents[j] for j in bone]], axis=-1)
+
+    # the blend keeps each bone about as long as the clips have it (it goes over from the old clip's length to the
+    # new one's, which warping between frames changes by a few cm; measured at most 2.9 cm, where offsets added
+    # to the joints stretched bones by up to 24-32 cm)
+    assert np.abs(lengths(soft.world) - lengths(hard.world)).max() < 0.05
     assert np.median(p_hard) > 0.05  # the pops a hard switch makes: the test sees them
     # away from the switches the two runs are the same motion
     far = np.ones(hard.world.shape[0], bool)

@@ -123,9 +123,9 @@ async def _until_node(server: ChoreoServer, t: int) -> None:
     p = server.default.pipeline
     while p.playing is None:
         await asyncio.sleep(0.01)  # the engine task takes the stream's start from its queue
-    tl = p.playing.timeline
-    while t not in tl.nodes:
-        await tl.changed().wait()
+    s = p.playing
+    while t not in s.timeline.nodes:
+        await s.changed().wait()
 
 
 def test_the_event_loop_is_asyncios_when_asked_or_without_uvloop(monkeypatch):

@@ -312,7 +312,9 @@ async def test_silence_and_sound_again_are_reported(server_loaded, server_song, 
         msgs = await asyncio.wait_for(client, 3 * timeout)
     st = [(m.state, m.t) for m in msgs if isinstance(m, Status)]
     assert [s for s, _ in st] == ["started", "silent", "playing", "ended"]
-    assert st[1][1] == 4.0 and st[2][1] == 6.0  # at the end of the first silent / sounding hop
+    # at the end of the first silent / sounding hop; at latency 0 the engine's hops end at k + 0.7 s (it takes the
+    # node for second t at t - lead_s, lead_s 0.3 s): [3.7, 4.7) is the first silent one, [4.7, 5.7) sounds again
+    assert st[1][1] == pytest.approx(4.7) and st[2][1] == pytest.approx(5.7)
     assert len(poses(msgs)) == 160
 
 

@@ -13,7 +13,7 @@ import soundfile as sf
 
 from engine.choreography.choreographer import EngineConfig
 from engine.motion.retarget import BONE_NAMES, BONE_PARENTS, forward_kinematics, nlerp, solve_rotations
-from engine.wire import Hello, Pose, from_wire
+from engine.wire import PROTOCOL_VERSION, Hello, Pose, from_wire
 from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
 from stream.net.config import ServerConfig
@@ -69,7 +69,7 @@ async def test_hello_has_the_bones_and_frames_have_rotations_and_music_beats(ser
     finally:
         await server.stop()
     hello = msgs[20][0]
-    assert isinstance(hello, Hello) and hello.version == 2
+    assert isinstance(hello, Hello) and hello.version == PROTOCOL_VERSION
     assert hello.bone_names == BONE_NAMES and hello.bone_parents == BONE_PARENTS
     assert hello.bone_rest.shape == (len(BONE_NAMES), 3) and hello.audio == ""  # no file replayed yet
     assert isinstance(late, Hello) and late.audio == "/audio"

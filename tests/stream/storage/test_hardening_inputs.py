@@ -457,8 +457,10 @@ async def test_a_nasty_file_and_minutes_of_silence_through_a_real_server(server_
     assert len(ps) == n_output_frames(duration, 20) and np.all(np.diff([q.seq for q in ps]) == 1)
     assert all(np.isfinite(q.positions).all() and np.isfinite(q.rotations).all() for q in ps)
     st = [(m.state, m.t) for m in msgs if isinstance(m, Status)]
-    # silent at the end of the first silent second; the DC step at 66 s is heard once, then silent from 68 s
-    assert st == [("started", 0.0), ("silent", 4.0), ("playing", 64.0), ("silent", 68.0), ("playing", 97.0),
+    # at the end of the first silent hop and of the first sounding one (the engine's hops end at k + 0.7 s: it
+    # takes the node for second t at t + latency - lead_s, lead_s 0.3 s); the DC step at 66 s is heard once,
+    # then silent from the hop [67.7, 68.7)
+    assert st == [("started", 0.0), ("silent", 4.7), ("playing", 63.7), ("silent", 68.7), ("playing", 96.7),
                   ("ended", duration)]
     assert len([m for m in second if isinstance(m, Pose)]) == 60 and health["streams"] == 2
 

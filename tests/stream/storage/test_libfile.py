@@ -264,23 +264,24 @@ def test_wrong_magic(tiny_library: Library, tmp_path: Path):
 def test_wrong_version(tiny_library: Library, tmp_path: Path):
     header, arrays = arrays_of(tiny_library)
     p = write_npz(tmp_path / "future.npz", {**header, "version": FORMAT_VERSION + 1}, arrays)
-    with pytest.raises(LibraryFormatError, match=rf"version {FORMAT_VERSION + 1}.*reads 2, {FORMAT_VERSION}.*rebuild"):
+    with pytest.raises(LibraryFormatError,
+                       match=rf"version {FORMAT_VERSION + 1}.*reads 2, 3, {FORMAT_VERSION}.*rebuild"):
         load_library(p)
 
 
-def test_version_1_files_are_refused_and_versions_2_and_3_read(tiny_library: Library, tmp_path: Path):
+def test_version_1_files_are_refused_and_versions_2_to_4_read(tiny_library: Library, tmp_path: Path):
     """Version 2 put the floor at y = 0 and left impossible motion out: a version-1 file (the
     library before that) must be rebuilt, not read as if it were clean. Version 3 retargets every source
     onto the canonical rig; a version-2 file has the same arrays (its motion on its source's skeleton) and
-    is read as it is."""
-    assert FORMAT_VERSION == 3
+    is read as it is. Version 4 stores the idle stretches; an older file has them found at load."""
+    assert FORMAT_VERSION == 4
     header, arrays = arrays_of(tiny_library)
     old = {**header, "version": 1, "performances": [{k: v for k, v in q.items() if k != "cleaning"}
                                                       for q in header["performances"]]}
-    with pytest.raises(LibraryFormatError, match=r"old.npz: library format version 1, this build reads 2, 3; "
+    with pytest.raises(LibraryFormatError, match=r"old.npz: library format version 1, this build reads 2, 3, 4; "
                                                  r"rebuild it with `choreograph library build`"):
         load_library(write_npz(tmp_path / "old.npz", old, arrays))
-    for version in (2, 3):
+    for version in (2, 3, 4):
         back = load_library(write_npz(tmp_path / f"v{version}.npz", {**header, "version": version}, arrays))
         assert back.names == tiny_library.names and back.n_clips == tiny_library.n_clips
 
