@@ -269,11 +269,11 @@ def test_wrong_version(tiny_library: Library, tmp_path: Path):
         load_library(p)
 
 
-def test_version_1_files_are_refused_and_versions_2_and_3_read(tiny_library: Library, tmp_path: Path):
+def test_version_1_files_are_refused_and_versions_2_to_4_read(tiny_library: Library, tmp_path: Path):
     """Version 2 put the floor at y = 0 and left impossible motion out: a version-1 file (the
     library before that) must be rebuilt, not read as if it were clean. Version 3 retargets every source
     onto the canonical rig; a version-2 file has the same arrays (its motion on its source's skeleton) and
-    is read as it is; version 4 stores the idle stretches (an older file finds them when read)."""
+    is read as it is. Version 4 stores the idle stretches; an older file has them found at load."""
     assert FORMAT_VERSION == 4
     header, arrays = arrays_of(tiny_library)
     old = {**header, "version": 1, "performances": [{k: v for k, v in q.items() if k != "cleaning"}
