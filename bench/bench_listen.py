@@ -53,6 +53,7 @@ log = logger("bench_listen")
 DATA = REPO.parent / "shared" / "data"
 SR = RATES.sample_rate
 FPS = RATES.motion_fps
+SUNG = "On_the_run"  # the shared song with sung vocals: always among the songs measured
 LEAD_S = 0.3  # the server's default lead (stream.net.config.DEFAULT_LEAD_S)
 
 
@@ -73,9 +74,10 @@ def load_sources() -> tuple[dict[str, np.ndarray], np.ndarray]:
 
 def bank_for(music: dict[str, np.ndarray], speech: dict[str, np.ndarray], cfg: ListenTrainConfig) -> FeatureBank:
     """The labelled feature frames of ``music`` and ``speech``, cached by their content."""
+    from engine.music.listen_features import FEATURE_NAMES, ListenFeatureConfig
     from stream.storage.fileio import cache_dir
 
-    h = hashlib.sha256(repr(cfg).encode())
+    h = hashlib.sha256((repr(cfg) + repr(ListenFeatureConfig()) + repr(FEATURE_NAMES)).encode())
     for k in sorted(music) + sorted(speech):
         h.update(k.encode())
     for a in [*[music[k] for k in sorted(music)], *[speech[k] for k in sorted(speech)]]:
@@ -192,7 +194,7 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
         model = loo_model(banks, [s, t], 1 - half, cfg)
         mix = make_mix(music[s], music[t], halves[half], i)
         ld = dataclasses.replace(loaded, listener=model)
-        chor = ld.engine(EngineConfig(k=args.k))
+        chor = ld.choreographer(EngineConfig(k=args.k))
         res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, RATES, rig=library_rig(ld), listener=model, lead_s=LEAD_S,
                                      keep_nodes=True), mix.audio)
         flags = np.repeat([n.mode == "dance" for n in res.nodes], FPS)[: res.world.shape[0]]
@@ -236,13 +238,13 @@ def _max(xs: list[float | None]) -> float | None:
 def part_songs(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, FeatureBank],
                music: dict[str, np.ndarray], cfg: ListenTrainConfig) -> None:
     names = sorted(music)
-    tests = names if args.all else names[:: args.every]
+    tests = names if args.all else sorted(set(names[:: args.every]) | {n for n in names if SUNG in n})
     worst = []
     for i, s in enumerate(tests):
         model = loo_model(banks, [s], i % 2, cfg)
         audio = music[s][: int(args.song_seconds * SR)]
         for lat in (0.0, FULL_LATENCY_S):
-            chor = loaded.engine(EngineConfig(k=8))
+            chor = loaded.choreographer(EngineConfig(k=8))
             _, nodes = dance_live(LiveDancer(chor, lat, RATES, listener=model, lead_s=LEAD_S), audio)
             idle = np.array([not n.dancing for n in nodes])
             wins = [idle[a: a + 4].any() for a in range(8, len(idle) - 3, 4)]
@@ -279,7 +281,7 @@ def part_cost(args: argparse.Namespace, loaded: Any, music: dict[str, np.ndarray
     n = RATES.hop_samples
     for _ in range(2):
         for which in ("without", "with"):
-            chor = loaded.engine(EngineConfig(k=512, mode="dance"))
+            chor = loaded.choreographer(EngineConfig(k=512, mode="dance"))
             d = LiveDancer(chor, 0.0, RATES, listener=loaded.listener if which == "with" else None, lead_s=LEAD_S)
             d.begin()
             for i in range(audio.shape[0] // n):
