@@ -108,7 +108,7 @@ class ListenFeatures:
 
     def reset(self) -> None:
         n, c = self.rates.n_mels, self._cap
-        self._mel = np.zeros((c, n), np.float64)
+        self._pow = np.zeros((c, n), np.float64)  # the mel frames as power
         # per frame: energy dB, onset, centroid, low share dB, high share dB, mid dB, low dB, energy power,
         # peaks, peaks held, peaks one band off
         self._q = np.zeros((c, 11), np.float64)
@@ -119,6 +119,7 @@ class ListenFeatures:
         self._n = 0  # mel frames processed
         self._block = np.zeros(n)  # running power sum of the current floor block
         self._blocks: list[np.ndarray] = []  # dB means of the last floor blocks
+        self._floor: np.ndarray | None = None  # their per-band minimum (the noise floor)
         self._seg = 0  # mel frame the content windows start at
         self._levels: list[float] = []  # dB of the last listener frames (for the restarts)
 
@@ -140,22 +141,30 @@ class ListenFeatures:
         hop, fb = self.cfg.frame_hop, self.cfg.floor_block
         k = mel.shape[0] // hop
         out = np.empty((k, N_FEATURES))
-        for i in range(k):
-            self._push(mel[i * hop: (i + 1) * hop])
-            if self._n % fb == 0:
-                self._blocks.append(10.0 * np.log10(self._block / fb + 1e-12))
-                del self._blocks[: -self.cfg.floor_blocks]
-                self._block = np.zeros_like(self._block)
-            out[i] = self._vector()
+        batch = max(1, (self._cap - self.cfg.history) // hop)  # listener frames whose mel frames go in at once
+        i = 0
+        while i < k:
+            b = min(k - i, batch)
+            start = self._push(mel[i * hop: (i + b) * hop])
+            for r in range(b):
+                end = start + (r + 1) * hop
+                self._advance(end - hop, end)
+                if self._n % fb == 0:
+                    self._blocks.append(10.0 * np.log10(self._block / fb + 1e-12))
+                    del self._blocks[: -self.cfg.floor_blocks]
+                    self._floor = np.min(np.stack(self._blocks), axis=0)
+                    self._block = np.zeros_like(self._block)
+                out[i + r] = self._vector(end)
+            i += b
         self._pending = mel[k * hop:].copy()
         return out
 
-    def _push(self, m: np.ndarray) -> None:
-        """Per-frame quantities of one listener frame's mel frames ``m`` (frame_hop, n_mels) into the buffers."""
+    def _push(self, m: np.ndarray) -> int:
+        """Per-frame quantities of mel frames ``m`` (f, n_mels) into the buffers; returns the index of the first."""
         cfg, f = self.cfg, m.shape[0]
         if self._len + f > self._cap:
             keep = cfg.history
-            self._mel[:keep] = self._mel[self._len - keep: self._len]
+            self._pow[:keep] = self._pow[self._len - keep: self._len]
             self._q[:keep] = self._q[self._len - keep: self._len]
             self._pk[:keep] = self._pk[self._len - keep: self._len]
             self._len = keep
@@ -180,23 +189,28 @@ class ListenFeatures:
         self._pk[j: j + f] = pk
         q[:, 8] = pk.sum(axis=1)
         lag = cfg.peak_lag
-        if j >= lag:
-            before = self._pk[j - lag: j + f - lag]
-            near = pk.copy()
-            near[:, 1:] |= pk[:, :-1]
-            near[:, :-1] |= pk[:, 1:]
-            q[:, 9] = (before & pk).sum(axis=1)
-            q[:, 10] = (before & near & ~pk).sum(axis=1)
-        else:
-            q[:, 9:11] = 0.0
-        self._mel[j: j + f] = m
+        near = pk.copy()
+        near[:, 1:] |= pk[:, :-1]
+        near[:, :-1] |= pk[:, 1:]
+        q[:, 9:11] = 0.0
+        a = max(lag - j, 0)  # the first frames of a stream have no frame lag before them
+        if a < f:
+            before = self._pk[j + a - lag: j + f - lag]
+            q[a:, 9] = (before & pk[a:]).sum(axis=1)
+            q[a:, 10] = (before & near[a:] & ~pk[a:]).sum(axis=1)
+        self._pow[j: j + f] = p
         self._len += f
         self._prev = m[-1].copy()
-        self._block += p.sum(axis=0)
+        return j
+
+    def _advance(self, a: int, b: int) -> None:
+        """One listener frame, the buffered mel frames [a, b): the floor block's sum and the restarts."""
+        cfg, f = self.cfg, b - a
+        self._block += self._pow[a:b].sum(axis=0)
         self._n += f
         # a jump above a steady stretch, or a steady drop well below what played, starts a new sound
         lv = self._levels
-        lv.append(10.0 * math.log10(float(tot.mean())))
+        lv.append(10.0 * math.log10(float(self._q[a:b, 7].mean())))
         run, drop = cfg.steady_run, cfg.drop_run
         if len(lv) > run:
             ref = lv[-run - 1: -1]
@@ -209,18 +223,19 @@ class ListenFeatures:
                 self._seg = max(self._seg, self._n - drop * f)
         del lv[: -(run + drop)]
 
-    def _vector(self) -> np.ndarray:
-        """The feature vector at the current frame (a listener frame boundary)."""
+    def _vector(self, n: int) -> np.ndarray:
+        """The feature vector at buffered mel frame ``n`` (a listener frame boundary)."""
         fps = self.rates.mel_fps
-        q, mel, n = self._q[: self._len], self._mel[: self._len], self._len
+        q = self._q[:n]
         e = q[:, 0]
         v = np.full(N_FEATURES, np.nan)
-        if self._blocks:
-            floor = np.min(np.stack(self._blocks), axis=0)
+        pw = self._pow[:n]
+        floor = self._floor
+        if floor is not None:
             h = min(n, fps // 2)
-            cur = 10.0 * np.log10(np.power(10.0, mel[n - h:] / 10.0).mean(axis=0) + 1e-12)
-            v[0] = float(np.maximum(cur - floor, 0.0).mean())
-            v[1] = float(np.mean(cur - floor > 10.0))
+            cur = 10.0 * np.log10(_add(pw[n - h:]) / h + 1e-12)
+            v[0] = float(_add(np.maximum(cur - floor, 0.0))) / cur.shape[0]
+            v[1] = float(np.count_nonzero(cur - floor > 10.0)) / cur.shape[0]
         age = self._n - self._seg
         ix, wins = self._idx, self._w
 
@@ -232,19 +247,19 @@ class ListenFeatures:
         tenth = fps // 10
         w = win("evar") // tenth
         if w:
-            v[ix["evar"]] = float(np.std(10.0 * np.log10(q[n - w * tenth: n, 7].reshape(w, tenth).mean(axis=1))))
+            v[ix["evar"]] = _std(10.0 * np.log10(_add(q[n - w * tenth: n, 7].reshape(w, tenth), 1) / tenth))
         for name, thr in (("gap05", 6.0), ("gap1", 6.0), ("gap2", 10.0), ("gap4", 10.0), ("deep", 20.0)):
             w = win(name)
             if w:
                 x = e[n - w:]
-                v[ix[name]] = float(np.count_nonzero(x < 10.0 * math.log10(float(q[n - w:, 7].mean())) - thr)) / w
+                v[ix[name]] = float(np.count_nonzero(x < 10.0 * math.log10(float(_add(q[n - w:, 7])) / w) - thr)) / w
         w = win("midgap")
         if w:
             v[ix["midgap"]] = _gap_share(q[n - w:, 5], 6.0)
         for name in ("flux05", "flux"):
             w = win(name)
             if w:
-                v[ix[name]] = float(q[n - w:, 1].mean())
+                v[ix[name]] = float(_add(q[n - w:, 1])) / w
         for name in ("pulse2", "pulse", "pulse4"):
             w = win(name)
             if w:
@@ -258,16 +273,16 @@ class ListenFeatures:
         w = win("specstab")
         if w:
             h = w // 2
-            a = 10.0 * np.log10(np.power(10.0, mel[n - h:] / 10.0).mean(axis=0) + 1e-12)
-            b = 10.0 * np.log10(np.power(10.0, mel[n - 2 * h: n - h] / 10.0).mean(axis=0) + 1e-12)
-            d = (a - a.mean()) - (b - b.mean())
-            v[ix["specstab"]] = float(np.abs(d).mean())
+            a = 10.0 * np.log10(_add(pw[n - h:]) / h + 1e-12)
+            b = 10.0 * np.log10(_add(pw[n - 2 * h: n - h]) / h + 1e-12)
+            d = (a - _add(a) / a.shape[0]) - (b - _add(b) / b.shape[0])
+            v[ix["specstab"]] = float(_add(np.abs(d))) / d.shape[0]
         w = win("low")
         if w:
             v[ix["low"]] = _mean_db(q[n - w:, 3])
             v[ix["high"]] = _mean_db(q[n - w:, 4])
-            v[ix["censd"]] = float(q[n - w:, 2].std())
-            v[ix["hfsd"]] = float(q[n - w:, 4].std())
+            v[ix["censd"]] = _std(q[n - w:, 2])
+            v[ix["hfsd"]] = _std(q[n - w:, 4])
         lag = self.cfg.peak_lag
         for name in ("hold05", "hold"):
             w = win(name)
@@ -280,6 +295,15 @@ class ListenFeatures:
         return v
 
 
+_add = np.add.reduce  # a sum without np.mean's and np.sum's call overhead (the same numbers)
+
+
+def _std(x: np.ndarray) -> float:
+    """np.std of a 1-d array, computed as it does."""
+    d = x - _add(x) / x.shape[0]
+    return math.sqrt(float(_add(d * d)) / x.shape[0])
+
+
 def _gap_share(x: np.ndarray, db: float) -> float:
     """Share of levels ``x`` (dB) more than ``db`` below their mean power."""
     return float(np.count_nonzero(x < _mean_db(x) - db)) / x.shape[0]
@@ -287,8 +311,8 @@ def _gap_share(x: np.ndarray, db: float) -> float:
 
 def _mean_db(e: np.ndarray) -> float:
     """dB of the mean power of levels ``e`` (dB)."""
-    top = float(e.max())
-    return top + 10.0 * math.log10(float(np.mean(np.power(10.0, (e - top) / 10.0))))
+    top = float(np.maximum.reduce(e))
+    return top + 10.0 * math.log10(float(_add(np.power(10.0, (e - top) / 10.0))) / e.shape[0])
 
 
 def _db_means(e: np.ndarray) -> np.ndarray:
@@ -302,7 +326,7 @@ def _pulse(o: np.ndarray, fps: int) -> tuple[float, float]:
     second of overlap), and its value at twice that lag (0 where the window is too short for it)."""
     n = o.shape[0]
     lo, hi = int(0.3 * fps), min(fps, n - fps // 2)
-    x = o - o.mean()
+    x = o - _add(o) / n
     e = float(x @ x)
     if e <= 1e-12 or hi <= lo:
         return 0.0, 0.0
