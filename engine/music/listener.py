@@ -133,15 +133,22 @@ class Listener:
         frame over the stored forward messages; computed once per frame count)."""
         if self._post is not None and self._post[0] == self.n:
             return self._post[1]
-        emits, fwd = np.array(self._emit), np.array(self._alphas)
-        k, at = emits.shape[0], self._a
-        post = np.empty_like(fwd)
-        beta = np.ones(len(CLASSES))
-        for i in range(k - 1, -1, -1):
-            g = fwd[i] * beta
-            post[i] = g / g.sum()
-            beta = at @ (emits[i] * beta)
-            beta = beta / beta.sum()
+        # three states: plain floats beat numpy's per-call cost here
+        at = self._a.tolist()
+        emits, fwd = np.array(self._emit).tolist(), np.array(self._alphas).tolist()
+        post = np.empty((len(fwd), len(CLASSES)))
+        b0 = b1 = b2 = 1.0
+        for i in range(len(fwd) - 1, -1, -1):
+            f, e = fwd[i], emits[i]
+            g0, g1, g2 = f[0] * b0, f[1] * b1, f[2] * b2
+            z = g0 + g1 + g2
+            post[i, 0], post[i, 1], post[i, 2] = g0 / z, g1 / z, g2 / z
+            c0, c1, c2 = e[0] * b0, e[1] * b1, e[2] * b2
+            b0 = at[0][0] * c0 + at[0][1] * c1 + at[0][2] * c2
+            b1 = at[1][0] * c0 + at[1][1] * c1 + at[1][2] * c2
+            b2 = at[2][0] * c0 + at[2][1] * c1 + at[2][2] * c2
+            z = b0 + b1 + b2
+            b0, b1, b2 = b0 / z, b1 / z, b2 / z
         self._post = (self.n, post)
         return post
 
