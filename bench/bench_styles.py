@@ -139,8 +139,8 @@ def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True) -> None:
         own = [r["own_genre_share"] for r in per[g]]
         med = float(np.median(own))
         confusion = {h: round(float(np.mean([r["genre_shares"].get(h, 0.0) for r in per[g]])), 3) for h in genres}
-        emit(bench="styles", part="genre_summary", k=k, leave_one_out=loo, genre=g, songs=len(own), own_genre_median=round(med, 3),
-             own_genre_min=min(own), target=TARGETS[g], meets=med >= TARGETS[g],
+        emit(bench="styles", part="genre_summary", k=k, leave_one_out=loo, genre=g, songs=len(own),
+             own_genre_median=round(med, 3), own_genre_min=min(own), target=TARGETS[g], meets=med >= TARGETS[g],
              street_share_mean=round(float(np.mean([r["solo_share"] for r in per[g]])), 3),
              confusion={h: v for h, v in confusion.items() if v > 0})
     nod = [r for r in rows if r["kind"] == "no-dance"]
@@ -151,7 +151,8 @@ def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True) -> None:
              solo_median=round(float(np.median([r["solo_share"] for r in nod])), 3))
     if rows:
         tops = [r["top_performance_share"] for r in rows]
-        emit(bench="styles", part="performance_summary", k=k, leave_one_out=loo, songs=len(rows), target=TOP_PERF_TARGET,
+        emit(bench="styles", part="performance_summary", k=k, leave_one_out=loo, songs=len(rows),
+             target=TOP_PERF_TARGET,
              top_share_median=round(float(np.median(tops)), 3), top_share_max=max(tops),
              within_target=sum(t <= TOP_PERF_TARGET for t in tops),
              no_dance_top={r["song"]: r["top_performance_share"] for r in nod})
