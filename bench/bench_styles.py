@@ -27,9 +27,10 @@ One JSON line per measurement on stdout (progress on stderr). Issue 21's measure
   *other* performances, for (a) S_d as stored in the clip index (the middle 4 s of each clip) and (b) a pose-
   statistics descriptor of the same 4 s (per joint: mean and std of each root-relative coordinate, mean and std
   of the speed; z-scored per dimension over the AIST++ clips), Euclidean nearest neighbours, macro over the 10
-  genres. Two protocols: ``held_out``: queries are the clips of the AIST++ performances S_d never trained on
-  (split.json), candidates every other performance's clips; ``all_loo``: every AIST++ clip a query, its own
-  performance left out (S_d's genre term trained on most of these, so this flatters S_d).
+  genres. Three protocols: ``held_out``: queries are the clips of the AIST++ performances S_d never trained on
+  (split.json), candidates every other performance's clips; ``held_out_vs_train``: the same queries, candidates
+  the training performances' clips only (as ``choreograph eval models`` in MODEL_CARD.md); ``all_loo``: every
+  AIST++ clip a query, its own performance left out (S_d's genre term trained on most of these: flatters S_d).
 """
 
 from __future__ import annotations
@@ -169,10 +170,10 @@ def pose_statistics(joints: np.ndarray, fps: int) -> np.ndarray:
                            speed.mean(axis=1), speed.std(axis=1)], axis=1)
 
 
-def genre_precision(x: np.ndarray, genre: np.ndarray, perf: np.ndarray, queries: np.ndarray, k: int
-                    ) -> dict[str, float]:
+def genre_precision(x: np.ndarray, genre: np.ndarray, perf: np.ndarray, queries: np.ndarray, k: int,
+                    candidates: np.ndarray | None = None) -> dict[str, float]:
     """Per genre (and macro) the mean share of same-genre clips among each query's k nearest clips (Euclidean)
-    of other performances."""
+    of other performances (among ``candidates``, a (N,) bool mask; None: all)."""
     hits: dict[str, list[float]] = {}
     x = np.asarray(x, np.float64)
     sq = (x * x).sum(axis=1)
@@ -180,6 +181,8 @@ def genre_precision(x: np.ndarray, genre: np.ndarray, perf: np.ndarray, queries:
         q = queries[a: a + 512]
         d = sq[q, None] + sq[None] - 2.0 * x[q] @ x.T
         d[perf[q, None] == perf[None]] = np.inf
+        if candidates is not None:
+            d[:, ~candidates] = np.inf
         nn = np.argpartition(d, k - 1, axis=1)[:, :k]
         for qi, row in zip(q, nn, strict=True):
             hits.setdefault(str(genre[qi]), []).append(float(np.mean(genre[row] == genre[qi])))
@@ -204,11 +207,13 @@ def part_descriptors(args: argparse.Namespace, loaded: Any) -> None:
     held = set(split.get("held_out", []))
     held_q = np.flatnonzero(np.isin([ix.names[p] for p in perf], list(held)))
     base = {str(g): round(float(np.mean(genre == g)), 3) for g in sorted(set(genre))}
-    for proto, queries in (("held_out", held_q), ("all_loo", np.arange(cs.size))):
+    train = ~np.isin(np.arange(cs.size), held_q)
+    for proto, queries, cand in (("held_out", held_q, None), ("held_out_vs_train", held_q, train),
+                                 ("all_loo", np.arange(cs.size), None)):
         if queries.size == 0:
             continue
         for name, x in desc.items():
-            p = genre_precision(x, genre, perf, queries, args.top_k)
+            p = genre_precision(x, genre, perf, queries, args.top_k, cand)
             emit(bench="styles", part="descriptor", protocol=proto, descriptor=name, k=args.top_k,
                  queries=int(queries.size), clips=int(cs.size), performances=int(np.unique(perf).size),
                  macro=p.pop("macro"), per_genre=p)
