@@ -4,6 +4,7 @@
     .venv/bin/python bench/bench_styles.py --part songs --every 2   # every 2nd song
     .venv/bin/python bench/bench_styles.py --part songs --songs DANCE_W_7 Vibe_Ace
     .venv/bin/python bench/bench_styles.py --part descriptors
+    .venv/bin/python bench/bench_styles.py --part songs --songs DANCE --style ballroom  # the genre within the family
     .venv/bin/python bench/bench_styles.py --part songs --keep-own  # own performances kept in: the leak, to compare
 
 One JSON line per measurement on stdout (progress on stderr). Issue 21's measurements:
@@ -78,15 +79,15 @@ def shares(items: list[Any]) -> dict[str, float]:
     return {str(k): round(v / n, 3) for k, v in Counter(items).most_common()}
 
 
-def dance_song(loaded: Any, name: str, audio: np.ndarray, own: bool, k: int, seed: int, leave_out: bool = True
-               ) -> dict[str, Any]:
-    """One song under auto with its own performance left out of the index and the auto references (``leave_out``
-    False: kept in, for comparison)."""
+def dance_song(loaded: Any, name: str, audio: np.ndarray, own: bool, k: int, seed: int, leave_out: bool = True,
+               style: str = "auto") -> dict[str, Any]:
+    """One song under ``style`` (auto) with its own performance left out of the index and the auto references
+    (``leave_out`` False: kept in, for comparison)."""
     left_out = (name,) if leave_out and own and name in loaded.index.names else ()
     index = without_performances(loaded.index, left_out)
     from engine.choreography.choreographer import Choreographer
 
-    cfg = EngineConfig(k=k, seed=seed, style="auto", mode="dance", style_ref_exclude=left_out)
+    cfg = EngineConfig(k=k, seed=seed, style=style, mode="dance", style_ref_exclude=left_out)
     chor = Choreographer(index, loaded.models, cfg, loaded.library.rates)
     res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, RATES, lead_s=LEAD_S, keep_nodes=True), audio)
     clips = [n.clip for n in res.nodes if n.mode == "dance" and n.clip >= 0]
@@ -121,16 +122,16 @@ def part_songs(args: argparse.Namespace, loaded: Any) -> list[dict[str, Any]]:
         audio = load_audio(path, SR)
         if args.max_seconds:
             audio = audio[: int(args.max_seconds * SR)]
-        row = dance_song(loaded, name, audio, own, args.k, args.seed, not args.keep_own)
+        row = dance_song(loaded, name, audio, own, args.k, args.seed, not args.keep_own, args.style)
         row["cpu_s"] = round(time.process_time() - t0, 1)
-        emit(bench="styles", part="song", k=args.k, leave_one_out=not args.keep_own, **row)
+        emit(bench="styles", part="song", k=args.k, style=args.style, leave_one_out=not args.keep_own, **row)
         rows.append(row)
         log(f"song {i + 1}/{len(songs)} {name}: {row['cpu_s']} s CPU")
-    summarize(rows, args.k, not args.keep_own)
+    summarize(rows, args.k, not args.keep_own, args.style)
     return rows
 
 
-def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True) -> None:
+def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True, style: str = "auto") -> None:
     dwm = [r for r in rows if r["kind"] == "dance-with-melody"]
     per: dict[str, list[dict[str, Any]]] = {}
     for r in dwm:
@@ -140,19 +141,20 @@ def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True) -> None:
         own = [r["own_genre_share"] for r in per[g]]
         med = float(np.median(own))
         confusion = {h: round(float(np.mean([r["genre_shares"].get(h, 0.0) for r in per[g]])), 3) for h in genres}
-        emit(bench="styles", part="genre_summary", k=k, leave_one_out=loo, genre=g, songs=len(own),
+        emit(bench="styles", part="genre_summary", k=k, style=style, leave_one_out=loo, genre=g, songs=len(own),
              own_genre_median=round(med, 3), own_genre_min=min(own), target=TARGETS[g], meets=med >= TARGETS[g],
              street_share_mean=round(float(np.mean([r["solo_share"] for r in per[g]])), 3),
              confusion={h: v for h, v in confusion.items() if v > 0})
     nod = [r for r in rows if r["kind"] == "no-dance"]
     if nod:
-        emit(bench="styles", part="solo_summary", k=k, leave_one_out=loo, songs=len(nod), target=SOLO_TARGET,
+        emit(bench="styles", part="solo_summary", k=k, style=style, leave_one_out=loo, songs=len(nod),
+             target=SOLO_TARGET,
              meets=sum(r["solo_share"] >= SOLO_TARGET for r in nod),
              solo_share={r["song"]: r["solo_share"] for r in nod},
              solo_median=round(float(np.median([r["solo_share"] for r in nod])), 3))
     if rows:
         tops = [r["top_performance_share"] for r in rows]
-        emit(bench="styles", part="performance_summary", k=k, leave_one_out=loo, songs=len(rows),
+        emit(bench="styles", part="performance_summary", k=k, style=style, leave_one_out=loo, songs=len(rows),
              target=TOP_PERF_TARGET,
              top_share_median=round(float(np.median(tops)), 3), top_share_max=max(tops),
              within_target=sum(t <= TOP_PERF_TARGET for t in tops),
@@ -229,6 +231,8 @@ def main() -> int:
     p.add_argument("--k", type=int, default=64, help="the engine's K, clips per second (default 64)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-seconds", type=float, default=0.0, help="dance only the first seconds of each song")
+    p.add_argument("--style", default="auto",
+                   help="the style setting (default auto; ballroom isolates the genre choice within the family)")
     p.add_argument("--keep-own", action="store_true",
                    help="keep each song's own performance in the index and the references (the leak, for comparison)")
     p.add_argument("--top-k", type=int, default=32, help="neighbours for the descriptors' genre precision")
