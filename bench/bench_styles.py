@@ -20,8 +20,10 @@ One JSON line per measurement on stdout (progress on stderr). Issue 21's measure
   it). **The learned models (S_m, S_d, B_m, T_*) are not retrained per song** (24 minutes a run on this
   machine): 34 of the 40 Dance with Melody songs were in their training. Per song: the share of dance nodes per
   genre and per family, the own-genre share (Dance with Melody), the solo (street family) share (songs without
-  dance) and the share of the most used performance (issue 21 item 4). Summary lines: the median own-genre
-  share per ballroom genre and the solo share of each song without dance against the issue's targets
+  dance), the share of the most used performance (issue 21 item 4) and the medians of the family score's three
+  terms over the hops (``auto_distance``, ``auto_tempo``, ``auto_meter``: what sends a song where). Summary
+  lines: the median own-genre share per ballroom genre and the solo share of each song without dance against the
+  issue's targets
   (waltz >= 0.7, rumba / cha-cha / tango >= 0.5, solo >= 0.8 each), the confusion table (mean genre shares
   per true genre) and the most used performance's share.
 - descriptors: genre precision@k of the AIST++ clips in the default library, retrieving same-genre clips of
@@ -52,7 +54,7 @@ sys.path.insert(0, str(REPO))
 from engine.choreography.holdout import without_performances  # noqa: E402
 from engine.choreography.live import LiveDancer  # noqa: E402
 from engine.choreography.session import dance_audio  # noqa: E402
-from engine.choreography.styles import FAMILIES  # noqa: E402
+from engine.choreography.styles import FAMILIES, AutoFamily, knn_distance, octave_deviation  # noqa: E402
 from engine.config import FULL_LATENCY_S, RATES, EngineConfig  # noqa: E402
 
 log = logger("bench_styles")
@@ -89,6 +91,7 @@ def dance_song(loaded: Any, name: str, audio: np.ndarray, own: bool, k: int, see
 
     cfg = EngineConfig(k=k, seed=seed, style=style, mode="dance", style_ref_exclude=left_out)
     chor = Choreographer(index, loaded.models, cfg, loaded.library.rates)
+    heard = record_auto(chor.auto)
     res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, RATES, lead_s=LEAD_S, keep_nodes=True), audio)
     clips = [n.clip for n in res.nodes if n.mode == "dance" and n.clip >= 0]
     genres = [index.genre[c] for c in clips]
@@ -101,12 +104,44 @@ def dance_song(loaded: Any, name: str, audio: np.ndarray, own: bool, k: int, see
                            "solo_share": round(float(np.mean([f == "street" for f in fams])) if fams else 0.0, 3),
                            "top_performance": top[0][0] if top else None,
                            "top_performance_share": round(top[0][1] / len(clips), 3) if top else 0.0,
-                           "performances_used": len(set(perfs))}
+                           "performances_used": len(set(perfs)), **auto_terms(chor.auto, heard)}
     if own:
         g = loaded.library.genres[loaded.library.names.index(name)] if name in loaded.library.names else None
         row["genre"] = g
         row["own_genre_share"] = round(float(np.mean([x == g for x in genres])) if genres else 0.0, 3)
     return row
+
+
+def record_auto(auto: AutoFamily) -> list[tuple[np.ndarray, float, float]]:
+    """Record every (s_m, music bpm, triple) the family decision scores (its ``score`` wrapped, nothing changed)."""
+    seen: list[tuple[np.ndarray, float, float]] = []
+    score = auto.score
+
+    def recorded(s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0) -> float:
+        seen.append((np.array(s_m, np.float64), float(music_bpm), float(triple)))
+        return score(s_m, music_bpm, triple)
+
+    auto.score = recorded  # type: ignore[method-assign]
+    return seen
+
+
+def auto_terms(auto: AutoFamily, seen: list[tuple[np.ndarray, float, float]]) -> dict[str, Any]:
+    """The medians over the scored hops of the family score's three terms (docs/styles.md "How auto decides"):
+    distance log(d / d*), tempo w * octave deviation, meter -w * triple; and the share of hops scored street (> 0)."""
+    if not seen or auto.ref.shape[0] == 0 or not np.isfinite(auto.threshold):
+        return {}
+    dist, tempo, meter = [], [], []
+    for s_m, bpm, triple in seen:
+        d, idx = knn_distance(s_m[None], auto.ref, auto.cfg.k)
+        dist.append(float(np.log(max(float(d[0]), 1e-9) / auto.threshold)))
+        known = auto.ref_tempo[idx[0]] > 0
+        dev = octave_deviation(bpm, auto.ref_tempo[idx[0]])
+        tempo.append(auto.cfg.tempo_weight * float(dev[known].min()) if bpm > 0 and known.any() else 0.0)
+        meter.append(-auto.cfg.meter_weight * triple)
+    total = np.array(dist) + np.array(tempo) + np.array(meter)
+    return {"auto_distance": round(float(np.median(dist)), 3), "auto_tempo": round(float(np.median(tempo)), 3),
+            "auto_meter": round(float(np.median(meter)), 3), "auto_score": round(float(np.median(total)), 3),
+            "auto_street_hops": round(float(np.mean(total > 0)), 3), "auto_threshold": round(auto.threshold, 4)}
 
 
 def part_songs(args: argparse.Namespace, loaded: Any) -> list[dict[str, Any]]:
