@@ -186,7 +186,7 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
     from stream.net.server import library_rig
 
     names = sorted(music)
-    tests = names if args.all else names[:: args.every]
+    tests = names if args.all else names[args.offset:: args.every]
     rows: dict[str, list[dict[str, Any]]] = {"offline": [], "live": []}
     for i, s in enumerate(tests):
         t = names[(names.index(s) + 7) % len(names)]
@@ -299,6 +299,8 @@ def main() -> int:
     p.add_argument("--part", choices=("mixes", "songs", "cost", "all"), default="all")
     p.add_argument("--all", action="store_true", help="every song (default: every --every-th)")
     p.add_argument("--every", type=int, default=3)
+    p.add_argument("--offset", type=int, default=0, help="start at this song (the listener's HMM costs were chosen on "
+                   "--every 4 --offset 0: report on another offset)")
     p.add_argument("--k", type=int, default=128, help="clips per second for the mixes' dances (default 128)")
     p.add_argument("--rate", type=float, default=4.0, help="the live server's clock rate (default 4x)")
     p.add_argument("--no-live", dest="live", action="store_false", help="mixes offline only")

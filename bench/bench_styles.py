@@ -236,7 +236,7 @@ def part_descriptors(args: argparse.Namespace, loaded: Any) -> None:
     perf = ix.clip_perf[cs]
     w = lib.rates.window_frames
     q0 = w // 2
-    pose = pose_statistics(ix.joints[cs, q0: q0 + w], lib.rates.motion_fps)
+    pose = pose_statistics(ix.joints_at(cs[:, None], np.arange(q0, q0 + w)[None]), lib.rates.motion_fps)
     pose = (pose - pose.mean(axis=0)) / np.maximum(pose.std(axis=0), 1e-9)
     desc = {"S_d": ix.style[cs], "pose_statistics": pose}
     split = json.loads((Path(loaded.models_path) / "split.json").read_text()) \

@@ -19,7 +19,8 @@ def performance_ids(index: ClipIndex, names: Iterable[str]) -> np.ndarray:
 def without_performances(index: ClipIndex, names: Iterable[str]) -> ClipIndex:
     """A copy of ``index`` without the clips of the performances ``names`` and without their music windows
     (``music_ref*``: the ``auto`` reference and the music-energy reference). Performance numbering
-    (``clip_perf``, ``music_ref_perf`` into ``names``) and the idle are kept. Arrays are shared where nothing
+    (``clip_perf``, ``music_ref_perf`` into ``names``), the frames the clips are views into and the idle
+    are kept. Arrays are shared where nothing
     is dropped; ValueError when no clip would be left."""
     drop = performance_ids(index, names)
     if drop.size == 0:
@@ -31,7 +32,7 @@ def without_performances(index: ClipIndex, names: Iterable[str]) -> ClipIndex:
     ci = np.flatnonzero(keep)
     return dataclasses.replace(
         index,
-        joints=index.joints[ci], root=index.root[ci], style=index.style[ci], density=index.density[ci],
+        clip_first=index.clip_first[ci], style=index.style[ci], density=index.density[ci],
         mid_beats=index.mid_beats[ci], beat_cum=index.beat_cum[ci], clip_perf=index.clip_perf[ci],
         clip_start=index.clip_start[ci], genre=[index.genre[c] for c in ci], family=[index.family[c] for c in ci],
         tempo=index.tempo[ci], energy=index.energy[ci],

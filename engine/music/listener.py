@@ -27,7 +27,7 @@ class ListenConfig:
     """The HMM over the classifier's frames and the dance decision of a node."""
 
     switch_cost: float = 4.0  # nats to change between speech and quiet (the hysteresis)
-    music_on_cost: float = 4.0  # nats to change to music
+    music_on_cost: float = 1.5  # nats to change to music (chosen on every 4th mix of bench_listen, offset 0)
     music_off_cost: float = 4.0  # nats to change from music
     evidence_weight: float = 0.5  # the classifier's log-probabilities are scaled by this (its frames overlap)
     history_s: float = 12.0  # listener frames kept for the smoother

@@ -14,7 +14,7 @@ def three_performances() -> ClipIndex:
     rng = np.random.default_rng(0)
     n, f = 6, 8
     perf = np.array([0, 0, 1, 1, 2, 2])
-    return ClipIndex(joints=rng.random((n, f, 3, 3)).astype(np.float32), root=rng.random((n, f, 3)).astype(np.float32),
+    return ClipIndex.from_clips(rng.random((n, f, 3, 3)).astype(np.float32), rng.random((n, f, 3)).astype(np.float32),
                      style=rng.random((n, 4)).astype(np.float32), density=rng.random((n, f)).astype(np.float32),
                      mid_beats=np.arange(n, dtype=np.float32), beat_cum=np.zeros((n, f + 1), np.int32),
                      clip_perf=perf, clip_start=np.arange(n), names=["a", "b", "c"],
@@ -33,7 +33,9 @@ def test_drops_the_clips_and_music_of_the_named_performances() -> None:
     assert out.names == ["a", "b", "c"]  # numbering kept
     assert out.genre == ["waltz", "waltz", "pop", "pop"] and out.family == ["ballroom"] * 2 + ["street"] * 2
     np.testing.assert_array_equal(out.style, ix.style[[0, 1, 4, 5]])
-    np.testing.assert_array_equal(out.joints, ix.joints[[0, 1, 4, 5]])
+    for c, o in enumerate([0, 1, 4, 5]):  # the same frames, still views of the index's own
+        np.testing.assert_array_equal(out.clip_joints(c), ix.clip_joints(o))
+    assert out.frames is ix.frames
     np.testing.assert_array_equal(out.energy, ix.energy[[0, 1, 4, 5]])
     np.testing.assert_array_equal(out.mid_beats, [0, 1, 4, 5])
     assert out.music_ref_perf.tolist() == [0, 0] and out.music_ref_tempo.tolist() == [90.0, 90.0]
