@@ -179,8 +179,30 @@ def main() -> int:
                      mode=args.mode, **{k: d.get(k, math.nan) for k in PIECE_KEYS})
         line = summary(set_name, rows, per_piece, baseline.get(set_name), time.monotonic() - t0, args.quick)
         line["style"] = args.style
+        if set_name == "songs":  # the songs have no real dance: real AIST++ dancers (solo, street) stand in
+            ref = real_street_jump(loaded.library)
+            line["real_aistpp"] = ref
+            ch = line["rows"].get(WARPED, {}).get("jump_p999_m")
+            if ch is not None and ref["jump_p999_m"]:
+                line["done_when"]["jump_p999_vs_real"] = {"value": round(ch / ref["jump_p999_m"], 3), "target": 1.1,
+                                                         "kind": "max", "met": ch / ref["jump_p999_m"] <= 1.1}
         print(json.dumps(line), flush=True)
     return 0
+
+
+def real_street_jump(lib: Any) -> dict[str, Any]:
+    """The largest per-frame joint displacement (p99.9, max) of the library's real AIST++ performances as
+    recorded (on the canonical rig, at the library's frame rate): the songs' reference, like the pairs' real
+    dances."""
+    from engine.evaluation.metrics import per_frame_motion
+
+    jumps = [per_frame_motion(j + r[:, None, :]) for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True)
+             if s == "aist++"]
+    if not jumps:
+        return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
+    x = np.concatenate(jumps)
+    return {"performances": len(jumps), "jump_p999_m": round(float(np.percentile(x, 99.9)), 4),
+            "jump_max_m": round(float(x.max()), 4)}
 
 
 if __name__ == "__main__":

@@ -328,7 +328,7 @@ class Choreographer:
                 q, _ = tempo_target(self.models.music_density(mel[None])[0], target, dist, self.cfg)
             else:
                 q = np.asarray(target, np.float64)
-            _, _, _, pos = warp_batch(q, ix.density[clips], self.cfg)
+            _, _, _, pos = warp_batch(q, ix.density[clips], self.cfg, ix.max_rate[clips])
         return Segment(t, clips, pos, ix.style[clips])
 
     def _frames(self, seg: Segment, k: np.ndarray, frames: np.ndarray) -> np.ndarray:

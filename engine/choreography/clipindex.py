@@ -32,7 +32,8 @@ class ClipIndex:
     (engine.choreography.styles); tempo (C,) bpm of the clip's performance (0: unknown); energy (C,) mean
     joint speed of the middle 4 s (m/s; ``clip_energy``); music_ref (R, 32) S_m of the library's music windows
     (every ``music_ref_stride``-th clip's middle 4 s), music_ref_perf (R,) their performance, music_ref_tempo
-    (R,), music_ref_energy (R,) their onset energy (styles.music_energy). idle: the library's idle stretches.
+    (R,), music_ref_energy (R,) their onset energy (styles.music_energy). max_rate (C,): the fastest the warp
+    may play each clip (``clip_max_rate``). idle: the library's idle stretches.
     """
 
     frames: np.ndarray
@@ -53,6 +54,7 @@ class ClipIndex:
     music_ref_perf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     music_ref_tempo: np.ndarray = field(default_factory=lambda: np.zeros(0))
     music_ref_energy: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_rate: np.ndarray = field(default_factory=lambda: np.zeros(0))
     idle: IdleIndex | None = None  # the idle's calm standing motion (None: the engine cannot idle)
 
     def __post_init__(self) -> None:
@@ -65,6 +67,8 @@ class ClipIndex:
             self.tempo = np.zeros(n)
         if self.energy.shape[0] != n:
             self.energy = clip_energy(self.frames, self.clip_first, self.clip_len, 20)
+        if self.max_rate.shape[0] != n:
+            self.max_rate = clip_max_rate(self.frames, self.clip_first, self.clip_len, 20, self.family)
 
     @staticmethod
     def from_clips(joints: np.ndarray, root: np.ndarray, **rest: Any) -> ClipIndex:
@@ -195,3 +199,31 @@ def clip_energy(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int, 
     span = np.arange(lo, hi)
     out = [motion_energy(frames[first[i: i + step, None] + span], fps) for i in range(0, first.shape[0], step)]
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def clip_max_rate(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int,
+                  family: list[str | None], clip_q: float = 99.0, family_q: float = 99.9,
+                  step: int = 16384) -> np.ndarray:
+    """(C,) the highest rate the warp may play each clip at, so that a fast passage is not played faster than
+    the dancers of its family move: the family's reference speed (the ``family_q`` percentile of the per-frame
+    fastest joint over all its clips, m/s) over the clip's own (its ``clip_q`` percentile), clamped to
+    [1, dtw.MAX_RATE]. frames (N, J, 3) root-relative metres; first (C,) each clip's first frame."""
+    from .dtw import MAX_RATE
+
+    n = first.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    # per frame: its fastest joint's speed to the next frame (pairs across two takes lie in no clip)
+    step_sp = np.empty(max(frames.shape[0] - 1, 0), np.float32)
+    for i in range(0, step_sp.shape[0], step):
+        j = min(i + step, step_sp.shape[0])
+        d = frames[i + 1: j + 1].astype(np.float32) - frames[i: j].astype(np.float32)
+        step_sp[i: i + d.shape[0]] = np.sqrt(np.square(d).sum(axis=-1)).max(axis=-1) * fps
+    fast = step_sp[first[:, None] + np.arange(clip_len - 1)]  # (C, F - 1)
+    own = np.percentile(fast, clip_q, axis=1)
+    fam = np.array([f or "" for f in family]) if len(family) == n else np.full(n, "")
+    ref = np.empty(n)
+    for f in np.unique(fam):
+        sel = fam == f
+        ref[sel] = np.percentile(fast[sel], family_q)
+    return np.clip(ref / np.maximum(own, 1e-6), 1.0, MAX_RATE)

@@ -522,3 +522,32 @@ def test_dancer_stays_near_the_origin(tiny_index, random_models) -> None:
     assert dist.max() <= v * cfg.root_tau_s * FPS
     assert dist.max() <= 4.0
     assert np.isfinite(res.world).all()
+
+
+def test_a_fast_clip_is_not_played_faster_than_its_family_moves() -> None:
+    """clip_max_rate: the family's fastest (p99.9) over each clip's own fast frames (p99), in [1, 2]; the engine
+    warps each candidate within it, so a music that asks for 2x plays a fast clip at most at its bound."""
+    from engine.choreography.clipindex import clip_max_rate
+
+    ix = hand_index(n_clips=4, seed=5)
+    frames = ix.frames.copy()
+    c = 3  # clip 3's hand moves four times as fast as recorded elsewhere
+    f0 = int(ix.clip_first[c])
+    frames[f0: f0 + F, 1] = frames[f0, 1] + 4.0 * (frames[f0: f0 + F, 1] - frames[f0, 1])
+    rate = clip_max_rate(frames, ix.clip_first, F, FPS, ["ballroom"] * 4)
+    assert rate.shape == (4,) and np.all((rate >= 1.0) & (rate <= 2.0))
+    assert rate[c] == pytest.approx(1.0, abs=0.05) and rate[:c].min() > 1.5
+    # in the engine: with the bounds, clip 3 is never played faster than recorded; without them it would be
+    args = dict(style=ix.style, density=ix.density, mid_beats=ix.mid_beats, beat_cum=ix.beat_cum,
+                clip_perf=ix.clip_perf, clip_start=ix.clip_start, names=ix.names, family=["ballroom"] * 4)
+    roots = np.stack([ix.clip_root(i) for i in range(4)])
+    bounded = ClipIndex.from_clips(frames.reshape(4, F, 3, 3), roots, **args)
+    free = ClipIndex.from_clips(frames.reshape(4, F, 3, 3), roots, max_rate=np.full(4, 2.0), **args)
+    np.testing.assert_allclose(bounded.max_rate, rate)
+    fastest = {}
+    for name, index in (("bounded", bounded), ("free", free)):
+        chor = engine(index, k=4, variant="choreograph")
+        chor.step(window(ix.style[0], np.linspace(0.2, 0.8, 80)))
+        seg = chor.segments[0]
+        fastest[name] = float(np.diff(seg.pos[list(seg.clips).index(c)]).max())
+    assert fastest["bounded"] <= rate[c] + 1e-6 and fastest["free"] > rate[c] + 0.03, fastest
