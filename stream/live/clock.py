@@ -40,7 +40,8 @@ class MusicClock:
     Each arrival anchors the clock at (music position of the newest sample, clock time). Between arrivals
     the position runs on with the clock, but at most ``ahead_s`` past the newest sample while the source
     is live, so frames stop when the audio stops; after ``end`` it runs on freely (the last frames play
-    out). The position never goes backwards.
+    out). Before the first samples arrive it stays at 0: music time 0 is when the music comes, not when its
+    stream began (a viewer who joins in between misses nothing). The position never goes backwards.
     """
 
     def __init__(self, clock: Clock, ahead_s: float = 1.25) -> None:
@@ -51,6 +52,7 @@ class MusicClock:
         self._anchor_at = now
         self._floor = 0.0
         self._live = True
+        self._heard = False  # any samples yet
         self._changed = asyncio.Event()
         self.epoch_t0 = clock.epoch(now)
         """Unix time at which music time 0 played (estimated when the stream began)."""
@@ -65,6 +67,9 @@ class MusicClock:
         self._floor = self.position()
         self._anchor_pos = max(self._anchor_pos, music_pos)
         self._anchor_at = self.clock.now()
+        if not self._heard:  # music time 0 played when these samples began
+            self._heard = True
+            self.epoch_t0 = self.clock.epoch(self._anchor_at - music_pos)
         self._notify()
 
     def end(self) -> None:
@@ -75,6 +80,8 @@ class MusicClock:
 
     def position(self, now: float | None = None) -> float:
         now = self.clock.now() if now is None else now
+        if self._live and not self._heard:
+            return self._floor
         p = self._anchor_pos + max(0.0, now - self._anchor_at)
         if self._live:
             p = min(p, self._anchor_pos + self.ahead_s)
@@ -87,7 +94,7 @@ class MusicClock:
             if self.position(now) >= music_pos:
                 return
             timeout: float | None = None
-            if not self._live or music_pos <= self._anchor_pos + self.ahead_s:
+            if not self._live or (self._heard and music_pos <= self._anchor_pos + self.ahead_s):
                 timeout = self.clock.to_real(self._anchor_at + (music_pos - self._anchor_pos) - now)
             ev = self._changed
             try:
