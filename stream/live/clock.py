@@ -55,7 +55,8 @@ class MusicClock:
         self._heard = False  # any samples yet
         self._changed = asyncio.Event()
         self.epoch_t0 = clock.epoch(now)
-        """Unix time at which music time 0 played (estimated when the stream began)."""
+        """Unix time at which music time 0 played (estimated when the stream began: its first samples follow at
+        once from a file or a device, within a network hop from a publisher; the hello keeps this one value)."""
 
     @property
     def received_s(self) -> float:
@@ -67,9 +68,7 @@ class MusicClock:
         self._floor = self.position()
         self._anchor_pos = max(self._anchor_pos, music_pos)
         self._anchor_at = self.clock.now()
-        if not self._heard:  # music time 0 played when these samples began
-            self._heard = True
-            self.epoch_t0 = self.clock.epoch(self._anchor_at - music_pos)
+        self._heard = True
         self._notify()
 
     def end(self) -> None:
