@@ -59,15 +59,11 @@ LEAD_S = 0.3  # the server's default lead (stream.net.config.DEFAULT_LEAD_S)
 
 def load_sources() -> tuple[dict[str, np.ndarray], np.ndarray]:
     """({name: audio} of every shared song and Dance with Melody song, the shared speech), mono at the engine rate."""
+    from stream.cli.train_listener import audio_files, audio_name
     from stream.storage.audio_io import load_audio
 
-    music: dict[str, np.ndarray] = {}
-    for f in sorted((DATA / "music").iterdir()):
-        if f.suffix.lower() in (".ogg", ".mp3", ".wav", ".flac"):
-            music[f.stem] = load_audio(f, SR)
-    for d in sorted((DATA / "dance-with-melody").iterdir()):
-        if (d / "audio.ogg").is_file():
-            music[d.name] = load_audio(d / "audio.ogg", SR)
+    files = audio_files([str(DATA / "music"), str(DATA / "dance-with-melody")])
+    music = {audio_name(f): load_audio(f, SR) for f in files}
     speech = np.concatenate([load_audio(f, SR) for f in sorted((DATA / "speech").glob("*.ogg"))])
     return music, speech
 

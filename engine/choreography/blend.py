@@ -1,4 +1,4 @@
-"""Inertialization on the skeleton: a switch's offset carried by the bones' directions, so no bone stretches.
+"""Inertialization: a switch's offset decaying on a Hermite curve, carried by the bones' directions (no bone stretches).
 
 Offsetting every joint's position by its own decaying offset (position inertialization) moves the joints
 of one limb by different amounts: for the third of a second the offset lasts, the limb's bones are longer
@@ -14,6 +14,39 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
+
+def inertial_weights(n: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decay of a switch's offset over the n frames of a node: (h0 (n,), h1 (n,)).
+
+    An offset x0 (metres) changing at v0 (metres per frame) at frame 0 is x0 h0[i] + v0 h1[i] at frame
+    i: the cubic Hermite curve from (x0, v0) to value and slope 0 at frame b (b = 0: no offset; frames
+    i >= b carry none). h0 = 2s^3 - 3s^2 + 1, h1 = b (s^3 - 2s^2 + s), s = i / b.
+    """
+    h0, h1 = np.zeros(n), np.zeros(n)
+    b = min(int(b), n)
+    if b > 0:
+        s = np.arange(b) / b
+        h0[:b] = 2 * s**3 - 3 * s**2 + 1
+        h1[:b] = b * (s**3 - 2 * s**2 + s)
+    return h0, h1
+
+
+def inertial_offset(off: np.ndarray, rate: np.ndarray, h0: np.ndarray, h1: np.ndarray) -> np.ndarray:
+    """(n, ...) offsets from a switch's offset ``off`` (...) and its rate ``rate`` (... per frame).
+
+    Per component the rate is clamped so that the offset's size never grows and never overshoots
+    zero (on the Hermite curve that means b * rate / off within [-3, 0]; b = len of the non-zero h0):
+    the old motion's momentum carries on where it heads towards the new motion, and a foot that was
+    going down fast is not driven on through the floor.
+    """
+    b = int(np.count_nonzero(h0))
+    if b == 0:
+        return np.zeros(h0.shape + off.shape)
+    m = rate * b
+    m = np.where(off > 0, np.clip(m, -3 * off, 0.0), np.clip(m, 0.0, -3 * off))
+    shape = (-1,) + (1,) * off.ndim
+    return h0.reshape(shape) * off + h1.reshape(shape) * (m / b)
 
 
 def _rotvec_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -71,7 +104,7 @@ def bone_inertialization(new: np.ndarray, last: np.ndarray, last_vel: np.ndarray
                          h0: np.ndarray, h1: np.ndarray, order: Sequence[int] | None = None) -> np.ndarray:
     """(n, J, 3) root-relative joints: the new motion ``new`` (n, J, 3) joined to the old one, whose last frame
     was ``last`` (J, 3) moving at ``last_vel`` (J, 3) per frame, by bone rotations that decay with the Hermite
-    weights (h0, h1) of engine.choreography.choreographer.inertial_weights.
+    weights (h0, h1) of ``inertial_weights``.
 
     At frame 0 each bone points where the old motion's would next (``last + last_vel``) and turns at the old
     motion's rate; the offset rotation (per bone: its angle and its rate, clamped per component so it never
@@ -91,9 +124,7 @@ def bone_inertialization(new: np.ndarray, last: np.ndarray, last_vel: np.ndarray
     r0 = _rotvec_between(bn[0], target)  # (J, 3) offset at the switch
     w_old = _rotvec_between(before, target)  # the old bones' rotation per frame
     w_new = _rotvec_between(bn[0], bn[1]) if n > 1 else np.zeros_like(r0)
-    rate = (w_old - w_new) * b
-    rate = np.where(r0 > 0, np.clip(rate, -3 * r0, 0.0), np.clip(rate, 0.0, -3 * r0))
-    off = h0[:, None, None] * r0[None] + h1[:, None, None] * (rate / b)[None]  # (n, J, 3)
+    off = inertial_offset(r0, w_old - w_new, h0, h1)  # (n, J, 3)
     k = min(b, n)
     turned = _rotate(bn[:k], off[:k])
     length = np.linalg.norm(bn[:k], axis=-1, keepdims=True)

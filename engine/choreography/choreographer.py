@@ -13,7 +13,7 @@ from ..config import RATES, VARIANTS, EngineConfig, Rates
 from ..models.bundle import ModelBundle
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
-from .blend import bone_inertialization, topological
+from .blend import bone_inertialization, inertial_offset, inertial_weights, topological
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
@@ -82,39 +82,6 @@ class _Chosen:
     last_height: float  # root height of the last frame (metres)
     local_vel: np.ndarray  # (J, 3) last output step of the root-relative joints (metres per frame)
     height_vel: float  # last output step of the root height (metres per frame)
-
-
-def inertial_weights(n: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decay of a switch's offset over the n frames of a node: (h0 (n,), h1 (n,)).
-
-    An offset x0 (metres) changing at v0 (metres per frame) at frame 0 is x0 h0[i] + v0 h1[i] at frame
-    i: the cubic Hermite curve from (x0, v0) to value and slope 0 at frame b (b = 0: no offset; frames
-    i >= b carry none). h0 = 2s^3 - 3s^2 + 1, h1 = b (s^3 - 2s^2 + s), s = i / b.
-    """
-    h0, h1 = np.zeros(n), np.zeros(n)
-    b = min(int(b), n)
-    if b > 0:
-        s = np.arange(b) / b
-        h0[:b] = 2 * s**3 - 3 * s**2 + 1
-        h1[:b] = b * (s**3 - 2 * s**2 + s)
-    return h0, h1
-
-
-def inertial_offset(off: np.ndarray, rate: np.ndarray, h0: np.ndarray, h1: np.ndarray) -> np.ndarray:
-    """(n, ...) offsets from a switch's offset ``off`` (...) and its rate ``rate`` (... per frame).
-
-    Per component the rate is clamped so that the offset's size never grows and never overshoots
-    zero (on the Hermite curve that means b * rate / off within [-3, 0]; b = len of the non-zero h0):
-    the old motion's momentum carries on where it heads towards the new motion, and a foot that was
-    going down fast is not driven on through the floor.
-    """
-    b = int(np.count_nonzero(h0))
-    if b == 0:
-        return np.zeros(h0.shape + off.shape)
-    m = rate * b
-    m = np.where(off > 0, np.clip(m, -3 * off, 0.0), np.clip(m, 0.0, -3 * off))
-    shape = (-1,) + (1,) * off.ndim
-    return h0.reshape(shape) * off + h1.reshape(shape) * (m / b)
 
 
 def yaw_matrix(theta: np.ndarray) -> np.ndarray:

@@ -38,7 +38,6 @@ FEATURE_NAMES = (
     "glide",  # share of those peaks found one band off 0.1 s later instead (a voice's pitch glides)
 )
 N_FEATURES = len(FEATURE_NAMES)
-N_LEVEL = 2  # the first N_LEVEL features are never restarted (never NaN once a floor block is heard)
 
 
 @dataclass(frozen=True)
@@ -127,11 +126,6 @@ class ListenFeatures:
     def n_frames(self) -> int:
         """Mel frames fed so far."""
         return self._n + self._pending.shape[0]
-
-    @property
-    def segment_age(self) -> float:
-        """Seconds of the current sound (since the content windows last restarted)."""
-        return (self._n - self._seg) / self.rates.mel_fps
 
     def feed(self, mel: np.ndarray) -> np.ndarray:
         """(f, n_mels) dB frames following the ones fed before -> (k, N_FEATURES) new feature vectors."""
@@ -313,12 +307,6 @@ def _mean_db(e: np.ndarray) -> float:
     """dB of the mean power of levels ``e`` (dB)."""
     top = float(np.maximum.reduce(e))
     return top + 10.0 * math.log10(float(_add(np.power(10.0, (e - top) / 10.0))) / e.shape[0])
-
-
-def _db_means(e: np.ndarray) -> np.ndarray:
-    """(k, m) levels (dB) -> (k,) dB of each row's mean power."""
-    top = e.max(axis=1, keepdims=True)
-    return (top + 10.0 * np.log10(np.mean(np.power(10.0, (e - top) / 10.0), axis=1, keepdims=True)))[:, 0]
 
 
 def _pulse(o: np.ndarray, fps: int) -> tuple[float, float]:

@@ -62,7 +62,8 @@ def audio_files(paths: list[str]) -> list[Path]:
     return out
 
 
-def _name(f: Path) -> str:
+def audio_name(f: Path) -> str:
+    """A piece's name: the file's stem, or its folder's name for a Dance with Melody ``audio.*``."""
     return f.parent.name if f.stem == "audio" else f.stem
 
 
@@ -86,7 +87,7 @@ def run_train_listener(args: argparse.Namespace) -> int:
     speech: dict[str, np.ndarray] = {}
     for i, f in enumerate(music_files + speech_files):
         bar.update(i, f.name)
-        (music if i < len(music_files) else speech)[_name(f)] = load_audio(f, RATES.sample_rate)
+        (music if i < len(music_files) else speech)[audio_name(f)] = load_audio(f, RATES.sample_rate)
     bar.close()
     cfg = ListenTrainConfig(seed=args.seed, hidden=args.hidden)
     print(f"building streams from {len(music)} pieces of music and {len(speech)} speech recordings", flush=True)

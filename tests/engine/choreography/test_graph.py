@@ -355,7 +355,7 @@ def test_root_height_is_continuous_at_a_switch() -> None:
 def test_inertial_weights() -> None:
     """The Hermite decay: full offset and no rate at frame 0, rate ~1 per frame from the velocity
     term, value and slope 0 at frame b and nothing after; b = 0 is a hard switch."""
-    from engine.choreography.choreographer import inertial_weights
+    from engine.choreography.blend import inertial_weights
 
     h0, h1 = inertial_weights(FPS, 6)
     assert h0[0] == 1.0 and h1[0] == 0.0
