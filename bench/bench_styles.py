@@ -82,15 +82,15 @@ def shares(items: list[Any]) -> dict[str, float]:
 
 
 def dance_song(loaded: Any, name: str, audio: np.ndarray, own: bool, k: int, seed: int, leave_out: bool = True,
-               style: str = "auto") -> dict[str, Any]:
+               style: str = "auto", heads: Any = None, cfg_extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """One song under ``style`` (auto) with its own performance left out of the index and the auto references
     (``leave_out`` False: kept in, for comparison)."""
     left_out = (name,) if leave_out and own and name in loaded.index.names else ()
     index = without_performances(loaded.index, left_out)
     from engine.choreography.choreographer import Choreographer
 
-    cfg = EngineConfig(k=k, seed=seed, style=style, mode="dance", style_ref_exclude=left_out)
-    chor = Choreographer(index, loaded.models, cfg, loaded.library.rates)
+    cfg = EngineConfig(k=k, seed=seed, style=style, mode="dance", style_ref_exclude=left_out, **(cfg_extra or {}))
+    chor = Choreographer(index, loaded.models, cfg, loaded.library.rates, heads=heads)
     heard = record_auto(chor.auto)
     res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, RATES, lead_s=LEAD_S, keep_nodes=True), audio)
     clips = [n.clip for n in res.nodes if n.mode == "dance" and n.clip >= 0]
@@ -117,9 +117,9 @@ def record_auto(auto: AutoFamily) -> list[tuple[np.ndarray, float, float]]:
     seen: list[tuple[np.ndarray, float, float]] = []
     score = auto.score
 
-    def recorded(s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0) -> float:
+    def recorded(s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0, feats: Any = None) -> float:
         seen.append((np.array(s_m, np.float64), float(music_bpm), float(triple)))
-        return score(s_m, music_bpm, triple)
+        return score(s_m, music_bpm, triple, feats)
 
     auto.score = recorded  # type: ignore[method-assign]
     return seen
@@ -128,7 +128,7 @@ def record_auto(auto: AutoFamily) -> list[tuple[np.ndarray, float, float]]:
 def auto_terms(auto: AutoFamily, seen: list[tuple[np.ndarray, float, float]]) -> dict[str, Any]:
     """The medians over the scored hops of the family score's three terms (docs/styles.md "How auto decides"):
     distance log(d / d*), tempo w * octave deviation, meter -w * triple; and the share of hops scored street (> 0)."""
-    if not seen or auto.ref.shape[0] == 0 or not np.isfinite(auto.threshold):
+    if not seen or auto.ref.shape[0] == 0 or not np.isfinite(auto.threshold) or auto.heads is not None:
         return {}
     dist, tempo, meter = [], [], []
     for s_m, bpm, triple in seen:
@@ -151,19 +151,42 @@ def part_songs(args: argparse.Namespace, loaded: Any) -> list[dict[str, Any]]:
     if args.songs:
         songs = [s for s in songs if any(w.lower() in s[0].lower() for w in args.songs)]
     songs = songs[:: args.every]
+    heads = style_heads(args, loaded, [s[0] for s in songs])
     rows = []
     for i, (name, path, own) in enumerate(songs):
         t0 = time.process_time()
         audio = load_audio(path, SR)
         if args.max_seconds:
             audio = audio[: int(args.max_seconds * SR)]
-        row = dance_song(loaded, name, audio, own, args.k, args.seed, not args.keep_own, args.style)
+        row = dance_song(loaded, name, audio, own, args.k, args.seed, not args.keep_own, args.style, heads.get(name),
+                         {"max_per_performance": args.cap, "lambda_repeat": args.repeat,
+                          "max_recent_share": args.max_share})
         row["cpu_s"] = round(time.process_time() - t0, 1)
-        emit(bench="styles", part="song", k=args.k, style=args.style, leave_one_out=not args.keep_own, **row)
+        emit(bench="styles", part="song", k=args.k, style=args.style, leave_one_out=not args.keep_own, heads=args.heads,
+             cap=args.cap, repeat=args.repeat, max_share=args.max_share, **row)
         rows.append(row)
         log(f"song {i + 1}/{len(songs)} {name}: {row['cpu_s']} s CPU")
     summarize(rows, args.k, not args.keep_own, args.style)
     return rows
+
+
+def style_heads(args: argparse.Namespace, loaded: Any, names: list[str]) -> dict[str, Any]:
+    """The style heads each song is danced with: ``loo`` fit on every other shared song (its inputs computed as
+    `choreograph train-style` does), ``shipped`` the model folder's (fit on every song: the leak), ``none``."""
+    if args.heads == "none":
+        return {}
+    if args.heads == "shipped" or args.keep_own:
+        return dict.fromkeys(names, loaded.heads)
+    from engine.training.style_heads import leave_one_out
+    from stream.cli.train_style import DEFAULT_BALLROOM, DEFAULT_STREET, collect
+
+    t0 = time.monotonic()
+    ballroom = [str(REPO / p) for p in DEFAULT_BALLROOM]
+    street = [str(REPO / p) for p in DEFAULT_STREET]
+    songs = collect(ballroom, street, loaded.models)
+    out = leave_one_out(songs, [n for n in names if n in songs], loaded.models)
+    log(f"style heads fit without each of {len(out)} songs in {time.monotonic() - t0:.0f} s")
+    return out
 
 
 def summarize(rows: list[dict[str, Any]], k: int, loo: bool = True, style: str = "auto") -> None:
@@ -271,6 +294,14 @@ def main() -> int:
     p.add_argument("--keep-own", action="store_true",
                    help="keep each song's own performance in the index and the references (the leak, for comparison)")
     p.add_argument("--top-k", type=int, default=32, help="neighbours for the descriptors' genre precision")
+    p.add_argument("--heads", choices=("loo", "shipped", "none"), default="loo",
+                   help="style heads: fit without each song (default), the shipped ones, or none (S_m distance)")
+    p.add_argument("--cap", type=float, default=EngineConfig.max_per_performance,
+                   help="max_per_performance: share of the K candidates one performance may take (1: no cap)")
+    p.add_argument("--repeat", type=float, default=EngineConfig.lambda_repeat,
+                   help="lambda_repeat: node cost per unit of a performance's recent share (0: off)")
+    p.add_argument("--max-share", type=float, default=EngineConfig.max_recent_share,
+                   help="max_recent_share: a performance above this recent share rests (1: off)")
     args = p.parse_args()
     from stream.storage.loader import load_all
 

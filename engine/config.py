@@ -143,6 +143,17 @@ class EngineConfig:
     auto_tempo_weight: float = 4.0  # score added per octave of tempo disagreement with the nearest songs
     auto_meter_weight: float = 12.0  # score taken off per unit of the tracker's triple-meter strength
     style_ref_exclude: tuple[str, ...] = ()  # performances whose music is no auto reference (held-out evaluation)
+    # the style heads (engine.models.style_heads), where the models have them: the family and the ballroom genre
+    style_heads: bool = True  # False: the S_m-distance family decision above, the genre from the learned cost
+    auto_head_clip: float = 2.0  # the family head's logit is clipped to +-this before smoothing
+    auto_head_hysteresis: float = 0.5  # half-band of the smoothed logit around 0 the family holds in
+    genre_tau_hops: float = 4.0  # smoothing of the genre head's log-probabilities, hops
+    genre_margin: float = 0.1  # another genre takes over when its smoothed log-probability leads by this
+    # variety: a song danced from many performances, not one
+    max_per_performance: float = 0.125  # at most this share of the K candidates from one performance (1: no cap)
+    lambda_repeat: float = 1.0  # node cost per unit of the chosen performance's recent share of the nodes
+    max_recent_share: float = 0.33  # a performance above this recent share is not chosen while another can be (1: off)
+    repeat_tau_s: float = 20.0  # the recent share's memory (exponential), seconds
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
     variant: str = "choreograph"
@@ -163,6 +174,12 @@ class EngineConfig:
                self.auto_meter_weight) < 0:
             raise ConfigError("lambda_tempo, lambda_energy, auto_tempo_weight, auto_meter_weight and auto_hysteresis "
                               "must be >= 0")
+        if min(self.auto_head_clip, self.auto_head_hysteresis, self.genre_margin, self.lambda_repeat) < 0 \
+                or self.genre_tau_hops < 1 or not 0.0 < self.max_per_performance <= 1.0 or self.repeat_tau_s <= 0 \
+                or not 0.0 < self.max_recent_share <= 1.0:
+            raise ConfigError("auto_head_clip, auto_head_hysteresis, genre_margin and lambda_repeat must be >= 0, "
+                              "genre_tau_hops >= 1, max_per_performance and max_recent_share within (0, 1], "
+                              "repeat_tau_s > 0")
         if self.auto_k < 1 or not 0.0 < self.auto_quantile < 1.0 or self.auto_tau_hops < 1:
             raise ConfigError("auto_k must be >= 1, auto_quantile within (0, 1), auto_tau_hops >= 1")
         if not self.style.strip():

@@ -11,16 +11,20 @@ import numpy as np
 
 from ..config import RATES, VARIANTS, EngineConfig, Rates
 from ..models.bundle import ModelBundle
+from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
+from ..music.style_features import style_features
 from .blend import bone_inertialization, inertial_offset, inertial_weights, topological
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
 from .styles import (
     AUTO,
+    BALLROOM,
     AutoConfig,
     AutoFamily,
+    GenreChoice,
     StyleSetting,
     octave_deviation,
     parse_style,
@@ -28,6 +32,7 @@ from .styles import (
     style_mask,
 )
 from .styles import music_energy as window_energy
+from .variety import RecentUse, select_top_k
 
 __all__ = ["DANCE", "HELD", "IDLE", "VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
 
@@ -141,6 +146,7 @@ class Choreographer:
     _root_pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _rng: np.random.Generator | None = None
     idle_cfg: IdleConfig = DEFAULT_IDLE
+    heads: StyleHeads | None = None  # the music's style heads (family, ballroom genre); None: S_m distance only
 
     def __post_init__(self) -> None:
         self.k = min(self.cfg.k, self.index.n_clips)
@@ -159,11 +165,20 @@ class Choreographer:
         keep = ~np.isin([ix.names[p] for p in ix.music_ref_perf], list(self.cfg.style_ref_exclude)) \
             if ix.music_ref_perf.size else np.zeros(0, bool)
         fams = set(ix.family)
+        c = self.cfg
+        heads = self.heads if c.style_heads else None
         self.auto = AutoFamily(ix.music_ref[keep], ix.music_ref_perf[keep], ix.music_ref_tempo[keep],
-                               AutoConfig(self.cfg.auto_k, self.cfg.auto_quantile, self.cfg.auto_tau_hops,
-                                          self.cfg.auto_hysteresis, self.cfg.auto_tempo_weight,
-                                          self.cfg.auto_meter_weight),
-                               has_street="street" in fams, has_ballroom="ballroom" in fams)
+                               AutoConfig(c.auto_k, c.auto_quantile, c.auto_tau_hops,
+                                          c.auto_head_hysteresis if heads is not None else c.auto_hysteresis,
+                                          c.auto_tempo_weight, c.auto_meter_weight,
+                                          c.auto_head_clip if heads is not None else 1.0),
+                               has_street="street" in fams, has_ballroom="ballroom" in fams, heads=heads)
+        ballroom_genres = {g for g, f in zip(ix.genre, ix.family, strict=True) if f == BALLROOM and g}
+        self.genre = GenreChoice(heads, ballroom_genres, c.genre_tau_hops, c.genre_margin) \
+            if heads is not None else None
+        self._genre_masks = {g: np.array([x == g for x in ix.genre], bool) for g in ballroom_genres}
+        self.genre_now: str | None = None  # the ballroom genre the heads chose for the last step (None: none)
+        self.recent = RecentUse(len(ix.names), c.repeat_tau_s / self.rates.hop_seconds)  # variety (eq. 4's extra)
         self._energy_pct = percentile_of(ix.energy, np.sort(ix.energy))  # (C,) clip motion energy percentiles
         self._music_energy_ref = np.sort(ix.music_ref_energy)
         self.style = parse_style(self.cfg.style, ix.genre, ix.family)
@@ -176,8 +191,15 @@ class Choreographer:
         Dynamic Graph's next choice takes only clips it allows. ConfigError for a style the library lacks."""
         ix = self.index
         self.style = style if isinstance(style, StyleSetting) else parse_style(style, ix.genre, ix.family)
-        self.auto.reset()
+        self._forget_style()
         return self.style
+
+    def _forget_style(self) -> None:
+        """The family and genre decisions start over (a new style setting, or music after an idle)."""
+        self.auto.reset()
+        if self.genre is not None:
+            self.genre.reset()
+        self.genre_now = None
 
     @property
     def style_label(self) -> str:
@@ -189,8 +211,9 @@ class Choreographer:
         self._prev = None
         self._root_pos = np.zeros(3)
         self._rng = np.random.default_rng(self.cfg.seed)
-        self.auto.reset()
+        self._forget_style()
         self.family = None
+        self.recent.reset()
         if self.idle is not None:
             self.idle.reset()
 
@@ -206,7 +229,10 @@ class Choreographer:
         s_m, beat_pred = self.models.music_style_and_beats(mel_window[None])
         bpm = self._music_bpm(target)
         triple = float(target.triple) if isinstance(target, BeatCue) and bpm > 0 else 0.0
-        self._set_mask(s_m[0], bpm, triple)
+        feats = None
+        if self.genre is not None and (self.style.kind == AUTO or self.style.name == BALLROOM):
+            feats = style_features(mel_window, target if isinstance(target, BeatCue) else None, self.rates)[None]
+        self._set_mask(s_m[0], bpm, triple, feats)
         seg = self._insert(t, mel_window, s_m[0], float(beat_pred[0]), target, bpm)
         self.segments.append(seg)
         while self.segments and self.segments[0].t < t - 3:
@@ -218,14 +244,18 @@ class Choreographer:
     def snapshot(self) -> tuple[Any, ...]:
         """The state one ``step`` may change (graph, previous choice, root), for ``restore`` after a failed step."""
         return (self.t, tuple(self.segments), self._prev, self._root_pos.copy(), self.auto.state(), self.family,
-                self._mask, self.idle.play if self.idle is not None else None)
+                self._mask, self.idle.play if self.idle is not None else None,
+                self.genre.state() if self.genre is not None else None, self.genre_now, self.recent.counts.copy())
 
     def restore(self, snap: tuple[Any, ...], t: int | None = None) -> None:
         """Put back a ``snapshot``; ``t``: the second the next step is for (default: the snapshot's)."""
-        t0, segments, prev, root, auto, self.family, self._mask, idle = snap
+        t0, segments, prev, root, auto, self.family, self._mask, idle, genre, self.genre_now, usage = snap
         if self.idle is not None:
             self.idle.play = idle
         self.auto.set_state(auto)
+        if self.genre is not None and genre is not None:
+            self.genre.set_state(genre)
+        self.recent.counts = usage.copy()
         self.segments = deque(segments)
         self._prev = prev
         self._root_pos = root.copy()
@@ -249,17 +279,28 @@ class Choreographer:
             return 0.0
         return 60.0 * self.rates.mel_fps / float(target.period)
 
-    def _set_mask(self, s_m: np.ndarray, bpm: float, triple: float = 0.0) -> None:
-        """The clips this step may take: the style setting's, under auto the family decided for this hop."""
+    def _set_mask(self, s_m: np.ndarray, bpm: float, triple: float = 0.0, feats: np.ndarray | None = None) -> None:
+        """The clips this step may take: the style setting's, under auto the family decided for this hop; in the
+        ballroom family (auto or the family set) the genre the style heads decided, where they are loaded
+        (``feats``: the window's style features, (1, F))."""
         ix = self.index
         if self.style.kind == AUTO:
-            self.family = self.auto.decide(s_m, bpm, triple)
+            self.family = self.auto.decide(s_m, bpm, triple, feats)
         elif self.style.kind == "family":
             self.family = self.style.name
         else:
             fams = {ix.family[c] for c in range(ix.n_clips) if ix.genre[c] == self.style.name}
             self.family = fams.pop() if len(fams) == 1 else None
         self._mask = style_mask(self.style, ix.genre, ix.family, self.family)
+        self.genre_now = None
+        if self.genre is not None and self.family != BALLROOM:
+            self.genre.reset()  # the genre is decided afresh when the music comes back to ballroom
+        elif self.genre is not None and feats is not None:
+            self.genre_now = self.genre.decide(s_m[None], feats)
+            if self.genre_now is not None:
+                genre = self._mask & self._genre_masks[self.genre_now]
+                if genre.any():
+                    self._mask = genre
 
     def selection_cost(self, mel: np.ndarray, s_m: np.ndarray, beat_pred: float, bpm: float) -> np.ndarray:
         """(C,) the selection cost of every clip for one window: eq. (1) (style distance, beat count) plus
@@ -286,8 +327,7 @@ class Choreographer:
             clips = self._rng.choice(allowed, size=k, replace=False)
         else:
             cost = self.selection_cost(mel, s_m, beat_pred, bpm)
-            clips = np.argpartition(cost, k - 1)[:k] if k < allowed.shape[0] else allowed
-            clips = clips[np.argsort(cost[clips], kind="stable")]
+            clips = select_top_k(cost, k, self.index.clip_perf, self.cfg.max_per_performance)
         if self.cfg.variant in ("no-retempo", "random"):
             pos = np.broadcast_to(self._mid, (k, self._mid.shape[0])).copy()
         else:
@@ -329,6 +369,7 @@ class Choreographer:
         cfg, n = self.cfg, self.rates.motion_fps
         prev = self._prev
         best: tuple[float, Segment, int, int, float] | None = None
+        best_any: tuple[float, Segment, int, int, float] | None = None
         n_cand = 0
         for seg in self.active_segments():
             a = t - seg.t
@@ -356,6 +397,9 @@ class Choreographer:
                     v = float(f[0] + n - prev.last_beat)
                     l_c[prev.k] = float(sigmoid(np.array((n - v) / 5.0)))
                 cost = cfg.lambda_s * l_s + cfg.lambda_c * l_c + cfg.lambda_t * l_t
+            share = self.recent.share(self.index.clip_perf[seg.clips])
+            if cfg.variant != "motion-graph":
+                cost = cost + cfg.lambda_repeat * share
             if cfg.variant == "random":
                 assert self._rng is not None
                 cost = self._rng.random(ks.shape[0])
@@ -363,8 +407,14 @@ class Choreographer:
             if not np.isfinite(cost).any():
                 continue
             k = int(np.argmin(cost))
-            if best is None or cost[k] < best[0]:
-                best = (float(cost[k]), seg, k, a, float(yaw[k]))
+            if best_any is None or cost[k] < best_any[0]:
+                best_any = (float(cost[k]), seg, k, a, float(yaw[k]))
+            fresh = np.where(share <= cfg.max_recent_share, cost, np.inf)  # a performance danced too long rests
+            if np.isfinite(fresh).any():
+                k = int(np.argmin(fresh))
+                if best is None or fresh[k] < best[0]:
+                    best = (float(fresh[k]), seg, k, a, float(yaw[k]))
+        best = best or best_any  # every candidate's performance danced too long: the best of them all
         assert best is not None
         return self._emit(t, *best, n_cand)
 
@@ -375,6 +425,7 @@ class Choreographer:
         local = self._frames(seg, kk, frames[None])[0]  # (20, J, 3)
         p = seg.pos[k, frames]
         c = int(seg.clips[k])
+        self.recent.add(int(self.index.clip_perf[c]))
         src_root = sample_frames(self.index.clip_root(c), p)
         # the step into the node's first frame follows the warp: from the segment's previous frame
         prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
@@ -395,7 +446,7 @@ class Choreographer:
         t, n, prev = self.t, self.rates.motion_fps, self._prev
         self.segments.clear()
         if prev is not None and prev.seg is not None:
-            self.auto.reset()
+            self._forget_style()
             self.family = None
         player = self.idle
         play = player.play

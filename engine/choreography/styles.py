@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..models.style_heads import StyleHeads
 
 BALLROOM = "ballroom"
 STREET = "street"
@@ -161,22 +162,26 @@ class AutoConfig:
     hysteresis: float = 0.2
     tempo_weight: float = 3.0
     meter_weight: float = 0.0  # score taken off per unit of BeatCue.triple (triple meter: ballroom's waltz)
+    clip: float = 1.0  # the score is clipped to [-clip, clip] before smoothing
 
 
 class AutoFamily:
     """Decides ballroom or street per hop from s_m (and the tracked tempo), with memory: not thread-safe.
 
-    score = log(d / d*) + w * octave_deviation(music tempo, tempo of the nearest reference songs) (the
-    least over the k, tempo 0 = unknown: no term), d the mean S_m distance to the k nearest windows of
-    the ballroom music the style model was trained on, d* the calibrated threshold. The score, clipped to
+    With ``heads`` (engine.models.style_heads, fit on songs of both families) the score is the family head's
+    logit of street against ballroom from s_m and the window's style features. Without them (a model folder
+    without a style-heads file): score = log(d / d*) + w * octave_deviation(music tempo, tempo of the nearest
+    reference songs) (the least over the k, tempo 0 = unknown: no term), d the mean S_m distance to the k nearest
+    windows of the ballroom music the style model was trained on, d* the calibrated threshold. The score, clipped to
     [-1, 1], is smoothed
     (exponentially, ``tau_hops``) and the family flips only when the smoothed score leaves the band
     [-hysteresis, +hysteresis] on the other side: above it street, below it ballroom. No reference (a
     library without ballroom music): street where the library has street clips."""
 
     def __init__(self, ref: np.ndarray, ref_perf: np.ndarray, ref_tempo: np.ndarray, cfg: AutoConfig = AutoConfig(),
-                 has_street: bool = True, has_ballroom: bool = True) -> None:
+                 has_street: bool = True, has_ballroom: bool = True, heads: StyleHeads | None = None) -> None:
         self.cfg = cfg
+        self.heads = heads
         self.ref = np.asarray(ref, np.float64)
         self.ref_tempo = np.asarray(ref_tempo, np.float64)
         self.has_street, self.has_ballroom = has_street, has_ballroom
@@ -197,9 +202,13 @@ class AutoFamily:
     def set_state(self, st: tuple[float | None, str, bool, float]) -> None:
         self.smoothed, self.family, self._start, self.last_score = st
 
-    def score(self, s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0) -> float:
-        """The unsmoothed score of one window's s_m (32,) (> 0: farther than the threshold: street); ``triple``:
-        the tracker's triple-meter strength (engine.music.beattrack.BeatTracker.triple_meter)."""
+    def score(self, s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0,
+              feats: np.ndarray | None = None) -> float:
+        """The unsmoothed score of one window's s_m (32,) (> 0: street); ``triple``: the tracker's triple-meter
+        strength (engine.music.beattrack.BeatTracker.triple_meter); ``feats``: the window's style features
+        (engine.music.style_features), which the heads need."""
+        if self.heads is not None and feats is not None:
+            return float(self.heads.family_logit(np.asarray(s_m)[None], feats)[0])
         if self.ref.shape[0] == 0 or not math.isfinite(self.threshold) or self.threshold <= 0:
             return math.inf
         d, idx = knn_distance(np.asarray(s_m)[None], self.ref, self.cfg.k)
@@ -211,16 +220,18 @@ class AutoFamily:
                 s += self.cfg.tempo_weight * float(dev[known].min())
         return s - self.cfg.meter_weight * triple
 
-    def decide(self, s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0) -> str:
+    def decide(self, s_m: np.ndarray, music_bpm: float = 0.0, triple: float = 0.0,
+               feats: np.ndarray | None = None) -> str:
         """The family for this hop."""
         if not (self.has_street and self.has_ballroom):
             return self.family
-        s = self.score(s_m, music_bpm, triple)
+        s = self.score(s_m, music_bpm, triple, feats)
         self.last_score = s
         if not math.isfinite(s):
             self.family = STREET
             return self.family
-        s = min(max(s, -1.0), 1.0)  # one odd window moves the smoothed score by at most 1 / tau_hops
+        c = self.cfg.clip
+        s = min(max(s, -c), c)  # one odd window moves the smoothed score by at most clip / tau_hops
         a = 1.0 / max(self.cfg.tau_hops, 1.0)
         self.smoothed = s if self.smoothed is None else self.smoothed + a * (s - self.smoothed)
         h = self.cfg.hysteresis
@@ -232,3 +243,43 @@ class AutoFamily:
         elif self.family == STREET and self.smoothed < -h:
             self.family = BALLROOM
         return self.family
+
+
+class GenreChoice:
+    """The ballroom genre per hop from the style heads' genre log-probabilities, with memory: not thread-safe.
+
+    The log-probabilities of the genres in ``available`` (those the clip index has clips of) are smoothed
+    exponentially (``tau_hops``); the genre is their argmax, kept until another genre's smoothed log-probability
+    exceeds it by ``margin``. None when no genre of the heads is available."""
+
+    def __init__(self, heads: StyleHeads, available: set[str], tau_hops: float = 4.0, margin: float = 0.1) -> None:
+        self.heads = heads
+        self.cols = np.array([i for i, g in enumerate(heads.genres) if g in available], np.int64)
+        self.tau_hops, self.margin = max(float(tau_hops), 1.0), float(margin)
+        self.reset()
+
+    def reset(self) -> None:
+        self.smoothed: np.ndarray | None = None
+        self.genre: str | None = None
+
+    def state(self) -> tuple[np.ndarray | None, str | None]:
+        return (None if self.smoothed is None else self.smoothed.copy(), self.genre)
+
+    def set_state(self, st: tuple[np.ndarray | None, str | None]) -> None:
+        self.smoothed, self.genre = (None if st[0] is None else st[0].copy()), st[1]
+
+    def decide(self, s_m: np.ndarray, feats: np.ndarray) -> str | None:
+        """The genre for this hop (None: the heads know no genre the index has)."""
+        if not self.cols.size:
+            return None
+        lp = self.heads.genre_log_proba(s_m, feats)[0][self.cols]
+        a = 1.0 / self.tau_hops
+        self.smoothed = lp if self.smoothed is None else self.smoothed + a * (lp - self.smoothed)
+        best = self.heads.genres[int(self.cols[int(np.argmax(self.smoothed))])]
+        if self.genre is None or self.genre not in self.heads.genres:
+            self.genre = best
+        else:
+            cur = float(self.smoothed[list(self.cols).index(self.heads.genres.index(self.genre))])
+            if float(self.smoothed.max()) > cur + self.margin:
+                self.genre = best
+        return self.genre

@@ -270,6 +270,7 @@ class BeatCue:
     confidence: float  # in [0, 1]
     period: float  # beat period, mel frames
     triple: float = 0.0  # BeatTracker.triple_meter of what was heard: > 0 leans triple meter, < 0 duple
+    start: float = 0.0  # the window's first absolute mel frame (beats - start: frames into the window)
 
 
 def window_beats(tracker: BeatTracker, start: float, end: float, total: int | None = None) -> np.ndarray:
@@ -298,4 +299,4 @@ def window_cue(tracker: BeatTracker, t: int, rates: Rates = RATES, total: int | 
     start = t * rates.hop_seconds * rates.mel_fps
     beats = window_beats(tracker, start, start + rates.window_mel, total)
     bumps = beat_curve((beats - start) / rates.mel_per_motion, rates.window_frames)
-    return BeatCue(beats, bumps, tracker.confidence, tracker.period, tracker.triple_meter())
+    return BeatCue(beats, bumps, tracker.confidence, tracker.period, tracker.triple_meter(), float(start))

@@ -11,7 +11,20 @@ from collections.abc import Sequence
 
 from engine.errors import ChoreoError
 
-from . import avatar, dance, devices, evaluate, library, relay, send_audio, serve, train, train_listener, warmup
+from . import (
+    avatar,
+    dance,
+    devices,
+    evaluate,
+    library,
+    relay,
+    send_audio,
+    serve,
+    train,
+    train_listener,
+    train_style,
+    warmup,
+)
 
 log = logging.getLogger("choreograph")
 
@@ -24,7 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    for command in (library, train, train_listener, dance, evaluate, serve, devices, send_audio, relay, warmup, avatar):
+    for command in (library, train, train_listener, train_style, dance, evaluate, serve, devices, send_audio, relay,
+                    warmup, avatar):
         command.add_parser(sub)
     from clients import cli as clients_cli
 

@@ -20,12 +20,13 @@ from engine.choreography.clipindex import ClipIndex, clip_energy
 from engine.choreography.library import Library
 from engine.models.bundle import ModelBundle
 from engine.models.listen import ListenerModel
+from engine.models.style_heads import StyleHeads, style_digest
 from engine.motion.bones import Rig, has_rig
 from engine.motion.canonical import is_canonical, rig_for
 
 from .fileio import atomic_path, cache_dir
 from .libfile import DEFAULT_LIBRARY, load_library
-from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_listener, load_models
+from .model_io import DEFAULT_MODELS, STYLE_FILE, TEMPO_FILE, load_listener, load_models, load_style_heads
 
 log = logging.getLogger(__name__)
 Report = Callable[[str, str, "float | None"], None]
@@ -43,10 +44,11 @@ class Loaded:
     models_path: Path
     seconds: float
     listener: ListenerModel | None = None  # what tells music from speech and quiet (None: always dance)
+    heads: StyleHeads | None = None  # the music's style heads: the family and ballroom genre of auto (None: none)
 
     def choreographer(self, cfg: EngineConfig) -> Choreographer:
         """A Choreographer (it chooses and blends one node per second) over this index and models, set by ``cfg``."""
-        return Choreographer(self.index, self.models, cfg, self.library.rates)
+        return Choreographer(self.index, self.models, cfg, self.library.rates, heads=self.heads)
 
     @cached_property
     def rig(self) -> Rig | None:
@@ -86,6 +88,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     lib = read if read is not None else load_library(lp)
     bundle = load_models(mp)
     listener = load_listener(mp) if with_listener else None
+    heads = checked_heads(load_style_heads(mp), bundle, mp)
     bundle.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     if build_threads is not None:
         torch.set_num_threads(build_threads)
@@ -96,7 +99,19 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     release_freed_memory()
     dt = time.monotonic() - t0
     log.info("loaded %s (%d clips) and %s in %.2f s", lp, lib.n_clips, mp, dt)
-    return Loaded(lib, bundle, index, lp, mp, dt, listener)
+    return Loaded(lib, bundle, index, lp, mp, dt, listener, heads)
+
+
+def checked_heads(heads: StyleHeads | None, bundle: ModelBundle, where: Path) -> StyleHeads | None:
+    """The style heads if they were fit on this S_m's outputs; otherwise None and a warning (``auto`` then
+    decides the family from the S_m distance: refit them with ``choreograph train-style``)."""
+    if heads is None:
+        return None
+    if heads.s_m_digest != style_digest(bundle.music_style):
+        log.warning("%s: the style heads were fit on another S_m (retrained models?): auto decides the family from "
+                    "the S_m distance; refit them with `choreograph train-style --models %s`", where, where)
+        return None
+    return heads
 
 
 def release_freed_memory() -> None:

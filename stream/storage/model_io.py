@@ -12,6 +12,7 @@ import torch
 from engine.errors import CheckpointError
 from engine.models.bundle import ModelBundle
 from engine.models.listen import ListenerModel
+from engine.models.style_heads import StyleHeads
 
 from .fileio import atomic_path
 from .paths import DEFAULT_MODELS
@@ -19,6 +20,7 @@ from .paths import DEFAULT_MODELS
 STYLE_FILE = "style.pt"
 TEMPO_FILE = "tempo.pt"
 LISTENER_FILE = "listener.pt"
+HEADS_FILE = "style_heads.pt"
 
 
 def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
@@ -72,3 +74,18 @@ def load_listener(model_dir: str | Path | None = None) -> ListenerModel:
 
 def save_listener(model: ListenerModel, path: str | Path) -> Path:
     return save_checkpoint(model.to_checkpoint(), path)
+
+
+def load_style_heads(model_dir: str | Path | None = None) -> StyleHeads | None:
+    """The music's style heads (engine.models.style_heads) of a model folder; None when it has none (``auto``
+    then decides the family from the S_m distance alone). CheckpointError naming the file when it is not a
+    style-heads checkpoint of this build. The heads read S_m's outputs: the caller checks ``s_m_digest``."""
+    d = Path(model_dir) if model_dir is not None else DEFAULT_MODELS
+    p = d / HEADS_FILE
+    if not p.is_file():
+        return None
+    return StyleHeads.from_checkpoint(load_checkpoint(p), str(p))
+
+
+def save_style_heads(heads: StyleHeads, path: str | Path) -> Path:
+    return save_checkpoint(heads.to_checkpoint(), path)

@@ -10,6 +10,7 @@ with random-weight models.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import cast
 
 import numpy as np
@@ -92,8 +93,13 @@ def blocks(ix: ClipIndex) -> tuple[np.ndarray, np.ndarray]:
     return ix.frames[i], ix.frame_root[i]
 
 
+PAPER = {"lambda_repeat": 0.0, "max_recent_share": 1.0, "max_per_performance": 1.0}
+"""The variety terms off (engine.choreography.variety): the paper's eq. (1) and eq. (4) exactly."""
+
+
 def engine(ix: ClipIndex, **cfg: object) -> Choreographer:
-    return Choreographer(ix, cast(ModelBundle, StubModels()), EngineConfig(**cfg))  # type: ignore[arg-type]
+    """The engine over a hand-made index, the paper's costs unless ``cfg`` sets the variety terms."""
+    return Choreographer(ix, cast(ModelBundle, StubModels()), EngineConfig(**{**PAPER, **cfg}))  # type: ignore[arg-type]
 
 
 def sigmoid(x: float) -> float:
@@ -228,7 +234,7 @@ def test_transition_cost_is_the_joint_distance() -> None:
 def test_chosen_node_is_the_argmin_of_the_documented_cost(variant: str) -> None:
     rng = np.random.default_rng(11)
     ix = hand_index(n_clips=6, seed=4)
-    cfg = EngineConfig(k=5, variant=variant, lambda_s=0.3, lambda_c=1.0, lambda_t=2.0)
+    cfg = EngineConfig(k=5, variant=variant, lambda_s=0.3, lambda_c=1.0, lambda_t=2.0, **PAPER)  # type: ignore[arg-type]
     chor = Choreographer(ix, cast(ModelBundle, StubModels()), cfg)
     prev: Node | None = None
     kinds = set()
@@ -460,7 +466,7 @@ def test_inertialization_removes_the_pop_at_a_switch(tiny_index, random_models, 
     length on the rig; after inertia_s the two runs are the same motion."""
     runs = {}
     for s in (0.0, EngineConfig.inertia_s):
-        chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, inertia_s=s, lambda_s=0.2))
+        chor = Choreographer(tiny_index, random_models, EngineConfig(k=16, inertia_s=s, lambda_s=0.2, **PAPER))  # type: ignore[arg-type]
         runs[s] = dance_array(chor, clicks30)
     hard, soft = runs[0.0], runs[EngineConfig.inertia_s]
     blend = round(EngineConfig.inertia_s * FPS)
@@ -551,3 +557,22 @@ def test_a_fast_clip_is_not_played_faster_than_its_family_moves() -> None:
         seg = chor.segments[0]
         fastest[name] = float(np.diff(seg.pos[list(seg.clips).index(c)]).max())
     assert fastest["bounded"] <= rate[c] + 1e-6 and fastest["free"] > rate[c] + 0.03, fastest
+
+
+def test_variety_keeps_one_performance_from_taking_the_dance() -> None:
+    """Clips of three performances, the music's style exactly clip 0's: the paper's costs keep dancing
+    performance 0; with the variety terms (the defaults) no performance makes more than half of 40 nodes, and
+    the extra cost of a node is lambda_repeat times its performance's recent share."""
+    style = np.zeros((6, STYLE_DIM), np.float32)
+    style[:, 0] = [0.0, 3.0, 3.0, 0.5, 3.0, 3.0]
+    ix = dataclasses.replace(hand_index(6, style=style), clip_perf=np.arange(6) % 3, names=["a", "b", "c"])
+    paper = engine(ix, k=6, variant="no-retempo")
+    varied = engine(ix, k=6, variant="no-retempo", **{k: getattr(EngineConfig(), k) for k in PAPER})
+    counts = {}
+    for name, chor in (("paper", paper), ("varied", varied)):
+        perfs = [int(ix.clip_perf[chor.step(window(style[0])).clip]) for _ in range(40)]
+        counts[name] = np.bincount(perfs, minlength=3) / 40
+    assert counts["paper"].max() > 0.9
+    assert counts["varied"].max() <= 0.5 and (counts["varied"] > 0).sum() >= 2
+    share = varied.recent.share(ix.clip_perf)
+    assert share.max() > 0 and np.allclose(varied.recent.share(np.array([0, 1, 2])).sum(), share[:3].sum())

@@ -22,6 +22,8 @@ from engine.choreography.styles import (
 )
 from engine.config import RATES, EngineConfig
 from engine.errors import ConfigError
+from engine.models.style_heads import BALLROOM_GENRES, StyleHeads
+from engine.music.style_features import N_FEATURES
 
 GENRES = ["waltz", "waltz", "rumba", "house", "krump", None]
 FAMS = [family_of(g) for g in GENRES]
@@ -146,3 +148,46 @@ def test_transfer_terms_change_selection_and_zero_turns_them_off(tiny_index, ran
     assert np.allclose(d[tempo == 100.0], np.log2(128 / 100))
     # tempo unknown (no tracked beats): no tempo term
     assert np.allclose(tempo_only.selection_cost(mel, s_m[0], float(beat[0]), 0.0), c0)
+
+
+def _heads(s_m_dims: int, family_b: float, genre: str) -> StyleHeads:
+    """Style heads that say ``family_b`` (> 0 street) and ``genre`` whatever the music (zero weights)."""
+    d = s_m_dims + N_FEATURES
+    gb = np.array([4.0 if g == genre else 0.0 for g in BALLROOM_GENRES])
+    return StyleHeads(BALLROOM_GENRES, np.zeros(d), np.ones(d), np.zeros(d), family_b,
+                      np.zeros((len(BALLROOM_GENRES), d)), gb)
+
+
+def _latin_index(tiny_index):
+    """The tiny index with its performances relabelled waltz, rumba and house by turn (same motion)."""
+    perf = tiny_index.clip_perf
+    genre = [("waltz", "rumba", "house")[p % 3] for p in perf]
+    return dataclasses.replace(tiny_index, genre=genre, family=[family_of(g) for g in genre])
+
+
+def test_style_heads_decide_the_family_and_the_ballroom_genre(tiny_index, random_models) -> None:
+    ix = _latin_index(tiny_index)
+    genre = np.array(ix.genre)
+    rng = np.random.default_rng(3)
+    mel = rng.normal(-40, 10, size=(RATES.window_mel, RATES.n_mels)).astype(np.float32)
+    dims = ix.style.shape[1]
+    for family_b, want in ((-5.0, "rumba"), (5.0, "house")):
+        for style in ("auto", "ballroom") if want == "rumba" else ("auto",):
+            chor = Choreographer(ix, random_models, EngineConfig(k=8, style=style), heads=_heads(dims, family_b,
+                                                                                                "rumba"))
+            nodes = [chor.step(mel) for _ in range(5)]
+            assert {str(genre[n.clip]) for n in nodes} == {want}, (style, family_b)
+            assert chor.genre_now == (want if want == "rumba" else None)
+    # a genre the index lacks (tango) is never asked for: the head's best genre among those it has
+    chor = Choreographer(ix, random_models, EngineConfig(k=8), heads=_heads(dims, -5.0, "tango"))
+    assert chor.step(mel) is not None and chor.genre_now in ("waltz", "rumba")
+    # style_heads=False: the S_m-distance decision, no genre
+    off = Choreographer(ix, random_models, EngineConfig(k=8, style_heads=False), heads=_heads(dims, -5.0, "rumba"))
+    off.step(mel)
+    assert off.genre is None and off.genre_now is None and off.auto.heads is None
+    # a failed step's restore puts the genre decision back
+    chor = Choreographer(ix, random_models, EngineConfig(k=8), heads=_heads(dims, -5.0, "rumba"))
+    snap = chor.snapshot()
+    chor.step(mel)
+    chor.restore(snap)
+    assert chor.genre is not None and chor.genre.genre is None and chor.genre_now is None
