@@ -173,10 +173,8 @@ class Choreographer:
                                           c.auto_tempo_weight, c.auto_meter_weight,
                                           c.auto_head_clip if heads is not None else 1.0),
                                has_street="street" in fams, has_ballroom="ballroom" in fams, heads=heads)
-        ballroom_genres = {g for g, f in zip(ix.genre, ix.family, strict=True) if f == BALLROOM and g}
-        self.genre = GenreChoice(heads, ballroom_genres, c.genre_tau_hops, c.genre_margin) \
+        self.genre = GenreChoice.for_clips(heads, ix.genre, ix.family, c.genre_tau_hops, c.genre_margin) \
             if heads is not None else None
-        self._genre_masks = {g: np.array([x == g for x in ix.genre], bool) for g in ballroom_genres}
         self.genre_now: str | None = None  # the ballroom genre the heads chose for the last step (None: none)
         self.recent = RecentUse(len(ix.names), c.repeat_tau_s / self.rates.hop_seconds)  # variety (eq. 4's extra)
         self._energy_pct = percentile_of(ix.energy, np.sort(ix.energy))  # (C,) clip motion energy percentiles
@@ -296,11 +294,7 @@ class Choreographer:
         if self.genre is not None and self.family != BALLROOM:
             self.genre.reset()  # the genre is decided afresh when the music comes back to ballroom
         elif self.genre is not None and feats is not None:
-            self.genre_now = self.genre.decide(s_m[None], feats)
-            if self.genre_now is not None:
-                genre = self._mask & self._genre_masks[self.genre_now]
-                if genre.any():
-                    self._mask = genre
+            self._mask, self.genre_now = self.genre.restrict(self._mask, s_m[None], feats)
 
     def selection_cost(self, mel: np.ndarray, s_m: np.ndarray, beat_pred: float, bpm: float) -> np.ndarray:
         """(C,) the selection cost of every clip for one window: eq. (1) (style distance, beat count) plus

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -185,9 +186,15 @@ class AutoFamily:
         self.ref = np.asarray(ref, np.float64)
         self.ref_tempo = np.asarray(ref_tempo, np.float64)
         self.has_street, self.has_ballroom = has_street, has_ballroom
-        self.threshold = (calibrate_threshold(self.ref, np.asarray(ref_perf), cfg.k, cfg.quantile)
-                          if self.ref.shape[0] else math.inf)
+        self._ref_perf = np.asarray(ref_perf)
         self.reset()
+
+    @cached_property
+    def threshold(self) -> float:
+        """d*, calibrated on first use (the heads' score does not need it)."""
+        if not self.ref.shape[0]:
+            return math.inf
+        return calibrate_threshold(self.ref, self._ref_perf, self.cfg.k, self.cfg.quantile)
 
     def reset(self) -> None:
         self.smoothed: float | None = None
@@ -256,7 +263,26 @@ class GenreChoice:
         self.heads = heads
         self.cols = np.array([i for i, g in enumerate(heads.genres) if g in available], np.int64)
         self.tau_hops, self.margin = max(float(tau_hops), 1.0), float(margin)
+        self.masks: dict[str, np.ndarray] = {}  # (C,) bool per genre, set by for_clips
         self.reset()
+
+    @staticmethod
+    def for_clips(heads: StyleHeads, genres: Sequence[str | None], families: Sequence[str | None],
+                  tau_hops: float = 4.0, margin: float = 0.1) -> GenreChoice:
+        """A choice among the ballroom genres the clips (C,) have, with each genre's clip mask built once."""
+        available = {g for g, f in zip(genres, families, strict=True) if f == BALLROOM and g}
+        choice = GenreChoice(heads, available, tau_hops, margin)
+        choice.masks = {g: np.array([x == g for x in genres], bool) for g in available}
+        return choice
+
+    def restrict(self, mask: np.ndarray, s_m: np.ndarray, feats: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """``mask`` (C,) narrowed to the genre decided for this hop (unchanged where that leaves no clip), and the
+        genre (None: none decided)."""
+        genre = self.decide(s_m, feats)
+        if genre is None or genre not in self.masks:
+            return mask, genre
+        narrow = mask & self.masks[genre]
+        return (narrow if narrow.any() else mask), genre
 
     def reset(self) -> None:
         self.smoothed: np.ndarray | None = None

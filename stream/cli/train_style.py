@@ -45,11 +45,10 @@ def add_parser(sub: Any) -> None:
 
 
 def ballroom_label(name: str) -> str | None:
-    """A Dance with Melody song's genre from its folder name (None: not one)."""
-    from ..storage.importers.dwm import DWM_GENRES
+    """A Dance with Melody song's genre from its folder name (None: not one), as the library importer reads it."""
+    from ..storage.importers.dwm import dwm_genre
 
-    parts = name.split("_")
-    return DWM_GENRES.get(parts[1]) if len(parts) >= 3 and parts[0] == "DANCE" else None
+    return dwm_genre(name)
 
 
 def collect(ballroom: list[str], street: list[str], models: Any, report: Any = None) -> dict[str, SongInputs]:

@@ -30,7 +30,7 @@ def is_performance_dir(d: Path) -> bool:
     return (d / "skeletons.json").is_file()
 
 
-def _genre(name: str) -> str | None:
+def dwm_genre(name: str) -> str | None:
     parts = name.split("_")
     return DWM_GENRES.get(parts[1]) if len(parts) >= 3 and parts[0] == "DANCE" else None
 
@@ -70,7 +70,7 @@ def read_performance(d: Path) -> Performance:
     offset = int(round(start / DWM_FPS * RATES.sample_rate))
     audio = audio[offset:]
     perf = Performance(name=d.name, skeleton=DWM_SKELETON, joints=joints, root=root, audio=audio,
-                       genre=_genre(d.name), source="dance-with-melody", credit=DWM_CREDIT)
+                       genre=dwm_genre(d.name), source="dance-with-melody", credit=DWM_CREDIT)
     try:
         check_performance(perf)  # the motion was checked above: what is left to fail is the audio
     except InputError as exc:
