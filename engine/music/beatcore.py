@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["chain_last", "evidence", "feed", "offset_now", "phase_step", "tempo_update"]
+__all__ = ["chain_end", "chain_last", "evidence", "feed", "offset_now", "phase_step", "tempo_update"]
 
 # Slots of the tracker's state used here (BeatTracker._ints / _flt, see engine.music.beattrack).
 I_ANCHOR_OK = 2  # ints: 1 once the chain's position at a phase check (the anchor) is known
@@ -23,6 +23,7 @@ I_CHANGES = 5  # ints: consecutive checks at which the recent music did not fit 
 I_SINCE = 6  # ints: absolute frame of the last song change (the tempo's autocorrelation starts there)
 F_FIT = 6  # flt: how well the tracked period fits the recent music (1: best of all tempi)
 F_RECENT_CLARITY = 7  # flt: the recent music's pulse clarity
+I_LOCK = 7  # ints: 1 + absolute frame of the chain's last beat as followed (chain_end; 0: none yet)
 
 
 @njit(cache=True)
@@ -36,6 +37,40 @@ def chain_last(cs: np.ndarray, n: int, period: float, span: float = 1.0) -> int:
         if v > best:
             best, arg = v, k
     return arg
+
+
+@njit(cache=True)
+def chain_end(cs: np.ndarray, n: int, period: float, span: float, lock: int, margin: float) -> int:
+    """The chain's last beat before absolute frame n, followed with hysteresis (-1: none).
+
+    The best cumulative score of the last ``span`` periods (``chain_last``) replaces the chain followed so far
+    (whose last beat was ``lock``, -1: none) only when it scores more than ``margin`` (a share) above that chain's
+    newest beat heard: the best score within an eighth of a period of lock + m periods, the newest m whose eighth is
+    all heard. Two chains a sixteenth apart (a pickup before every beat) score within a few per cent of each
+    other, and the newest candidate of either can lead for a moment; without the margin the chain, and every beat
+    back-traced from it, would jump to the other and back."""
+    best = chain_last(cs, n, period, span)
+    if lock < 0 or best < 0 or margin <= 0.0 or lock >= n:
+        return best
+    ring = cs.shape[0]
+    lo = max(0, n - int(round(span * period)), n - ring + 1)
+    half = max(1, int(round(period / 8.0)))
+    m = int(math.floor((n - 1 - lock) / period + 0.5))
+    keep, kv = -1, 0.0
+    for mm in (m, m - 1):
+        if mm < 0:
+            continue
+        c = int(round(lock + mm * period))
+        if c + half > n - 1 or c - half < lo:
+            continue
+        for j in range(c - half, c + half + 1):
+            v = cs[j % ring]
+            if v > kv:
+                kv, keep = v, j
+        break
+    if keep < 0 or cs[best % ring] > kv * (1.0 + margin):
+        return best
+    return keep
 
 
 @njit(cache=True)
@@ -132,7 +167,7 @@ def phase_step(low: np.ndarray, loud: np.ndarray, tot: np.ndarray, cs: np.ndarra
     ``confirm`` checks in a row, and back the same way (the count restarts at each switch, so it cannot flap
     back before as much contrary evidence). When the chain itself has moved to the other phase, see
     ``offset_now``."""
-    last = chain_last(cs, n, period, phase[4])
+    last = ints[I_LOCK] - 1 if phase[11] > 0.0 else chain_last(cs, n, period, phase[4])
     if last < 0:
         return
     margin = phase[2]
@@ -374,7 +409,8 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
     ints: [frames fed, have previous frame, anchor taken, phase confirmations, output on half-beats];
     flt: [period, confidence, last raw confidence, anchor, phase evidence, last low-band loudness];
     phase: [low_exponent, phase_beats, phase_margin, loudness floor, last_span, phase_spread, phase_width,
-    decay frames, decay_db, low-band share (dB) of no evidence, of full evidence];
+    decay frames, decay_db, low-band share (dB) of no evidence, of full evidence, chain margin (0: the chain's
+    last beat is the best score of the last span, no hysteresis)];
     change: [recent frames (0: no song-change check), fit_min, clarity_min, confirm, steady, coherence_max,
     young frames]; short_levels: the metrical levels combed on the recent music; young_levels: those of the tempo
     while fewer than the young frames are heard since the start or the last change.
@@ -426,6 +462,8 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
             lodf[j % ring] *= min(1.0, max(0.0, drop / phase[8]))
         cs_step(k, o, flt[0], cs, back, 0, alpha, tight)
         ints[0] = k + 1
+        if phase[11] > 0.0:
+            ints[I_LOCK] = 1 + chain_end(cs, k + 1, flt[0], phase[4], ints[I_LOCK] - 1, phase[11])
         if (k + 1) % every == 0 and k + 1 >= min_tempo:
             flt[2] = 0.0
             changed = change[0] > 0 and change_check(odf, loud, k + 1, int(change[0]), thr, periods, short_levels,
@@ -440,6 +478,8 @@ def feed(mel: np.ndarray, mask: np.ndarray, low: np.ndarray, prev: np.ndarray, i
                 ints[I_ANCHOR_OK] = 0
                 ints[I_OFFSET] = 0
                 ints[I_CONFIRM] = 0
+                if phase[11] > 0.0:  # the new song's chain is followed from its own best score
+                    ints[I_LOCK] = 1 + chain_last(cs, k + 1, flt[0], phase[4])
             flt[1] = conf_mem * flt[1] + (1.0 - conf_mem) * flt[2]
             if heard:
                 phase_step(lodf, loud, tot, cs, back, k + 1, flt[0], ints, flt, phase, confirm)

@@ -10,7 +10,7 @@ import numpy as np
 from ..config import RATES, Rates
 from ..errors import ConfigError
 from ..models.warper import beat_curve
-from .beatcore import F_EVIDENCE, I_SINCE, chain_last, feed, offset_now
+from .beatcore import F_EVIDENCE, I_LOCK, I_SINCE, chain_last, feed, offset_now
 
 __all__ = ["BeatCue", "BeatTrackConfig", "BeatTracker", "window_beats", "window_cue"]
 
@@ -31,7 +31,9 @@ class BeatTrackConfig:
     - phase: the cumulative score CS[k] = (1 - alpha) onset[k] + alpha max_v W(k - v) CS[v] over
       v in [k - 2 P, k - P / 2] with a log-Gaussian weight of the lag (``tightness``), and its back links;
       the beats heard are the back-traced chain from the best score of the last period, the beats not
-      yet heard continue that chain at the tempo's period;
+      yet heard continue that chain at the tempo's period; a chain another chain's best score overtakes is
+      kept until that score is ``chain_margin`` above its own (``engine.music.beatcore.chain_end``: a pickup a
+      sixteenth before every beat makes a second chain that scores within a few per cent);
     - beat or off-beat (``engine.music.beatcore.phase_step``, docs/beats.md): after every tempo update the chain
       of the last ``phase_beats`` beats is put against its half-beats on the low-band loudness onsets (the summed
       mel power below ``low_max_hz``: kick and bass, where hi-hats have nothing), each weighted by how fast its
@@ -87,6 +89,7 @@ class BeatTrackConfig:
     young_seconds: float = 8.0  # while less than this is heard since the start or a song change, the tempo's comb
     young_levels: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)  # ... has the eighth and sixteenth levels too
     last_span: float = 1.25  # the chain's last beat: the best cumulative score in this many periods before now
+    chain_margin: float = 0.05  # ... which replaces the chain followed only when it scores this share above it
 
     def __post_init__(self) -> None:
         if not 0 < self.min_bpm < self.prior_bpm < self.max_bpm:
@@ -95,6 +98,8 @@ class BeatTrackConfig:
             raise ConfigError("alpha must lie in [0, 1)")
         if self.tempo_every < 1 or self.state_step <= 0 or self.ring_seconds < 16:
             raise ConfigError("tempo_every >= 1, state_step > 0 and ring_seconds >= 16 are needed")
+        if self.chain_margin < 0:
+            raise ConfigError("chain_margin must be >= 0 (0: no hysteresis)")
 
 
 class BeatTracker:
@@ -115,7 +120,7 @@ class BeatTracker:
         floor = (10.0 ** (cfg.phase_floor_db / 10.0)) ** cfg.low_exponent
         self._phase = np.array([cfg.low_exponent, cfg.phase_beats, cfg.phase_margin, floor, cfg.last_span,
                                 cfg.phase_spread, cfg.phase_width, int(round(cfg.decay_seconds * fps)),
-                                cfg.decay_db, cfg.low_share_db[0], cfg.low_share_db[1]])
+                                cfg.decay_db, cfg.low_share_db[0], cfg.low_share_db[1], cfg.chain_margin])
         n_states = int(math.floor(math.log(cfg.max_bpm / cfg.min_bpm) / math.log1p(cfg.state_step))) + 1
         bpm = cfg.min_bpm * (1.0 + cfg.state_step) ** np.arange(n_states)
         self._periods = (60.0 * fps / bpm)[::-1].copy()  # increasing period (frames)
@@ -132,7 +137,7 @@ class BeatTracker:
     def reset(self) -> None:
         ring = self._ring
         self._prev = np.zeros(self.rates.n_mels)
-        self._ints = np.zeros(7, np.int64)
+        self._ints = np.zeros(8, np.int64)
         self._flt = np.array([60.0 * self.rates.mel_fps / self.cfg.prior_bpm, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
         self._odf = np.zeros(ring)
         self._lodf = np.zeros(ring)
@@ -221,7 +226,7 @@ class BeatTracker:
         if start < n - ring + 4 * self.period:
             raise ValueError(f"beats from frame {start} are no longer in the tracker's history (at {n})")
         p = self.period
-        last = int(chain_last(self._cs, n, p, self.cfg.last_span))
+        last = self._last()
         if last < 0:
             return np.zeros(0)
         past = []
@@ -238,6 +243,12 @@ class BeatTracker:
             out = np.concatenate([np.array(past[::-1], np.float64), fut])
         return out[(out >= start) & (out < end)]
 
+    def _last(self) -> int:
+        """The chain's last beat heard (absolute mel frame; -1: none), as followed (``chain_margin``)."""
+        if self.cfg.chain_margin > 0:
+            return int(self._ints[I_LOCK]) - 1
+        return int(chain_last(self._cs, self.n_frames, self.period, self.cfg.last_span))
+
     def _offset(self, last: int) -> bool:
         return bool(offset_now(self._lodf, self._loud, self._tot, self._cs, self._back, self.n_frames, last,
                                self.period, self._ints, self._flt, self._phase))
@@ -246,7 +257,7 @@ class BeatTracker:
     def offbeat_chain(self) -> bool:
         """Whether the output beats are the cumulative score's half-beats (the phase check moved them)."""
         n = self.n_frames
-        return n > 0 and self._offset(int(chain_last(self._cs, n, self.period, self.cfg.last_span)))
+        return n > 0 and self._offset(self._last())
 
     @property
     def last_change(self) -> int | None:

@@ -41,6 +41,10 @@ def add_parser(sub: Any) -> None:
                    help="checkpoint to write (default: runs/models/style_heads.pt; put it into the model folder "
                         "as style_heads.pt to use it)")
     t.add_argument("--loo", action="store_true", help="report every song as decided by heads fit without it")
+    t.add_argument("--with-held-out", action="store_true",
+                   help="also fit on the songs the models' split holds out (default: they are left out, as the "
+                        "models left them out, so `eval` and bench/bench_retiming.py judge them on music no model "
+                        "was fit on)")
     t.set_defaults(func=run_train_style)
 
 
@@ -51,8 +55,18 @@ def ballroom_label(name: str) -> str | None:
     return dwm_genre(name)
 
 
-def collect(ballroom: list[str], street: list[str], models: Any, report: Any = None) -> dict[str, SongInputs]:
-    """Every song's per-hop inputs (engine.training.style_heads.SongInputs), by name."""
+def held_out_songs(models: Any) -> set[str]:
+    """The performances the models' split holds out (their names; empty when the models carry no split)."""
+    from engine.training.data import Split
+
+    meta = getattr(models, "meta", None) or {}
+    return set(Split.from_json(meta["split"]).held_out) if "split" in meta else set()
+
+
+def collect(ballroom: list[str], street: list[str], models: Any, report: Any = None,
+            exclude: set[str] | frozenset[str] = frozenset()) -> dict[str, SongInputs]:
+    """Every song's per-hop inputs (engine.training.style_heads.SongInputs), by name; songs named in ``exclude``
+    are left out."""
     from engine.config import RATES
     from engine.music.features import LogMel
     from engine.training.style_heads import STREET_LABEL, song_inputs
@@ -60,6 +74,7 @@ def collect(ballroom: list[str], street: list[str], models: Any, report: Any = N
     from ..storage.audio_io import load_audio
 
     files = [(f, True) for f in audio_files(ballroom)] + [(f, False) for f in audio_files(street)]
+    files = [(f, b) for f, b in files if audio_name(f) not in exclude]
     logmel = LogMel(RATES)
     out = {}
     for i, (f, is_ballroom) in enumerate(files):
@@ -90,13 +105,17 @@ def run_train_style(args: argparse.Namespace) -> int:
         bar.total = max(n, 1)
         bar.update(i, name)
 
-    songs = collect(args.ballroom, args.street, models, step)
+    held = set() if args.with_held_out else held_out_songs(models)
+    songs = collect(args.ballroom, args.street, models, step, exclude=held)
     bar.close()
+    if held:
+        print(f"left out the {len(held)} performances the models' split holds out (--with-held-out: fit on them "
+              "too)", flush=True)
     labels = [s.label for s in songs.values()]
     print(f"{len(songs)} songs ({labels.count(STREET_LABEL)} street, {len(labels) - labels.count(STREET_LABEL)} "
           f"ballroom), {sum(s.s_m.shape[0] for s in songs.values())} hops", flush=True)
     meta: dict[str, object] = {"command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "",
-                               "torch": str(torch.__version__)}
+                               "torch": str(torch.__version__), "held_out": sorted(held)}
     heads = fit_style_heads(songs, models, meta=meta)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -149,6 +149,29 @@ def test_config_is_checked() -> None:
         BeatTrackConfig(min_bpm=130.0)
     with pytest.raises(ConfigError):
         BeatTrackConfig(alpha=1.0)
+    with pytest.raises(ConfigError):
+        BeatTrackConfig(chain_margin=-0.1)
+
+
+def test_the_chain_followed_is_kept_until_another_scores_clearly_above_it() -> None:
+    """Two chains a quarter of a beat apart (a pickup before every beat) whose scores are within a few per cent: the
+    newest pickup leading for a moment does not move the chain; a clear lead, or no hysteresis, does."""
+    from engine.music.beatcore import chain_end
+
+    period, ring = 31.0, 512
+    cs = np.zeros(ring)
+    for b in (100, 131):  # the beats of the chain followed
+        cs[b - 2: b + 3] = [0.5, 1.2, 1.89, 1.2, 0.5]
+    cs[154] = 1.945  # the pickup, 8 frames before the next beat (162), heard 3 frames ago
+    assert chain_end(cs, 157, period, 1.25, 131, 0.05) == 131
+    assert chain_end(cs, 157, period, 1.25, 131, 0.0) == 154  # no hysteresis: the chain jumps to the pickup
+    assert chain_end(cs, 157, period, 1.25, -1, 0.05) == 154  # nothing followed yet: the best score
+    cs[154] = 2.2  # a clear lead (16 %) moves it
+    assert chain_end(cs, 157, period, 1.25, 131, 0.05) == 154
+    cs[154] = 1.945
+    cs[160: 165] = [0.5, 1.2, 1.92, 1.2, 0.5]  # the next beat heard with its eighth: the chain goes on to it, though
+    assert chain_end(cs, 168, period, 1.25, 131, 0.05) == 162  # the pickup still scores a little more
+    assert chain_end(cs, 168, period, 1.25, 131, 0.0) == 154
 
 
 def test_past_the_end_the_beats_are_mirrored_like_the_music() -> None:
