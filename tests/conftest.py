@@ -176,6 +176,15 @@ def random_bundle(lib, seed: int = 0):
         torch.random.set_rng_state(state)
 
 
+def music_of(bundle):
+    """The numpy inference models (engine.models.numpy_infer.MusicModels) of a torch ModelBundle."""
+    from engine.models.numpy_infer import MusicModels
+    from engine.models.style_heads import style_digest
+
+    cks = bundle.to_checkpoints({})
+    return MusicModels.from_checkpoints(cks["style"], cks["tempo"], "test", style_digest(bundle.music_style))
+
+
 @pytest.fixture(scope="session")
 def default_library():
     """The embedded default library (skips when the asset is missing)."""

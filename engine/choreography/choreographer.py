@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..config import RATES, VARIANTS, EngineConfig, Rates
-from ..models.bundle import ModelBundle
+from ..models.numpy_infer import MusicInference
 from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
@@ -137,7 +137,7 @@ class Choreographer:
     """Owns the Dynamic Graph and the blending state. Not thread-safe: one worker owns it."""
 
     index: ClipIndex
-    models: ModelBundle
+    models: MusicInference
     cfg: EngineConfig = EngineConfig()
     rates: Rates = RATES
     t: int = 0

@@ -5,14 +5,17 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..models.bundle import ModelBundle
+from ..models.numpy_infer import MusicInference
 from .idle import IdleIndex
 from .library import Library
 from .styles import family_of, motion_energy, music_energy
+
+if TYPE_CHECKING:
+    from ..models.bundle import ModelBundle
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +131,7 @@ class ClipIndex:
         return np.concatenate(style), np.concatenate(density)
 
     @staticmethod
-    def music_reference(lib: Library, models: ModelBundle, stride: int = 2
+    def music_reference(lib: Library, models: MusicInference, stride: int = 2
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(S_m (R, 32), performance (R,), tempo (R,), onset energy (R,)) of the middle 4 s of every
         ``stride``-th clip with music: the music the style model knows (``auto`` and the energy term)."""
@@ -146,12 +149,14 @@ class ClipIndex:
         return s, perf, tempo, np.array([music_energy(m) for m in mels])
 
     @staticmethod
-    def build(lib: Library, models: ModelBundle, learned: tuple[np.ndarray, np.ndarray] | None = None,
+    def build(lib: Library, models: MusicInference, learned: tuple[np.ndarray, np.ndarray] | None = None,
               music_ref_stride: int = 2,
               music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
-              energy: np.ndarray | None = None) -> ClipIndex:
+              energy: np.ndarray | None = None, beat_cum: np.ndarray | None = None,
+              max_rate: np.ndarray | None = None, idle: IdleIndex | None = None) -> ClipIndex:
         """Index every clip; ``learned`` may supply cached ``learned_features``, ``music_ref`` a cached
-        ``music_reference`` and ``energy`` a cached ``clip_energy`` of the same library and models."""
+        ``music_reference``, ``energy`` a cached ``clip_energy``, and ``beat_cum``, ``max_rate`` and ``idle``
+        (the default IdleConfig's) those of an index built before from the same library and models."""
         models.check_library(lib.skeleton, lib.rates, "library")
         r = lib.rates
         frames, frame_root = lib.frames()
@@ -163,13 +168,18 @@ class ClipIndex:
             energy = clip_energy(frames, first, r.clip_frames, r.motion_fps)
         elif energy.shape != (lib.n_clips,):
             raise ValueError("cached clip energy does not match the library")
-        mask = np.zeros((lib.n_clips, r.clip_frames), np.int32)
-        for c in range(lib.n_clips):
-            mask[c, lib.clip_motion_beats(c)] = 1
-        beat_cum = np.concatenate(
-            [np.zeros((lib.n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1
-        )
-        del mask
+        if beat_cum is None:
+            mask = np.zeros((lib.n_clips, r.clip_frames), np.int32)
+            for c in range(lib.n_clips):
+                mask[c, lib.clip_motion_beats(c)] = 1
+            beat_cum = np.concatenate(
+                [np.zeros((lib.n_clips, 1), np.int32), np.cumsum(mask, axis=1, dtype=np.int32)], axis=1
+            )
+            del mask
+        elif beat_cum.shape != (lib.n_clips, r.clip_frames + 1):
+            raise ValueError("cached beat counts do not match the library")
+        if max_rate is not None and max_rate.shape != (lib.n_clips,):
+            raise ValueError("cached clip rates do not match the library")
         return ClipIndex(
             frames,
             frame_root,
@@ -185,7 +195,9 @@ class ClipIndex:
             family=[family_of(lib.genres[p], lib.sources[p]) for p in lib.clip_perf],
             tempo=np.array([float(lib.tempo[p] or 0.0) for p in lib.clip_perf]),
             energy=energy,
-            idle=IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps, lib.skeleton),
+            max_rate=max_rate if max_rate is not None else np.zeros(0),
+            idle=idle if idle is not None else IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps,
+                                                                lib.skeleton),
             **dict(zip(("music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy"),
                        music_ref if music_ref is not None else ClipIndex.music_reference(lib, models, music_ref_stride),
                        strict=True)),

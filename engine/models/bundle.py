@@ -12,11 +12,11 @@ from torch import nn
 from ..config import Rates
 from ..errors import CheckpointError
 from ..motion.skeleton import Skeleton
-from .config import StyleConfig, TempoConfig, config_from_dict, config_to_dict
+from .config import CHECKPOINT_VERSION, StyleConfig, TempoConfig, config_from_dict, config_to_dict
 from .style import BeatHead, MotionStyle, MusicStyle
 from .tempo import MotionTempo, MotionTempoDecoder, MusicTempo
 
-CHECKPOINT_VERSION = 1
+__all__ = ["CHECKPOINT_VERSION", "NORM_KEYS", "ModelBundle"]
 NORM_KEYS = ("mel_mean", "mel_std", "motion_mean", "motion_std")
 
 

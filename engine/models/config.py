@@ -7,6 +7,9 @@ from typing import Any
 
 from ..errors import CheckpointError
 
+CHECKPOINT_VERSION = 1
+"""The style and tempo checkpoints' format (engine.models.bundle), and so their inference exports'."""
+
 
 @dataclass(frozen=True)
 class StyleConfig:

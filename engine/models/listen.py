@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from ..errors import CheckpointError
 from ..music.listen_features import FEATURE_NAMES
@@ -88,6 +87,8 @@ class ListenerModel:
 
     def to_checkpoint(self) -> dict[str, Any]:
         """Format version, config and plain tensors (torch.save; load with weights_only=True)."""
+        import torch
+
         t = {f"{i}.{k}": torch.from_numpy(np.ascontiguousarray(getattr(h, k), np.float32))
              for i, h in enumerate(self.heads) for k in _keys(h.hidden)}
         return {"format": LISTENER_FORMAT, "version": LISTENER_VERSION,
@@ -97,7 +98,8 @@ class ListenerModel:
 
     @staticmethod
     def from_checkpoint(ck: dict[str, Any], where: str = "listener checkpoint") -> ListenerModel:
-        """CheckpointError unless it is a listener checkpoint of this version for these features (strict)."""
+        """CheckpointError unless it is a listener checkpoint of this version for these features (strict); its
+        tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
         if not isinstance(ck, dict) or ck.get("format") != LISTENER_FORMAT:
             raise CheckpointError(f"{where}: not a listener checkpoint")
         if ck.get("version") != LISTENER_VERSION:
@@ -119,8 +121,8 @@ class ListenerModel:
         if set(t) != keys:
             raise CheckpointError(f"{where}: tensors {sorted(t)}, expected {sorted(keys)}")
         try:
-            arrays = {k: t[k].detach().cpu().numpy().astype(np.float64) for k in keys}
-        except (AttributeError, TypeError) as exc:
+            arrays = {k: np.asarray(t[k], np.float64) for k in keys}
+        except (AttributeError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{where}: tensors are not tensors ({exc})") from exc
         if not all(np.isfinite(a).all() for a in arrays.values()) \
                 or any((arrays[f"{i}.std"] <= 0).any() for i in range(len(heads_cfg))):

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from ..errors import CheckpointError
 from ..music.style_features import FEATURE_NAMES
+
+if TYPE_CHECKING:
+    import torch
 
 HEADS_FORMAT = "choreograph-style-heads"
 HEADS_VERSION = 1
@@ -20,10 +23,15 @@ BALLROOM_GENRES = ("waltz", "rumba", "cha-cha", "tango")
 
 def style_digest(module: torch.nn.Module) -> str:
     """A short hash of a model's parameters: the heads read its outputs, so they name the S_m they were fit on."""
+    return state_digest(module.state_dict())
+
+
+def state_digest(state: Mapping[str, Any]) -> str:
+    """style_digest of a state dict (tensors or numpy arrays: the same hash)."""
     h = hashlib.sha256()
-    for k, v in sorted(module.state_dict().items()):
+    for k, v in sorted(state.items()):
         h.update(k.encode())
-        h.update(np.ascontiguousarray(v.detach().cpu().numpy(), np.float32).tobytes())
+        h.update(np.ascontiguousarray(np.asarray(v), np.float32).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -78,6 +86,8 @@ class StyleHeads:
 
     def to_checkpoint(self) -> dict[str, Any]:
         """Format version, config and plain tensors (torch.save; load with weights_only=True)."""
+        import torch
+
         t = {k: torch.from_numpy(np.ascontiguousarray(np.atleast_1d(getattr(self, k)), np.float32))
              for k in _KEYS}
         return {"format": HEADS_FORMAT, "version": HEADS_VERSION,
@@ -87,7 +97,8 @@ class StyleHeads:
 
     @staticmethod
     def from_checkpoint(ck: dict[str, Any], where: str = "style heads checkpoint") -> StyleHeads:
-        """CheckpointError unless it is a style-heads checkpoint of this version for these features (strict)."""
+        """CheckpointError unless it is a style-heads checkpoint of this version for these features (strict); its
+        tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
         if not isinstance(ck, dict) or ck.get("format") != HEADS_FORMAT:
             raise CheckpointError(f"{where}: not a style-heads checkpoint")
         if ck.get("version") != HEADS_VERSION:
@@ -102,8 +113,8 @@ class StyleHeads:
         if set(t) != set(_KEYS):
             raise CheckpointError(f"{where}: tensors {sorted(t)}, expected {sorted(_KEYS)}")
         try:
-            a = {k: t[k].detach().cpu().numpy().astype(np.float64) for k in _KEYS}
-        except (AttributeError, TypeError) as exc:
+            a = {k: np.asarray(t[k], np.float64) for k in _KEYS}
+        except (AttributeError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{where}: tensors are not tensors ({exc})") from exc
         if not all(np.isfinite(v).all() for v in a.values()) or (a["std"] <= 0).any():
             raise CheckpointError(f"{where}: non-finite weights or a std <= 0")

@@ -272,7 +272,7 @@ def run_eval(args: argparse.Namespace) -> int:
     loaded = load_all(args.library, args.models)
     if args.what == "models":
         t0 = time.monotonic()
-        rep = evaluate_models(loaded.library, loaded.models, model_split(loaded), seed=args.seed, top_k=args.top_k,
+        rep = evaluate_models(loaded.library, loaded.bundle, model_split(loaded), seed=args.seed, top_k=args.top_k,
                               index=loaded.index)
         rep["seconds"] = round(time.monotonic() - t0, 1)
         print(json.dumps(rep, indent=2))

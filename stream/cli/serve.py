@@ -214,14 +214,14 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
 
 
 def _import_engine() -> None:
-    """The heavy imports (torch, librosa, numba), in a worker thread so the event loop keeps answering."""
+    """The heavy imports (numpy, scipy, librosa, numba; not torch), in a worker thread so the event loop keeps answering."""
     from ..live import sources  # noqa: F401
     from ..net import server  # noqa: F401
     from ..storage import loader  # noqa: F401
 
 
 def _read_library(path: str | None) -> Any:
-    """The library file, read in a second thread while the first imports torch (decompressing it mostly
+    """The library file, read in a second thread while the first imports the engine (decompressing it mostly
     leaves the GIL free)."""
     from ..storage.libfile import load_library
 
@@ -238,7 +238,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     if kernels is not None:
         say("compiling numba kernels in a second process (first start after install; `choreograph warm-up` "
             "does it at install time)")
-    say("importing torch, librosa and numba", "and reading the library beside it")
+    say("importing numpy, librosa and numba", "and reading the library beside it")
     _, lib = await asyncio.gather(asyncio.to_thread(_import_engine), asyncio.to_thread(_read_library, args.library))
     from ..net.server import ChoreoServer
     from ..storage.loader import load_all, release_freed_memory

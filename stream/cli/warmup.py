@@ -68,11 +68,9 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
 
     from ..storage.libfile import DEFAULT_LIBRARY, load_library
     from ..storage.loader import Loaded, limit_blas_threads
-    from ..storage.model_io import DEFAULT_MODELS, load_models
+    from ..storage.model_io import DEFAULT_MODELS, load_music_models
 
     t0 = time.monotonic()
-    import torch
-
     from engine.choreography.choreographer import EngineConfig
     from engine.choreography.clipindex import ClipIndex
     from engine.choreography.live import warm_up
@@ -80,8 +78,7 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
     from ..net.server import library_rig
 
     lp, mp = Path(library) if library else DEFAULT_LIBRARY, Path(models) if models else DEFAULT_MODELS
-    lib, bundle = load_library(lp), load_models(mp)
-    torch.set_num_threads(1)
+    lib, bundle = load_library(lp), load_music_models(mp)
     limit_blas_threads(1)
     rng = np.random.default_rng(0)
     c = lib.n_clips

@@ -5,12 +5,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import music_of
 
 from engine.errors import CheckpointError
 from engine.models.style_heads import BALLROOM_GENRES, StyleHeads, style_digest
 from engine.music.style_features import N_FEATURES
 from stream.storage.loader import checked_heads
-from stream.storage.model_io import HEADS_FILE, load_models, load_style_heads, save_style_heads
+from stream.storage.model_io import HEADS_FILE, load_models, load_music_models, load_style_heads, save_style_heads
 
 
 def test_shipped_heads_fit_the_shipped_models() -> None:
@@ -18,7 +19,8 @@ def test_shipped_heads_fit_the_shipped_models() -> None:
     assert heads is not None, "stream/assets/models/style_heads.pt is missing (choreograph train-style)"
     models = load_models()
     assert heads.s_m_digest == style_digest(models.music_style)
-    assert checked_heads(heads, models, Path("stream/assets/models")) is heads
+    assert load_music_models().s_m_digest == heads.s_m_digest
+    assert checked_heads(heads, load_music_models(), Path("stream/assets/models")) is heads
     assert set(heads.genres) <= set(BALLROOM_GENRES) and "waltz" in heads.genres
 
 
@@ -30,7 +32,7 @@ def test_heads_of_another_s_m_are_refused_with_a_warning(random_models, tmp_path
     back = load_style_heads(tmp_path)
     assert back is not None and back.s_m_digest == "0123456789abcdef"
     with caplog.at_level(logging.WARNING):
-        assert checked_heads(back, random_models, tmp_path) is None
+        assert checked_heads(back, music_of(random_models), tmp_path) is None
     assert "train-style" in caplog.text
     assert load_style_heads(tmp_path / "nothing-here") is None  # a folder without heads: none
 
