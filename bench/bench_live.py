@@ -13,7 +13,8 @@ where there are several, and every new figure has its same-run baseline:
   thread's CPU time, which a busy machine does not inflate) and the server's CPU (process time / wall
   time). Baseline: the same with `--lead 0` (the node computed when it is due, as before this change).
 - idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
-- start: `python -c "import torch, librosa, numba"` (the imports) and, on a warm machine, `choreograph serve`'s
+- start: `python -c "import torch, librosa, numba"` (the imports of the issue's target), `python -c "import numpy,
+  scipy.spatial, librosa, numba, websockets"` (what the server imports now) and, on a warm machine, `choreograph serve`'s
   ready time (its "ready" line) and streaming time (the first pose frame a viewer connected at once receives),
   both from launch; --starts runs each, interleaved; streaming - imports is the start's own cost (the issue's
   figure: at most 1 s), printed on stderr too.
@@ -209,24 +210,39 @@ def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
              loadavg_after=loadavg(), **env)
 
 
+IMPORTS = "import torch, librosa, numba"
+"""The imports baseline of issue 23 (what the server imported before it stopped importing torch)."""
+SERVER_IMPORTS = "import numpy, scipy.spatial, librosa, numba, websockets"
+"""What the server imports now (no torch): the second baseline."""
+
+
+def _timed(code: str) -> float:
+    t = time.monotonic()
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
+    return time.monotonic() - t
+
+
 def bench_start(args: argparse.Namespace, env: dict[str, Any]) -> None:
-    imports, ready, streaming = [], [], []
+    imports, own, ready, streaming = [], [], [], []
     for i in range(args.starts):
-        t = time.monotonic()
-        subprocess.run([sys.executable, "-c", "import torch, librosa, numba"], cwd=REPO, check=True)
-        imports.append(time.monotonic() - t)
+        imports.append(_timed(IMPORTS))
+        own.append(_timed(SERVER_IMPORTS))
         srv = Server(args, 1, [])
         ready.append(srv.ready_s or float("nan"))
         streaming.append(srv.first_pose_s())
         srv.stop()
-        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s, ready {ready[-1]:.2f} s, "
-            f"streaming {streaming[-1]:.2f} s")
-    imp, rdy, stm = float(np.median(imports)), float(np.median(ready)), float(np.median(streaming))
+        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s (without torch {own[-1]:.2f} s), "
+            f"ready {ready[-1]:.2f} s, streaming {streaming[-1]:.2f} s")
+    imp, mine = float(np.median(imports)), float(np.median(own))
+    rdy, stm = float(np.median(ready)), float(np.median(streaming))
     log(f"start (median of {args.starts}): imports {imp:.2f} s, streaming {stm:.2f} s: the start's own cost "
-        f"{stm - imp:.2f} s (issue 23: at most 1 s)")
-    emit(bench="start", runs=args.starts, imports_s=round(imp, 2), ready_s=round(rdy, 2),
+        f"{stm - imp:.2f} s (issue 23: at most 1 s); against the server's own imports ({mine:.2f} s) "
+        f"{stm - mine:.2f} s")
+    emit(bench="start", runs=args.starts, imports=IMPORTS, imports_s=round(imp, 2), server_imports=SERVER_IMPORTS,
+         server_imports_s=round(mine, 2), ready_s=round(rdy, 2),
          streaming_s=round(stm, 2), ready_minus_imports_s=round(rdy - imp, 2),
-         streaming_minus_imports_s=round(stm - imp, 2), imports_runs=[round(x, 2) for x in imports],
+         streaming_minus_imports_s=round(stm - imp, 2), streaming_minus_server_imports_s=round(stm - mine, 2),
+         imports_runs=[round(x, 2) for x in imports], server_imports_runs=[round(x, 2) for x in own],
          ready_runs=[round(x, 2) for x in ready], streaming_runs=[round(x, 2) for x in streaming],
          loadavg=loadavg(), **env)
 

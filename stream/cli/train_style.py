@@ -7,12 +7,14 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from engine.errors import InputError
-from engine.training.style_heads import SongInputs
 
 from .train_listener import audio_files, audio_name
+
+if TYPE_CHECKING:
+    from engine.training.style_heads import SongInputs  # torch: imported only when fitting
 
 log = logging.getLogger(__name__)
 DEFAULT_BALLROOM = ("../shared/data/dance-with-melody",)
