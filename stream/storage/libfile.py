@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -13,6 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from collections.abc import Callable
+
+from engine.choreography.idle import DEFAULT_IDLE
 from engine.choreography.library import FORMAT_VERSION, Library, QuantizedMel, library_idle_spans
 from engine.config import Rates
 from engine.errors import ChoreoError, ConfigError, LibraryFormatError
@@ -20,7 +24,7 @@ from engine.motion.cleaning import CleanReport
 from engine.motion.skeleton import Skeleton
 from engine.music.features import DB_MAX, DB_MIN, MotionBeatConfig
 
-from .fileio import atomic_write_bytes
+from .fileio import atomic_path, atomic_write_bytes, cache_dir
 from .paths import DEFAULT_LIBRARY
 
 log = logging.getLogger(__name__)
@@ -118,13 +122,38 @@ def load_library(path: str | Path | None = None) -> Library:
         raise
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, zlib.error, json.JSONDecodeError, EOFError) as exc:
         raise LibraryFormatError(f"{p}: corrupt library file ({exc.__class__.__name__}: {exc})") from exc
-    return library_from_arrays(header, a, str(p), consume=True)
+    return library_from_arrays(header, a, str(p), consume=True, find_idle=lambda lib: _cached_idle_spans(lib, p))
 
 
-def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where: str,
-                        consume: bool = False) -> Library:
+def _cached_idle_spans(lib: Library, path: Path) -> np.ndarray:
+    """The idle stretches of a library file older than format 4: found once (0.4 s for the default library) and
+    kept in the cache folder by the file's contents and the idle settings."""
+    from .inference_io import file_sha256
+
+    setting = hashlib.sha256(repr(DEFAULT_IDLE).encode()).hexdigest()[:8]
+    cached = cache_dir() / f"idlespans-v1-{setting}-{file_sha256(path)[:20]}.npy"
+    try:
+        spans = np.load(cached, allow_pickle=False)
+        if spans.dtype == np.int64 and spans.ndim == 2 and spans.shape[1] == 3:
+            return spans
+    except (OSError, ValueError):
+        pass
+    log.info("%s: library format older than 4 has no idle stretches: finding them now (once; rebuild the library "
+             "to store them)", path)
+    spans = library_idle_spans(lib)
+    try:
+        with atomic_path(cached) as tmp, open(tmp, "wb") as f:
+            np.save(f, spans.astype(np.int64))
+    except OSError as exc:
+        log.warning("could not cache the idle stretches in %s (%s)", cached, exc)
+    return spans
+
+
+def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where: str, consume: bool = False,
+                        find_idle: Callable[[Library], np.ndarray] = library_idle_spans) -> Library:
     """The library of a file's header and arrays; ``consume``: take the big stored arrays out of ``a`` as they are
-    converted (each stored copy freed at once, not when the load ends)."""
+    converted (each stored copy freed at once, not when the load ends); ``find_idle``: the idle stretches of a file
+    that has none (before format 4)."""
     take = a.pop if consume else a.__getitem__
     try:
         skel = Skeleton.from_json(header["skeleton"])
@@ -173,17 +202,12 @@ def library_from_arrays(header: dict[str, Any], a: dict[str, np.ndarray], where:
         raise LibraryFormatError(f"{where}: inconsistent library file ({exc})") from exc
     if lib.clip_perf.size and (lib.clip_perf.max() >= len(perfs) or lib.clip_perf.min() < 0):
         raise LibraryFormatError(f"{where}: clip index points past the performances")
-    if "idle_spans" in a:
-        spans = a["idle_spans"].astype(np.int64).reshape(-1, 3)
-        frames = fo[1:] - fo[:-1]
-        if spans.size and (spans[:, 0].min() < 0 or spans[:, 0].max() >= len(perfs) or spans[:, 1].min() < 0
-                           or (spans[:, 2] > frames[spans[:, 0]]).any() or (spans[:, 2] <= spans[:, 1]).any()):
-            raise LibraryFormatError(f"{where}: idle stretches point past the performances")
-        lib.idle_spans = spans
-    else:
-        log.info("%s: library format %s has no idle stretches: finding them now (rebuild the library to store "
-                 "them)", where, header.get("version"))
-        lib.idle_spans = library_idle_spans(lib)
+    spans = a["idle_spans"].astype(np.int64).reshape(-1, 3) if "idle_spans" in a else find_idle(lib)
+    frames = fo[1:] - fo[:-1]
+    if spans.size and (spans[:, 0].min() < 0 or spans[:, 0].max() >= len(perfs) or spans[:, 1].min() < 0
+                       or (spans[:, 2] > frames[spans[:, 0]]).any() or (spans[:, 2] <= spans[:, 1]).any()):
+        raise LibraryFormatError(f"{where}: idle stretches point past the performances")
+    lib.idle_spans = spans
     return lib
 
 
