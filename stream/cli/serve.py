@@ -256,6 +256,10 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
         await server.start(early)
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    if kernels is not None:
+        from .warmup import mark_kernels
+
+        mark_kernels()  # the second process compiled the first kernels, the warm-up whatever else the path needs
     link: Any = None
     try:
         styles, modes = dict(args.room_style), dict(args.room_mode)

@@ -90,6 +90,58 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
     return time.monotonic() - t0
 
 
+def compile_beats() -> float:
+    """The causal beat tracker's kernels (engine.music.beatcore: most of the compile time, about 11 s on one free
+    core) on synthetic clicks, through the calls the per-hop path makes. Returns seconds."""
+    import numpy as np
+
+    from engine.config import RATES
+    from engine.music.beattrack import BeatTracker, window_cue
+    from engine.music.streaming import node_music_beats
+
+    t0 = time.monotonic()
+    r = RATES
+    rng = np.random.default_rng(0)
+    mel = rng.normal(-60.0, 3.0, (8 * r.mel_fps, r.n_mels)).astype(np.float32)
+    mel[:: r.mel_fps // 2] += 30.0  # 120 bpm onsets
+    tracker = BeatTracker(r)
+    for t in range(4):
+        tracker.feed(mel[(t + 3) * r.mel_fps if t else 0: (t + 4) * r.mel_fps])
+        cue = window_cue(tracker, t, r, None if t < 3 else tracker.n_frames)
+        node_music_beats(cue, t, r, None)
+        _ = tracker.offbeat_chain, tracker.last_change, tracker.phase_evidence, tracker.bpm, tracker.clarity
+    return time.monotonic() - t0
+
+
+def compile_warp() -> float:
+    """The warper's kernels (engine.choreography.dtw, about 3 s) with the engine's settings. Returns seconds."""
+    import numpy as np
+
+    from engine.choreography.choreographer import EngineConfig
+    from engine.choreography.dtw import warp_batch
+
+    t0 = time.monotonic()
+    rng = np.random.default_rng(0)
+    warp_batch(rng.random(80), rng.random((4, 160)).astype(np.float32), EngineConfig(), np.full(4, 2.0))
+    return time.monotonic() - t0
+
+
+def compile_first() -> float:
+    """What a first `serve` needs compiled before it streams: the warper in a third process beside the beat
+    tracker here (the two families share no kernel, so neither process writes a cache entry the other one reads
+    or writes); anything the two missed, the server's warm-up compiles, and the server marks the kernels compiled
+    once it warmed up. Returns seconds."""
+    t0 = time.monotonic()
+    warp = subprocess.Popen([sys.executable, "-m", "stream.cli.warmup", "--warp-only"], cwd=str(ENGINE_DIR.parent),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    try:
+        compile_beats()
+    finally:
+        if warp.wait() != 0:
+            log.warning("compiling the warper's kernels failed (exit %s): the warm-up compiles them", warp.returncode)
+    return time.monotonic() - t0
+
+
 class KernelJob:
     """The kernels being compiled in a second process (``start_kernels``), so the loading goes on beside it."""
 
@@ -112,7 +164,7 @@ def start_kernels(library: str | None, models: str | None) -> KernelJob | None:
     kernel at once can leave a corrupt cache entry."""
     if kernels_ready():
         return None
-    cmd = [sys.executable, "-m", "stream.cli.warmup", "--kernels-only"]
+    cmd = [sys.executable, "-m", "stream.cli.warmup", "--first-kernels"]
     cmd += ["--library", library] if library else []
     cmd += ["--models", models] if models else []
     proc = subprocess.Popen(cmd, cwd=str(ENGINE_DIR.parent), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
@@ -137,7 +189,7 @@ def run_warm_up(args: argparse.Namespace) -> int:
     say = StepPrinter("choreograph warm-up")
     t0 = time.monotonic()
     say("compiling numba kernels", "" if not kernels_ready() else "already compiled: loading them", None)
-    k = compile_kernels(args.library, args.models)
+    k = compile_first() + compile_kernels(args.library, args.models)  # the first two families side by side
     say.done(f"kernels ready in {k:.1f} s")
     loaded = load_all(args.library, args.models, report=say)
     say.done(f"clip index of {loaded.index.n_clips} clips ready")
@@ -148,11 +200,19 @@ def run_warm_up(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``python -m stream.cli.warmup --kernels-only``: the second process of a first start."""
     p = argparse.ArgumentParser(prog="python -m stream.cli.warmup")
-    p.add_argument("--kernels-only", action="store_true")
+    p.add_argument("--kernels-only", action="store_true", help="every kernel, through the whole per-hop path")
+    p.add_argument("--first-kernels", action="store_true", help="the beat tracker's and the warper's (serve)")
+    p.add_argument("--warp-only", action="store_true", help="the warper's")
     p.add_argument("--library")
     p.add_argument("--models")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.warp_only:
+        compile_warp()
+        return 0
+    if args.first_kernels:
+        compile_first()
+        return 0
     if args.kernels_only:
         compile_kernels(args.library, args.models)
         return 0
