@@ -35,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError
 from .skeleton import Skeleton
@@ -71,6 +70,37 @@ _SIDES = ("left", "right")
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, 1e-12)
+
+
+def matrix_quat(m: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices -> (N, 4) unit quaternions (x, y, z, w): scipy's Rotation.from_matrix(m).as_quat()
+    (Markley's method: the largest of the diagonal and the trace picks the formula; a matrix further than 1e-12
+    from orthogonal is first replaced by its nearest rotation, U V^T), without importing scipy.spatial (0.35 s)."""
+    m = np.array(m, dtype=np.float64).reshape(-1, 3, 3)
+    if (np.linalg.det(m) <= 0).any():
+        raise ValueError("non-positive determinant (left-handed or null coordinate frame) in a rotation matrix")
+    off = ~np.isclose(m @ np.swapaxes(m, -1, -2), np.eye(3), rtol=1e-5, atol=1e-12).all(axis=(-2, -1))
+    if off.any():
+        u, _, vt = np.linalg.svd(m[off], full_matrices=False)
+        m[off] = u @ vt
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    choice = np.argmax(np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], axis=-1), axis=-1)
+    q = np.empty((m.shape[0], 4))
+    for c in range(3):
+        sel = choice == c
+        i, j, k = c, (c + 1) % 3, (c + 2) % 3
+        ms = m[sel]
+        q[sel, i] = 1 - tr[sel] + 2 * ms[:, i, i]
+        q[sel, j] = ms[:, j, i] + ms[:, i, j]
+        q[sel, k] = ms[:, k, i] + ms[:, i, k]
+        q[sel, 3] = ms[:, k, j] - ms[:, j, k]
+    sel = choice == 3
+    ms = m[sel]
+    q[sel, 0] = ms[:, 2, 1] - ms[:, 1, 2]
+    q[sel, 1] = ms[:, 0, 2] - ms[:, 2, 0]
+    q[sel, 2] = ms[:, 1, 0] - ms[:, 0, 1]
+    q[sel, 3] = 1 + tr[sel]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def _frame(a: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -312,7 +342,7 @@ def solve_rotations(rig: Rig, world: np.ndarray, previous: np.ndarray | None = N
         if par >= 0:
             local[:, b] = np.swapaxes(w[:, par], -1, -2) @ w[:, b]
     t_n, b_n = local.shape[:2]
-    q = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_quat().reshape(t_n, b_n, 4)
+    q = matrix_quat(local.reshape(-1, 3, 3)).reshape(t_n, b_n, 4)
     q = _orient(q / np.linalg.norm(q, axis=-1, keepdims=True), previous)
     return q.astype(np.float32)
 
