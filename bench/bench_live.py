@@ -14,7 +14,7 @@ where there are several, and every new figure has its same-run baseline:
   time). Baseline: the same with `--lead 0` (the node computed when it is due, as before this change).
 - idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
 - start: `python -c "import torch, librosa, numba"` (the imports of the issue's target), `python -c "import numpy,
-  scipy.spatial, librosa, numba, websockets"` (what the server imports now) and, on a warm machine, `choreograph serve`'s
+  librosa, numba, websockets"` (what the server imports now) and, on a warm machine, `choreograph serve`'s
   ready time (its "ready" line) and streaming time (the first pose frame a viewer connected at once receives),
   both from launch; --starts runs each, interleaved; streaming - imports is the start's own cost (the issue's
   figure: at most 1 s), printed on stderr too.
@@ -212,7 +212,7 @@ def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
 
 IMPORTS = "import torch, librosa, numba"
 """The imports baseline of issue 23 (what the server imported before it stopped importing torch)."""
-SERVER_IMPORTS = "import numpy, scipy.spatial, librosa, numba, websockets"
+SERVER_IMPORTS = "import numpy, librosa, numba, websockets"
 """What the server imports now (no torch): the second baseline."""
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -161,7 +161,9 @@ class ClipIndex:
         r = lib.rates
         frames, frame_root = lib.frames()
         first = lib.clip_first_frame()
-        style, density = learned if learned is not None else ClipIndex.learned_features(lib, models)
+        # without cached features the models must be a ModelBundle: S_d and T_d run with torch
+        style, density = (learned if learned is not None
+                          else ClipIndex.learned_features(lib, cast("ModelBundle", models)))
         if style.shape[0] != lib.n_clips or density.shape != (lib.n_clips, r.clip_frames):
             raise ValueError("cached clip features do not match the library")
         if energy is None:

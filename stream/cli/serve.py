@@ -214,7 +214,7 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
 
 
 def _import_engine() -> None:
-    """The heavy imports (numpy, scipy, librosa, numba; not torch), in a worker thread so the event loop keeps answering."""
+    """The heavy imports (numpy, librosa, numba; not torch), in a worker thread so the event loop keeps answering."""
     from ..live import sources  # noqa: F401
     from ..net import server  # noqa: F401
     from ..storage import loader  # noqa: F401

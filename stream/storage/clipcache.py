@@ -69,7 +69,7 @@ def read_features(path: Path, key: str | None = None) -> ClipFeatures | None:
 def write_features(path: Path, key: str, features: ClipFeatures) -> None:
     """Save ``features`` under ``key`` (atomically, compressed)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, key=np.frombuffer(key.encode(), np.uint8), **features.arrays())
+        np.savez_compressed(f, key=np.frombuffer(key.encode(), np.uint8), **features.arrays())  # type: ignore[arg-type]
 
 
 def features_key(lib: Library, lp: Path, mp: Path) -> str:

@@ -91,7 +91,7 @@ def write_export(checkpoint: dict[str, Any], source: str | Path) -> Path:
         raise CheckpointError(f"{src}: the checkpoint has fields an export cannot hold ({exc})") from exc
     out = export_path(src)
     with atomic_path(out) as tmp, open(tmp, "wb") as f:
-        np.savez(f, __export__=np.frombuffer(blob, np.uint8), **arrays)
+        np.savez(f, __export__=np.frombuffer(blob, np.uint8), **arrays)  # type: ignore[arg-type]
     return out
 
 

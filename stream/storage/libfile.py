@@ -8,13 +8,12 @@ import json
 import logging
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from collections.abc import Callable
 
 from engine.choreography.idle import DEFAULT_IDLE
 from engine.choreography.library import FORMAT_VERSION, Library, QuantizedMel, library_idle_spans

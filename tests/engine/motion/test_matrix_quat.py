@@ -1,4 +1,4 @@
-"""matrix_quat gives scipy's Rotation.from_matrix(...).as_quat() bit for bit (the server no longer imports scipy.spatial)."""
+"""matrix_quat gives scipy's Rotation.from_matrix(...).as_quat() bit for bit (serving imports no scipy.spatial)."""
 
 import numpy as np
 import pytest

@@ -10,8 +10,17 @@ from conftest import music_of
 
 from engine.errors import CheckpointError
 from stream.storage.inference_io import export_path, read_export, write_export
-from stream.storage.model_io import (DEFAULT_MODELS, HEADS_FILE, LISTENER_FILE, STYLE_FILE, TEMPO_FILE,
-                                     load_listener, load_music_models, load_style_heads, save_models)
+from stream.storage.model_io import (
+    DEFAULT_MODELS,
+    HEADS_FILE,
+    LISTENER_FILE,
+    STYLE_FILE,
+    TEMPO_FILE,
+    load_listener,
+    load_music_models,
+    load_style_heads,
+    save_models,
+)
 
 
 def test_shipped_exports_are_fresh() -> None:
