@@ -247,7 +247,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
                                      lib)
     if kernels is not None:
         say("compiling numba kernels in a second process", "waiting for it")
-        await kernels.wait()
+        await kernels.wait(say)
         say.done(f"kernels compiled in {time.monotonic() - kernels.t0:.1f} s")
     say("preparing the rooms")
     server = await asyncio.to_thread(ChoreoServer, loaded, engine_config(args), cfg, clock)

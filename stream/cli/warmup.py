@@ -12,6 +12,7 @@ import hashlib
 import logging
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -133,24 +134,51 @@ def compile_first() -> float:
     once it warmed up. Returns seconds."""
     t0 = time.monotonic()
     warp = subprocess.Popen([sys.executable, "-m", "stream.cli.warmup", "--warp-only"], cwd=str(ENGINE_DIR.parent),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                            stdin=subprocess.DEVNULL)  # its stdout is ours: it says when it is done
     try:
         compile_beats()
+        _said("the beat tracker")
     finally:
         if warp.wait() != 0:
             log.warning("compiling the warper's kernels failed (exit %s): the warm-up compiles them", warp.returncode)
     return time.monotonic() - t0
 
 
-class KernelJob:
-    """The kernels being compiled in a second process (``start_kernels``), so the loading goes on beside it."""
+FAMILIES = 2
+"""What ``compile_first`` compiles, each family saying so on stdout when done: the beat tracker, the warper."""
 
-    def __init__(self, proc: subprocess.Popen[bytes]) -> None:
+
+def _said(what: str) -> None:
+    print(f"compiled {what}", flush=True)  # a short line: the two processes' lines never mix in the pipe
+
+
+class KernelJob:
+    """The kernels being compiled in a second process (``start_kernels``), so the loading goes on beside it;
+    ``done`` collects what it said it compiled (a thread reads its stdout)."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
         self.proc = proc
         self.t0 = time.monotonic()
+        self.done: list[str] = []
+        self._reader = threading.Thread(target=self._read, name="kernel-job", daemon=True)
+        self._reader.start()
 
-    async def wait(self) -> bool:
-        """Wait for it; True when it compiled everything (else the warm-up compiles what is missing)."""
+    def _read(self) -> None:
+        if self.proc.stdout is not None:
+            for line in self.proc.stdout:
+                if line.startswith("compiled "):
+                    self.done.append(line[len("compiled "):].strip())
+
+    async def wait(self, report: Report | None = None) -> bool:
+        """Wait for it, telling ``report`` each family it compiled; True when it compiled everything (else the
+        warm-up compiles what is missing)."""
+        told = 0
+        while self.proc.poll() is None or told < len(self.done):
+            if report is not None and told < len(self.done):
+                told = len(self.done)
+                report("compiling numba kernels in a second process", f"{', '.join(self.done)} ({told}/{FAMILIES})",
+                       told / FAMILIES)
+            await asyncio.sleep(0.2)
         rc = await asyncio.to_thread(self.proc.wait)
         if rc != 0:
             log.warning("compiling the kernels in a second process failed (exit %s): the warm-up compiles them", rc)
@@ -167,7 +195,8 @@ def start_kernels(library: str | None, models: str | None) -> KernelJob | None:
     cmd = [sys.executable, "-m", "stream.cli.warmup", "--first-kernels"]
     cmd += ["--library", library] if library else []
     cmd += ["--models", models] if models else []
-    proc = subprocess.Popen(cmd, cwd=str(ENGINE_DIR.parent), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, cwd=str(ENGINE_DIR.parent), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            text=True)
     return KernelJob(proc)
 
 
@@ -209,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.warp_only:
         compile_warp()
+        _said("the warper")
         return 0
     if args.first_kernels:
         compile_first()
