@@ -73,9 +73,22 @@ def fold_bn(w: np.ndarray, b: np.ndarray, bn: dict[str, np.ndarray]) -> tuple[np
 
 
 def conv2d_3x3(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """3x3 convolution, stride 1, padding 1: x (B, C, H, W), w (O, C, 3, 3), b (O,) -> (B, O, H, W)."""
+    """3x3 convolution, stride 1, padding 1: x (B, C, H, W), w (O, C, 3, 3), b (O,) -> (B, O, H, W).
+
+    One input channel: im2col (one product); more: a sum of nine (O, C) x (C, H W) products over the shifted
+    input (no 9-fold copy of it), the faster of the two there."""
     bsz, c, h, wd = x.shape
     xp = np.pad(x, ((0, 0), (0, 0), (1, 1), (1, 1)))
+    if c > 1:
+        o = w.shape[0]
+        y = np.empty((bsz, o, h, wd), F32)
+        for n in range(bsz):
+            acc = np.zeros((o, h * wd), F32)
+            for dy in range(3):
+                for dx in range(3):
+                    acc += w[:, :, dy, dx] @ xp[n, :, dy: dy + h, dx: dx + wd].reshape(c, h * wd)
+            y[n] = (acc + b[:, None]).reshape(o, h, wd)
+        return y
     cols = sliding_window_view(xp, (3, 3), axis=(2, 3))  # (B, C, H, W, 3, 3)
     cols = cols.transpose(0, 2, 3, 1, 4, 5).reshape(bsz, h, wd, c * 9)
     y = cols @ w.reshape(w.shape[0], -1).T + b  # (B, H, W, O)
