@@ -35,8 +35,9 @@ def add_parser(sub: Any) -> None:
     t.add_argument("--speech", nargs="+", default=list(DEFAULT_SPEECH), metavar="PATH",
                    help=f"speech files or folders (default: {' '.join(DEFAULT_SPEECH)})")
     t.add_argument("--out", default="runs/models/listener.pt", metavar="FILE",
-                   help="checkpoint to write (default: runs/models/listener.pt; a model folder holding "
-                        "listener.pt uses it in place of the default one)")
+                   help="checkpoint to write, with its inference export listener.infer.npz beside it (default: "
+                        "runs/models/listener.pt; a model folder holding listener.pt uses it in place of the "
+                        "default one; copy both: without the export the next start rebuilds it with torch)")
     t.add_argument("--seed", type=int, default=0, help="random seed of the streams built (default 0)")
     t.add_argument("--hidden", type=int, default=0, metavar="H",
                    help="hidden units per head (default 0: logistic heads)")

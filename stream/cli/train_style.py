@@ -40,8 +40,9 @@ def add_parser(sub: Any) -> None:
     t.add_argument("--models", default=None, metavar="DIR",
                    help="the model folder whose S_m the heads read (default: the embedded models)")
     t.add_argument("--out", default="runs/models/style_heads.pt", metavar="FILE",
-                   help="checkpoint to write (default: runs/models/style_heads.pt; put it into the model folder "
-                        "as style_heads.pt to use it)")
+                   help="checkpoint to write, with its inference export style_heads.infer.npz beside it (default: "
+                        "runs/models/style_heads.pt; put both into the model folder to use them: without the "
+                        "export the next start rebuilds it with torch)")
     t.add_argument("--loo", action="store_true", help="report every song as decided by heads fit without it")
     t.set_defaults(func=run_train_style)
 

@@ -118,8 +118,8 @@ def compile_warp() -> float:
     """The warper's kernels (engine.choreography.dtw, about 3 s) with the engine's settings. Returns seconds."""
     import numpy as np
 
-    from engine.choreography.choreographer import EngineConfig
     from engine.choreography.dtw import warp_batch
+    from engine.config import EngineConfig
 
     t0 = time.monotonic()
     rng = np.random.default_rng(0)
