@@ -23,6 +23,8 @@ from .model_io import STYLE_FILE, TEMPO_FILE, load_models
 log = logging.getLogger(__name__)
 Report = Callable[[str, str, "float | None"], None]
 FEATURES_CACHE = "clipfeatures-v4"
+"""The cache's version, in its key: bump it (and regenerate the shipped copy) when what it holds is computed
+differently (the models' code, clip_energy, clip_max_rate, the beat counts, IdleIndex.gather or DEFAULT_IDLE)."""
 SHIPPED_FEATURES = "clipfeatures.npz"
 """The default models' folder ships the cache of the default library (key inside), so a first start skips it."""
 _ARRAYS = ("style", "density", "music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy", "energy",
