@@ -214,14 +214,14 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
 
 
 def _import_engine() -> None:
-    """The heavy imports (torch, librosa, numba), in a worker thread so the event loop keeps answering."""
+    """The heavy imports (numpy, librosa, numba; not torch), in a worker thread so the event loop keeps answering."""
     from ..live import sources  # noqa: F401
     from ..net import server  # noqa: F401
     from ..storage import loader  # noqa: F401
 
 
 def _read_library(path: str | None) -> Any:
-    """The library file, read in a second thread while the first imports torch (decompressing it mostly
+    """The library file, read in a second thread while the first imports the engine (decompressing it mostly
     leaves the GIL free)."""
     from ..storage.libfile import load_library
 
@@ -238,7 +238,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
     if kernels is not None:
         say("compiling numba kernels in a second process (first start after install; `choreograph warm-up` "
             "does it at install time)")
-    say("importing torch, librosa and numba", "and reading the library beside it")
+    say("importing numpy, librosa and numba", "and reading the library beside it")
     _, lib = await asyncio.gather(asyncio.to_thread(_import_engine), asyncio.to_thread(_read_library, args.library))
     from ..net.server import ChoreoServer
     from ..storage.loader import load_all, release_freed_memory
@@ -247,7 +247,7 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
                                      lib)
     if kernels is not None:
         say("compiling numba kernels in a second process", "waiting for it")
-        await kernels.wait()
+        await kernels.wait(say)
         say.done(f"kernels compiled in {time.monotonic() - kernels.t0:.1f} s")
     say("preparing the rooms")
     server = await asyncio.to_thread(ChoreoServer, loaded, engine_config(args), cfg, clock)
@@ -256,6 +256,10 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
         await server.start(early)
     except OSError as exc:
         raise ConfigError(f"cannot listen on {args.host}:{args.port}: {exc}") from exc
+    if kernels is not None:
+        from .warmup import mark_kernels
+
+        mark_kernels()  # the second process compiled the first kernels, the warm-up whatever else the path needs
     link: Any = None
     try:
         styles, modes = dict(args.room_style), dict(args.room_mode)

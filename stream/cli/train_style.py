@@ -7,12 +7,14 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from engine.errors import InputError
-from engine.training.style_heads import SongInputs
 
 from .train_listener import audio_files, audio_name
+
+if TYPE_CHECKING:
+    from engine.training.style_heads import SongInputs  # torch: imported only when fitting
 
 log = logging.getLogger(__name__)
 DEFAULT_BALLROOM = ("../shared/data/dance-with-melody",)
@@ -38,8 +40,9 @@ def add_parser(sub: Any) -> None:
     t.add_argument("--models", default=None, metavar="DIR",
                    help="the model folder whose S_m the heads read (default: the embedded models)")
     t.add_argument("--out", default="runs/models/style_heads.pt", metavar="FILE",
-                   help="checkpoint to write (default: runs/models/style_heads.pt; put it into the model folder "
-                        "as style_heads.pt to use it)")
+                   help="checkpoint to write, with its inference export style_heads.infer.npz beside it (default: "
+                        "runs/models/style_heads.pt; put both into the model folder to use them: without the "
+                        "export the next start rebuilds it with torch)")
     t.add_argument("--loo", action="store_true", help="report every song as decided by heads fit without it")
     t.add_argument("--with-held-out", action="store_true",
                    help="also fit on the songs the models' split holds out (default: they are left out, as the "
