@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import CheckpointError
 from ..music.listen_features import FEATURE_NAMES
+from .checkpoint import checked_config
 
 LISTENER_FORMAT = "choreograph-listener"
 LISTENER_VERSION = 2
@@ -100,12 +101,7 @@ class ListenerModel:
     def from_checkpoint(ck: dict[str, Any], where: str = "listener checkpoint") -> ListenerModel:
         """CheckpointError unless it is a listener checkpoint of this version for these features (strict); its
         tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
-        if not isinstance(ck, dict) or ck.get("format") != LISTENER_FORMAT:
-            raise CheckpointError(f"{where}: not a listener checkpoint")
-        if ck.get("version") != LISTENER_VERSION:
-            raise CheckpointError(f"{where}: listener format version {ck.get('version')}, this build reads "
-                                  f"{LISTENER_VERSION}")
-        cfg = ck.get("config") or {}
+        cfg = checked_config(ck, LISTENER_FORMAT, LISTENER_VERSION, "listener", where)
         feats = tuple(cfg.get("features", ()))
         if feats != FEATURE_NAMES or tuple(cfg.get("classes", ())) != CLASSES:
             raise CheckpointError(f"{where}: trained on features {list(feats)}, this build computes "

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..errors import CheckpointError
 from ..music.style_features import FEATURE_NAMES
+from .checkpoint import checked_config
 
 if TYPE_CHECKING:
     import torch
@@ -99,12 +100,7 @@ class StyleHeads:
     def from_checkpoint(ck: dict[str, Any], where: str = "style heads checkpoint") -> StyleHeads:
         """CheckpointError unless it is a style-heads checkpoint of this version for these features (strict); its
         tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
-        if not isinstance(ck, dict) or ck.get("format") != HEADS_FORMAT:
-            raise CheckpointError(f"{where}: not a style-heads checkpoint")
-        if ck.get("version") != HEADS_VERSION:
-            raise CheckpointError(f"{where}: style-heads format version {ck.get('version')}, this build reads "
-                                  f"{HEADS_VERSION}")
-        cfg = ck.get("config") or {}
+        cfg = checked_config(ck, HEADS_FORMAT, HEADS_VERSION, "style-heads", where)
         feats = tuple(cfg.get("features", ()))
         if feats != FEATURE_NAMES:
             raise CheckpointError(f"{where}: fit on features {list(feats)}, this build computes {list(FEATURE_NAMES)};"

@@ -116,12 +116,16 @@ def load_listener(model_dir: str | Path | None = None) -> ListenerModel:
     return ListenerModel.from_checkpoint(load_serving(p, load_checkpoint, dict), str(p))
 
 
-def save_listener(model: ListenerModel, path: str | Path) -> Path:
-    """The listener checkpoint and its inference export."""
-    ck = model.to_checkpoint()
+def _save_with_export(ck: dict[str, Any], path: str | Path) -> Path:
+    """A checkpoint dict and, beside it, its inference export (stream.storage.inference_io)."""
     out = save_checkpoint(ck, path)
     write_export(ck, out)
     return out
+
+
+def save_listener(model: ListenerModel, path: str | Path) -> Path:
+    """The listener checkpoint and its inference export."""
+    return _save_with_export(model.to_checkpoint(), path)
 
 
 def load_style_heads(model_dir: str | Path | None = None) -> StyleHeads | None:
@@ -137,7 +141,4 @@ def load_style_heads(model_dir: str | Path | None = None) -> StyleHeads | None:
 
 def save_style_heads(heads: StyleHeads, path: str | Path) -> Path:
     """The style-heads checkpoint and its inference export."""
-    ck = heads.to_checkpoint()
-    out = save_checkpoint(ck, path)
-    write_export(ck, out)
-    return out
+    return _save_with_export(heads.to_checkpoint(), path)
