@@ -1,6 +1,8 @@
 """Re-timing benchmark (issue 12): does the warped dance keep its character, and does it buy beat alignment?
 
-For the held-out Dance with Melody pairs of the models' split and the shared songs, dances every
+For the held-out Dance with Melody pairs of the models' split (their own performances out of the clip index, so
+no pair dances clips of the dance it is compared with; --keep-own keeps them, as every run before this option
+did) and the shared songs, dances every
 song with `choreograph` and `no-retempo` (same library, models, K and seed; the pairs' real dances
 as a reference) and prints one JSON line per song and variant with the character metrics
 (engine.evaluation.dance_eval.piece_character), then one summary line per set with the set's rows and the
@@ -22,6 +24,7 @@ of CPU (4 minutes wall on the shared 2-core machine), --quick about 1.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -31,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from engine.choreography.holdout import without_performances
 from engine.evaluation.dance_eval import CHARACTER_KEYS, RELATIVE_KEYS
 from stream.cli.evaluate import REAL_ROW, UNWARPED, evaluate_variants, load_music, load_pairs, model_split
 from stream.storage.loader import load_all
@@ -144,6 +148,9 @@ def main() -> int:
     p.add_argument("--pairs", default=str(DATA / "dance-with-melody"), help="Dance with Melody folder")
     p.add_argument("--music", default=str(DATA / "music"), help="folder of songs")
     p.add_argument("--baseline", help="an earlier run's output (JSON lines): FPD/FMD reference")
+    p.add_argument("--keep-own", action="store_true",
+                   help="keep the held-out pairs' own performances in the clip index (before this option: the dance "
+                        "of a pair could take clips of the very dance it is compared with)")
     p.add_argument("--mode", choices=("auto", "dance", "idle"), default="dance",
                    help="the operator mode of every dance (default dance: the re-timing of the dance itself; auto: as "
                         "served, the listener idling what it does not hear as music)")
@@ -157,11 +164,14 @@ def main() -> int:
     variants = [WARPED, UNWARPED]
     for set_name in args.sets:
         t0 = time.monotonic()
+        run = loaded
         if set_name == "pairs":
             held = _keep(sorted(split.held_out), args.songs)
             if not held:
                 continue
             music, real = load_pairs(args.pairs, loaded, held, seconds)
+            if not args.keep_own:  # each pair's own recorded dance is what it is judged against: not in the index
+                run = dataclasses.replace(loaded, index=without_performances(loaded.index, [m[0] for m in music]))
         else:
             files = sorted(f.name for f in Path(args.music).iterdir() if f.suffix.lower() in MUSIC_EXT)
             music, real = load_music([Path(args.music) / f for f in _keep(files, args.songs)], loaded, seconds), []
@@ -169,7 +179,7 @@ def main() -> int:
             continue
         grids = {name: grid_beats(*GRIDS[name], audio.shape[0] / loaded.library.rates.sample_rate)
                  for name, audio, _ in music if name in GRIDS}
-        rows, per_piece = evaluate_variants(loaded, music, real, variants, split, args.k, args.seed, grids,
+        rows, per_piece = evaluate_variants(run, music, real, variants, split, args.k, args.seed, grids,
                                             style=args.style, mode=args.mode)
         for variant in [*variants, REAL_ROW]:
             for d in per_piece.get(variant, []):
