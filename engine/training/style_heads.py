@@ -12,6 +12,7 @@ import torch
 from ..choreography.styles import BALLROOM, AutoConfig, AutoFamily, GenreChoice
 from ..config import RATES, EngineConfig, Rates
 from ..models.bundle import ModelBundle
+from ..models.numpy_infer import MusicModels
 from ..models.style_heads import BALLROOM_GENRES, StyleHeads, style_digest
 from ..music.streaming import MelWindows, MusicTracker
 from ..music.style_features import style_features
@@ -39,7 +40,7 @@ class SongInputs:
     feats: np.ndarray
 
 
-def song_inputs(mel: np.ndarray, models: ModelBundle, label: str, rates: Rates = RATES,
+def song_inputs(mel: np.ndarray, models: ModelBundle | MusicModels, label: str, rates: Rates = RATES,
                 batch: int = 64) -> SongInputs:
     """The inputs of every hop of a song's mel (F, 96) dB as `choreograph dance` computes them (full latency: each
     window's beat tracker has heard up to the window's end; the last windows are padded as at the end of a
@@ -95,7 +96,16 @@ def _weights(groups: np.ndarray, y: np.ndarray) -> np.ndarray:
     return w
 
 
-def fit_style_heads(songs: Mapping[str, SongInputs], models: ModelBundle | None = None,
+def _s_m_digest(models: ModelBundle | MusicModels | None) -> str:
+    """style_digest of the S_m the heads read: the torch bundle's module, or the digest the numpy models carry."""
+    if models is None:
+        return ""
+    if isinstance(models, ModelBundle):
+        return style_digest(models.music_style)
+    return models.s_m_digest
+
+
+def fit_style_heads(songs: Mapping[str, SongInputs], models: ModelBundle | MusicModels | None = None,
                     cfg: StyleHeadsConfig = StyleHeadsConfig(), meta: dict[str, object] | None = None) -> StyleHeads:
     """Both heads on ``songs``: the family head on all (street against the ballroom genres), the genre head on the
     ballroom songs (its classes: the ballroom genres with a song). ValueError without a song of each family."""
@@ -117,14 +127,15 @@ def fit_style_heads(songs: Mapping[str, SongInputs], models: ModelBundle | None 
     ball = lab != STREET_LABEL
     gy = np.array([genres.index(g) for g in lab[ball]], np.int64)
     gw, gb = _fit(z[ball], gy, _weights(groups[ball], gy), len(genres), cfg)
-    digest = style_digest(models.music_style) if models is not None else ""
+    digest = _s_m_digest(models)
     info = {"songs": names, "labels": dict(zip(names, labels, strict=True)), "hops": int(x.shape[0]),
             "l2": cfg.l2, **(meta or {})}
     log.info("style heads fit on %d songs (%d hops): genres %s", len(names), x.shape[0], genres)
     return StyleHeads(genres, mean, std, fw[1] - fw[0], float(fb[1] - fb[0]), gw, gb, digest, meta=info)
 
 
-def leave_one_out(songs: Mapping[str, SongInputs], names: Sequence[str], models: ModelBundle | None = None,
+def leave_one_out(songs: Mapping[str, SongInputs], names: Sequence[str],
+                  models: ModelBundle | MusicModels | None = None,
                   cfg: StyleHeadsConfig = StyleHeadsConfig(),
                   progress: Callable[[int, int, str], None] | None = None) -> dict[str, StyleHeads]:
     """For each of ``names``: the heads fit on every other song."""

@@ -92,3 +92,12 @@ def test_genre_choice_holds_within_its_margin() -> None:
     assert choice.genre is None
     choice.set_state(st)
     assert choice.genre == "rumba"
+
+
+def test_heads_fit_on_the_numpy_models_name_the_same_s_m_as_on_the_torch_bundle() -> None:
+    """What serving loads (numpy MusicModels) and what training loads (the torch bundle) give the heads one digest."""
+    from engine.training.style_heads import _s_m_digest
+    from stream.storage.model_io import load_models, load_music_models
+
+    assert _s_m_digest(load_music_models()) == _s_m_digest(load_models()) != ""
+    assert _s_m_digest(None) == ""
