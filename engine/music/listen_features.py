@@ -36,6 +36,8 @@ FEATURE_NAMES = (
     "hold05",  # share of the spectral peaks below 1 kHz still there 0.1 s later, over the last 0.5 s (held notes)
     "hold",  # the same over the last second
     "glide",  # share of those peaks found one band off 0.1 s later instead (a voice's pitch glides)
+    "hold3",  # share of the last second's peaks below 1 kHz held in the same band for 0.3 s (a note, not a vowel)
+    "recur",  # share of the last 0.5 s's peaks in bands that held peaks over the 1.5 s before (the harmony holds)
 )
 N_FEATURES = len(FEATURE_NAMES)
 
@@ -67,7 +69,8 @@ _W = {"evar": (120, 30), "gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60),
       "deep": (120, 60), "midgap": (60, 30), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
       "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowgap": (60, 30), "specstab": (60, 36),
       "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "hold05": (30, 18),
-      "hold": (60, 30), "glide": (60, 30)}
+      "hold": (60, 30), "glide": (60, 30), "hold3": (60, 36), "recur": (120, 90)}
+_RECUR_LAST = 30  # mel frames of recur's recent part (0.5 s at 60 fps)
 
 
 def ready_s(name: str, rates: Rates = RATES) -> float:
@@ -103,14 +106,15 @@ class ListenFeatures:
         self._w = {k: (max(int(round(a * scale)), 2), max(int(round(b * scale)), 2)) for k, (a, b) in _W.items()}
         self._idx = {name: i for i, name in enumerate(FEATURE_NAMES)}
         self._cap = 2 * cfg.history + 2 * cfg.frame_hop
+        self._recur_last = max(int(round(_RECUR_LAST * scale)), 2)
         self.reset()
 
     def reset(self) -> None:
         n, c = self.rates.n_mels, self._cap
         self._pow = np.zeros((c, n), np.float64)  # the mel frames as power
         # per frame: energy dB, onset, centroid, low share dB, high share dB, mid dB, low dB, energy power,
-        # peaks, peaks held, peaks one band off
-        self._q = np.zeros((c, 11), np.float64)
+        # peaks, peaks held, peaks one band off, peaks held over three lags
+        self._q = np.zeros((c, 12), np.float64)
         self._pk = np.zeros((c, self._npk - 2), bool)
         self._len = 0  # frames in the buffers
         self._pending = np.zeros((0, n), np.float64)  # frames of an unfinished listener frame
@@ -186,12 +190,18 @@ class ListenFeatures:
         near = pk.copy()
         near[:, 1:] |= pk[:, :-1]
         near[:, :-1] |= pk[:, 1:]
-        q[:, 9:11] = 0.0
+        q[:, 9:12] = 0.0
         a = max(lag - j, 0)  # the first frames of a stream have no frame lag before them
         if a < f:
             before = self._pk[j + a - lag: j + f - lag]
             q[a:, 9] = (before & pk[a:]).sum(axis=1)
             q[a:, 10] = (before & near[a:] & ~pk[a:]).sum(axis=1)
+        a = max(3 * lag - j, 0)
+        if a < f:
+            held = pk[a:].copy()
+            for r in (1, 2, 3):
+                held &= self._pk[j + a - r * lag: j + f - r * lag]
+            q[a:, 11] = held.sum(axis=1)
         self._pow[j: j + f] = p
         self._len += f
         self._prev = m[-1].copy()
@@ -286,6 +296,17 @@ class ListenFeatures:
                 v[ix[name]] = held / base if base > 0 else 0.0
                 if name == "hold":
                     v[ix["glide"]] = float(q[n - w + lag: n, 10].sum()) / base if base > 0 else 0.0
+        w = win("hold3")
+        if w:
+            base = float(q[n - w: n - 3 * lag, 8].sum())
+            v[ix["hold3"]] = float(q[n - w + 3 * lag: n, 11].sum()) / base if base > 0 else 0.0
+        w = win("recur")
+        if w:
+            last = min(self._recur_last, w // 2)
+            pk = self._pk[:n]
+            recent = pk[n - last:]
+            tot = int(np.count_nonzero(recent))
+            v[ix["recur"]] = float(_add(recent @ pk[n - w: n - last].mean(axis=0))) / tot if tot else 0.0
         return v
 
 
