@@ -38,6 +38,8 @@ FEATURE_NAMES = (
     "glide",  # share of those peaks found one band off 0.1 s later instead (a voice's pitch glides)
     "hold3",  # share of the last second's peaks below 1 kHz held in the same band for 0.3 s (a note, not a vowel)
     "recur",  # share of the last 0.5 s's peaks in bands that held peaks over the 1.5 s before (the harmony holds)
+    "renew",  # share of the last 0.5 s's peaks held 0.3 s in bands mostly empty over the 1.5 s before (new notes;
+    # a hum's never are)
 )
 N_FEATURES = len(FEATURE_NAMES)
 
@@ -69,7 +71,8 @@ _W = {"evar": (120, 30), "gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60),
       "deep": (120, 60), "midgap": (60, 30), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
       "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowgap": (60, 30), "specstab": (60, 36),
       "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "hold05": (30, 18),
-      "hold": (60, 30), "glide": (60, 30), "hold3": (60, 36), "recur": (120, 90)}
+      "hold": (60, 30), "glide": (60, 30), "hold3": (60, 36), "recur": (120, 90),
+      "renew": (120, 90)}
 _RECUR_LAST = 30  # mel frames of recur's recent part (0.5 s at 60 fps)
 
 
@@ -116,6 +119,7 @@ class ListenFeatures:
         # peaks, peaks held, peaks one band off, peaks held over three lags
         self._q = np.zeros((c, 12), np.float64)
         self._pk = np.zeros((c, self._npk - 2), bool)
+        self._hk = np.zeros((c, self._npk - 2), bool)  # the peaks held over three lags (0.3 s)
         self._len = 0  # frames in the buffers
         self._pending = np.zeros((0, n), np.float64)  # frames of an unfinished listener frame
         self._prev: np.ndarray | None = None
@@ -165,6 +169,7 @@ class ListenFeatures:
             self._pow[:keep] = self._pow[self._len - keep: self._len]
             self._q[:keep] = self._q[self._len - keep: self._len]
             self._pk[:keep] = self._pk[self._len - keep: self._len]
+            self._hk[:keep] = self._hk[self._len - keep: self._len]
             self._len = keep
         p = np.power(10.0, m / 10.0)
         tot = p.sum(axis=1) + 1e-12
@@ -197,11 +202,13 @@ class ListenFeatures:
             q[a:, 9] = (before & pk[a:]).sum(axis=1)
             q[a:, 10] = (before & near[a:] & ~pk[a:]).sum(axis=1)
         a = max(3 * lag - j, 0)
+        self._hk[j: j + f] = False
         if a < f:
             held = pk[a:].copy()
             for r in (1, 2, 3):
                 held &= self._pk[j + a - r * lag: j + f - r * lag]
             q[a:, 11] = held.sum(axis=1)
+            self._hk[j + a: j + f] = held
         self._pow[j: j + f] = p
         self._len += f
         self._prev = m[-1].copy()
@@ -306,7 +313,11 @@ class ListenFeatures:
             pk = self._pk[:n]
             recent = pk[n - last:]
             tot = int(np.count_nonzero(recent))
-            v[ix["recur"]] = float(_add(recent @ pk[n - w: n - last].mean(axis=0))) / tot if tot else 0.0
+            occ = _add(pk[n - w: n - last], 0) / (w - last)
+            v[ix["recur"]] = float(_add(recent @ occ)) / tot if tot else 0.0
+            if win("renew"):
+                new = int(np.count_nonzero(self._hk[n - last: n][:, occ < 0.5]))
+                v[ix["renew"]] = new / tot if tot else 0.0
         return v
 
 
