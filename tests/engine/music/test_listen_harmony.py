@@ -1,4 +1,5 @@
-"""The listener's harmony features: a held chord holds its peaks and its bands, a gliding voice does neither."""
+"""The listener's harmony features: a held chord holds its peaks and its bands, a gliding voice does neither; a
+hum holds them too but never renews them, chords that change do."""
 
 from __future__ import annotations
 
@@ -66,9 +67,18 @@ def test_harmony_features_wait_for_their_windows() -> None:
     """NaN until the current sound has lasted long enough (0.6 s for hold3, 1.5 s for recur), then in [0, 1]."""
     rng = np.random.default_rng(1)
     y = np.concatenate([quiet_sound("silence", 2.0, rng, -90.0), at_db(soft_waltz(4.0, rng), -20.0)])
-    for name, ready in (("hold3", 0.6), ("recur", 1.5)):
+    for name, ready in (("hold3", 0.6), ("recur", 1.5), ("renew", 1.5)):
         v = _feature(y, name)
         start = 20  # the chord starts at listener frame 20 (2 s; the mel frame before it hears its onset)
         assert np.isnan(v[start: start + round(ready * 10) - 2]).all(), (name, v[start: start + 20])
         later = v[start + round(ready * 10) + 1:]
         assert np.isfinite(later).all() and ((later >= 0) & (later <= 1)).all(), name
+
+
+def test_changing_chords_renew_a_hum_does_not() -> None:
+    rng = np.random.default_rng(2)
+    chord = _feature(at_db(soft_waltz(12.0, rng), -30.0) + quiet_sound("room", 12.0, rng, -60.0), "renew")[30:]
+    hum = _feature(quiet_sound("hum", 12.0, rng, -40.0), "renew")[30:]
+    hum_hold = _feature(quiet_sound("hum", 12.0, rng, -40.0), "hold3")[30:]
+    assert np.nanmedian(hum_hold) > 0.5  # a hum is held: hold3 alone cannot tell it from music
+    assert np.nanmax(hum) < 0.05 < np.nanmean(chord), (np.nanmax(hum), np.nanmean(chord))
