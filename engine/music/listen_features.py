@@ -310,10 +310,10 @@ class ListenFeatures:
         w = win("recur")
         if w:
             last = min(self._recur_last, w // 2)
-            pk = self._pk[:n]
-            recent = pk[n - last:]
+            peaks = self._pk[:n]
+            recent = peaks[n - last:]
             tot = int(np.count_nonzero(recent))
-            occ = _add(pk[n - w: n - last], 0) / (w - last)
+            occ = _add(peaks[n - w: n - last], 0) / (w - last)
             v[ix["recur"]] = float(_add(recent @ occ)) / tot if tot else 0.0
             if win("renew"):
                 new = int(np.count_nonzero(self._hk[n - last: n][:, occ < 0.5]))
