@@ -51,7 +51,11 @@ class ListenFeatureConfig:
     frame_hop: int = 6  # mel frames per listener frame (10 listener frames per second)
     history: int = 240  # mel frames kept (the longest window)
     floor_block: int = 30  # the noise floor is the quietest block (per band) of ...
-    floor_blocks: int = 10  # ... the last this many blocks (5 s)
+    floor_blocks: int = 10  # ... the last this many blocks (5 s); a block of held, changing notes (music: ...
+    floor_hold: float = 0.15  # ... at least this share of its peaks held 0.3 s, and ...
+    floor_renew: float = 0.02  # ... at least this share of them new notes) never raises the floor: held strings are
+    # not a room's sound (between the training bank's medians of hold3, 0.02-0.04 in speech and rooms and 0.32 in
+    # music, and of renew, 0 in a hum)
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
     jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
@@ -152,7 +156,10 @@ class ListenFeatures:
                 end = start + (r + 1) * hop
                 self._advance(end - hop, end)
                 if self._n % fb == 0:
-                    self._blocks.append(10.0 * np.log10(self._block / fb + 1e-12))
+                    blk = 10.0 * np.log10(self._block / fb + 1e-12)
+                    if self._floor is not None and self._tonal(end):
+                        blk = np.minimum(blk, self._floor)
+                    self._blocks.append(blk)
                     del self._blocks[: -self.cfg.floor_blocks]
                     self._floor = np.min(np.stack(self._blocks), axis=0)
                     self._block = np.zeros_like(self._block)
@@ -213,6 +220,19 @@ class ListenFeatures:
         self._len += f
         self._prev = m[-1].copy()
         return j
+
+    def _tonal(self, end: int) -> bool:
+        """Whether the floor block ending at buffered mel frame ``end`` holds changing notes (music, not a room): its
+        peaks held 0.3 s (hold3) and new ones among them (renew, against the 1.5 s before)."""
+        cfg, fb = self.cfg, self.cfg.floor_block
+        a, before = end - fb, 3 * fb
+        if a < before:
+            return False
+        peaks = float(self._q[a:end, 8].sum())
+        if peaks <= 0 or float(self._q[a:end, 11].sum()) < cfg.floor_hold * peaks:
+            return False
+        occ = _add(self._pk[a - before: a], 0) / before
+        return int(np.count_nonzero(self._hk[a:end][:, occ < 0.5])) >= cfg.floor_renew * peaks
 
     def _advance(self, a: int, b: int) -> None:
         """One listener frame, the buffered mel frames [a, b): the floor block's sum and the restarts."""
