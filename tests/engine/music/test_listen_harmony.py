@@ -82,3 +82,15 @@ def test_changing_chords_renew_a_hum_does_not() -> None:
     hum_hold = _feature(quiet_sound("hum", 12.0, rng, -40.0), "hold3")[30:]
     assert np.nanmedian(hum_hold) > 0.5  # a hum is held: hold3 alone cannot tell it from music
     assert np.nanmax(hum) < 0.05 < np.nanmean(chord), (np.nanmax(hum), np.nanmean(chord))
+
+
+def test_held_changing_notes_do_not_raise_the_noise_floor() -> None:
+    """A soft waltz of held chords stays above the floor it came in on; a steady noise and a hum become the floor."""
+    rng = np.random.default_rng(3)
+    room = quiet_sound("room", 4.0, rng, -65.0)
+    waltz = _feature(np.concatenate([room, at_db(soft_waltz(14.0, rng), -40.0)]), "excess")
+    noise = _feature(np.concatenate([room, quiet_sound("pink", 14.0, rng, -40.0)]), "excess")
+    hum = _feature(np.concatenate([room, quiet_sound("hum", 14.0, rng, -40.0)]), "excess")
+    late = slice(40 + 80, None)  # 8 s into the sound: a 5-s floor has long adapted to a room's sound
+    assert np.median(waltz[late]) > 10.0, np.median(waltz[late])
+    assert np.median(noise[late]) < 2.0 and np.median(hum[late]) < 2.0, (np.median(noise[late]), np.median(hum[late]))
