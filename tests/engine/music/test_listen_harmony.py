@@ -8,7 +8,7 @@ import numpy as np
 from engine.config import RATES
 from engine.evaluation.soundscape import at_db, quiet_sound
 from engine.music.features import LogMel
-from engine.music.listen_features import FEATURE_NAMES, ListenFeatures
+from engine.music.listen_features import FEATURE_NAMES, ListenFeatureConfig, ListenFeatures
 
 SR = RATES.sample_rate
 
@@ -47,9 +47,9 @@ def gliding_voice(seconds: float, rng: np.random.Generator) -> np.ndarray:
     return _tones(f0) * gate
 
 
-def _feature(audio: np.ndarray, name: str) -> np.ndarray:
+def _feature(audio: np.ndarray, name: str, cfg: ListenFeatureConfig = ListenFeatureConfig()) -> np.ndarray:
     mel = LogMel(RATES).offline(np.asarray(audio, np.float32))
-    return ListenFeatures(RATES).feed(mel)[:, FEATURE_NAMES.index(name)]
+    return ListenFeatures(RATES, cfg).feed(mel)[:, FEATURE_NAMES.index(name)]
 
 
 def test_a_held_chord_holds_and_recurs_a_gliding_voice_does_not() -> None:
@@ -85,12 +85,15 @@ def test_changing_chords_renew_a_hum_does_not() -> None:
 
 
 def test_held_changing_notes_do_not_raise_the_noise_floor() -> None:
-    """A soft waltz of held chords stays above the floor it came in on; a steady noise and a hum become the floor."""
+    """A soft waltz of held chords stays further above the floor it came in on than it would if the floor rose
+    through it (a floor that never calls a block tonal); a steady noise and a hum still become the floor."""
     rng = np.random.default_rng(3)
     room = quiet_sound("room", 4.0, rng, -65.0)
-    waltz = _feature(np.concatenate([room, at_db(soft_waltz(14.0, rng), -40.0)]), "excess")
+    y = np.concatenate([room, at_db(soft_waltz(14.0, rng), -40.0)])
+    waltz = _feature(y, "excess")
+    rising = _feature(y, "excess", ListenFeatureConfig(floor_hold=2.0))
     noise = _feature(np.concatenate([room, quiet_sound("pink", 14.0, rng, -40.0)]), "excess")
     hum = _feature(np.concatenate([room, quiet_sound("hum", 14.0, rng, -40.0)]), "excess")
     late = slice(40 + 80, None)  # 8 s into the sound: a 5-s floor has long adapted to a room's sound
-    assert np.median(waltz[late]) > 10.0, np.median(waltz[late])
+    assert np.median(waltz[late]) > np.median(rising[late]) + 2.0, (np.median(waltz[late]), np.median(rising[late]))
     assert np.median(noise[late]) < 2.0 and np.median(hum[late]) < 2.0, (np.median(noise[late]), np.median(hum[late]))
