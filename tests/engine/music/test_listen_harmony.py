@@ -47,9 +47,9 @@ def gliding_voice(seconds: float, rng: np.random.Generator) -> np.ndarray:
     return _tones(f0) * gate
 
 
-def _feature(audio: np.ndarray, name: str, cfg: ListenFeatureConfig = ListenFeatureConfig()) -> np.ndarray:
+def _feature(audio: np.ndarray, name: str, cfg: ListenFeatureConfig | None = None) -> np.ndarray:
     mel = LogMel(RATES).offline(np.asarray(audio, np.float32))
-    return ListenFeatures(RATES, cfg).feed(mel)[:, FEATURE_NAMES.index(name)]
+    return ListenFeatures(RATES, cfg or ListenFeatureConfig()).feed(mel)[:, FEATURE_NAMES.index(name)]
 
 
 def test_a_held_chord_holds_and_recurs_a_gliding_voice_does_not() -> None:
