@@ -36,6 +36,10 @@ FEATURE_NAMES = (
     "hold05",  # share of the spectral peaks below 1 kHz still there 0.1 s later, over the last 0.5 s (held notes)
     "hold",  # the same over the last second
     "glide",  # share of those peaks found one band off 0.1 s later instead (a voice's pitch glides)
+    "hold3",  # share of the last second's peaks below 1 kHz held in the same band for 0.3 s (a note, not a vowel)
+    "recur",  # share of the last 0.5 s's peaks in bands that held peaks over the 1.5 s before (the harmony holds)
+    "renew",  # share of the last 0.5 s's peaks held 0.3 s in bands mostly empty over the 1.5 s before (new notes;
+    # a hum's never are)
 )
 N_FEATURES = len(FEATURE_NAMES)
 
@@ -47,7 +51,11 @@ class ListenFeatureConfig:
     frame_hop: int = 6  # mel frames per listener frame (10 listener frames per second)
     history: int = 240  # mel frames kept (the longest window)
     floor_block: int = 30  # the noise floor is the quietest block (per band) of ...
-    floor_blocks: int = 10  # ... the last this many blocks (5 s)
+    floor_blocks: int = 10  # ... the last this many blocks (5 s); a block of held, changing notes (music: ...
+    floor_hold: float = 0.15  # ... at least this share of its peaks held 0.3 s, and ...
+    floor_renew: float = 0.02  # ... at least this share of them new notes) never raises the floor: held strings are
+    # not a room's sound (between the training bank's medians of hold3, 0.02-0.04 in speech and rooms and 0.32 in
+    # music, and of renew, 0 in a hum)
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
     jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
@@ -67,7 +75,9 @@ _W = {"evar": (120, 30), "gap05": (30, 15), "gap1": (60, 30), "gap2": (120, 60),
       "deep": (120, 60), "midgap": (60, 30), "flux05": (30, 15), "flux": (60, 30), "pulse2": (120, 90),
       "pulse": (180, 120), "pulse4": (240, 180), "prep": (180, 150), "lowgap": (60, 30), "specstab": (60, 36),
       "low": (60, 30), "high": (60, 30), "censd": (60, 30), "hfsd": (60, 30), "hold05": (30, 18),
-      "hold": (60, 30), "glide": (60, 30)}
+      "hold": (60, 30), "glide": (60, 30), "hold3": (60, 36), "recur": (120, 90),
+      "renew": (120, 90)}
+_RECUR_LAST = 30  # mel frames of recur's recent part (0.5 s at 60 fps)
 
 
 def ready_s(name: str, rates: Rates = RATES) -> float:
@@ -103,15 +113,17 @@ class ListenFeatures:
         self._w = {k: (max(int(round(a * scale)), 2), max(int(round(b * scale)), 2)) for k, (a, b) in _W.items()}
         self._idx = {name: i for i, name in enumerate(FEATURE_NAMES)}
         self._cap = 2 * cfg.history + 2 * cfg.frame_hop
+        self._recur_last = max(int(round(_RECUR_LAST * scale)), 2)
         self.reset()
 
     def reset(self) -> None:
         n, c = self.rates.n_mels, self._cap
         self._pow = np.zeros((c, n), np.float64)  # the mel frames as power
         # per frame: energy dB, onset, centroid, low share dB, high share dB, mid dB, low dB, energy power,
-        # peaks, peaks held, peaks one band off
-        self._q = np.zeros((c, 11), np.float64)
+        # peaks, peaks held, peaks one band off, peaks held over three lags
+        self._q = np.zeros((c, 12), np.float64)
         self._pk = np.zeros((c, self._npk - 2), bool)
+        self._hk = np.zeros((c, self._npk - 2), bool)  # the peaks held over three lags (0.3 s)
         self._len = 0  # frames in the buffers
         self._pending = np.zeros((0, n), np.float64)  # frames of an unfinished listener frame
         self._prev: np.ndarray | None = None
@@ -144,7 +156,10 @@ class ListenFeatures:
                 end = start + (r + 1) * hop
                 self._advance(end - hop, end)
                 if self._n % fb == 0:
-                    self._blocks.append(10.0 * np.log10(self._block / fb + 1e-12))
+                    blk = 10.0 * np.log10(self._block / fb + 1e-12)
+                    if self._floor is not None and self._tonal(end):
+                        blk = np.minimum(blk, self._floor)
+                    self._blocks.append(blk)
                     del self._blocks[: -self.cfg.floor_blocks]
                     self._floor = np.min(np.stack(self._blocks), axis=0)
                     self._block = np.zeros_like(self._block)
@@ -161,6 +176,7 @@ class ListenFeatures:
             self._pow[:keep] = self._pow[self._len - keep: self._len]
             self._q[:keep] = self._q[self._len - keep: self._len]
             self._pk[:keep] = self._pk[self._len - keep: self._len]
+            self._hk[:keep] = self._hk[self._len - keep: self._len]
             self._len = keep
         p = np.power(10.0, m / 10.0)
         tot = p.sum(axis=1) + 1e-12
@@ -186,16 +202,37 @@ class ListenFeatures:
         near = pk.copy()
         near[:, 1:] |= pk[:, :-1]
         near[:, :-1] |= pk[:, 1:]
-        q[:, 9:11] = 0.0
+        q[:, 9:12] = 0.0
         a = max(lag - j, 0)  # the first frames of a stream have no frame lag before them
         if a < f:
             before = self._pk[j + a - lag: j + f - lag]
             q[a:, 9] = (before & pk[a:]).sum(axis=1)
             q[a:, 10] = (before & near[a:] & ~pk[a:]).sum(axis=1)
+        a = max(3 * lag - j, 0)
+        self._hk[j: j + f] = False
+        if a < f:
+            held = pk[a:].copy()
+            for r in (1, 2, 3):
+                held &= self._pk[j + a - r * lag: j + f - r * lag]
+            q[a:, 11] = held.sum(axis=1)
+            self._hk[j + a: j + f] = held
         self._pow[j: j + f] = p
         self._len += f
         self._prev = m[-1].copy()
         return j
+
+    def _tonal(self, end: int) -> bool:
+        """Whether the floor block ending at buffered mel frame ``end`` holds changing notes (music, not a room): its
+        peaks held 0.3 s (hold3) and new ones among them (renew, against the 1.5 s before)."""
+        cfg, fb = self.cfg, self.cfg.floor_block
+        a, before = end - fb, 3 * fb
+        if a < before:
+            return False
+        peaks = float(self._q[a:end, 8].sum())
+        if peaks <= 0 or float(self._q[a:end, 11].sum()) < cfg.floor_hold * peaks:
+            return False
+        occ = _add(self._pk[a - before: a], 0) / before
+        return int(np.count_nonzero(self._hk[a:end][:, occ < 0.5])) >= cfg.floor_renew * peaks
 
     def _advance(self, a: int, b: int) -> None:
         """One listener frame, the buffered mel frames [a, b): the floor block's sum and the restarts."""
@@ -286,6 +323,21 @@ class ListenFeatures:
                 v[ix[name]] = held / base if base > 0 else 0.0
                 if name == "hold":
                     v[ix["glide"]] = float(q[n - w + lag: n, 10].sum()) / base if base > 0 else 0.0
+        w = win("hold3")
+        if w:
+            base = float(q[n - w: n - 3 * lag, 8].sum())
+            v[ix["hold3"]] = float(q[n - w + 3 * lag: n, 11].sum()) / base if base > 0 else 0.0
+        w = win("recur")
+        if w:
+            last = min(self._recur_last, w // 2)
+            peaks = self._pk[:n]
+            recent = peaks[n - last:]
+            tot = int(np.count_nonzero(recent))
+            occ = _add(peaks[n - w: n - last], 0) / (w - last)
+            v[ix["recur"]] = float(_add(recent @ occ)) / tot if tot else 0.0
+            if win("renew"):
+                new = int(np.count_nonzero(self._hk[n - last: n][:, occ < 0.5]))
+                v[ix["renew"]] = new / tot if tot else 0.0
         return v
 
 
