@@ -1,4 +1,4 @@
-"""Inertialization: a switch's offset decaying on a Hermite curve, carried by the bones' directions (no bone stretches).
+"""Joins: a switch's offset decaying on a Hermite curve along the bones (none stretches), and the yaw lining clips up.
 
 Offsetting every joint's position by its own decaying offset (position inertialization) moves the joints
 of one limb by different amounts: for the third of a second the offset lasts, the limb's bones are longer
@@ -134,3 +134,17 @@ def bone_inertialization(new: np.ndarray, last: np.ndarray, last_vel: np.ndarray
     root = [j for j, q in enumerate(parents) if q < 0][0]
     out[:k] = _rebuild(turned, parents, new[:k, root], order)
     return out
+
+
+def yaw_matrix(theta: np.ndarray) -> np.ndarray:
+    """(...,) angles -> (..., 3, 3) rotations about y: x' = c x + s z, z' = -s x + c z."""
+    c, s = np.cos(theta), np.sin(theta)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def best_yaw(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Yaw that best maps poses p (..., J, 3) onto q (J, 3) in least squares (about the y axis)."""
+    a = (q[..., 0] * p[..., 0] + q[..., 2] * p[..., 2]).sum(-1)
+    b = (q[..., 0] * p[..., 2] - q[..., 2] * p[..., 0]).sum(-1)
+    return np.arctan2(b, a)

@@ -15,7 +15,7 @@ from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
 from ..music.style_features import style_features
-from .blend import bone_inertialization, inertial_offset, inertial_weights, topological
+from .blend import best_yaw, bone_inertialization, inertial_offset, inertial_weights, topological, yaw_matrix
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
@@ -32,6 +32,7 @@ from .styles import (
     style_mask,
 )
 from .styles import music_energy as window_energy
+from .target import tempo_target
 from .variety import RecentUse, select_top_k
 
 __all__ = ["DANCE", "HELD", "IDLE", "VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
@@ -89,47 +90,8 @@ class _Chosen:
     height_vel: float  # last output step of the root height (metres per frame)
 
 
-def yaw_matrix(theta: np.ndarray) -> np.ndarray:
-    """(...,) angles -> (..., 3, 3) rotations about y: x' = c x + s z, z' = -s x + c z."""
-    c, s = np.cos(theta), np.sin(theta)
-    z, o = np.zeros_like(c), np.ones_like(c)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def best_yaw(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Yaw that best maps poses p (..., J, 3) onto q (J, 3) in least squares (about the y axis)."""
-    a = (q[..., 0] * p[..., 0] + q[..., 2] * p[..., 2]).sum(-1)
-    b = (q[..., 0] * p[..., 2] - q[..., 2] * p[..., 0]).sum(-1)
-    return np.arctan2(b, a)
-
-
 def sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
-
-
-def tempo_target(density: np.ndarray, cue: BeatCue | None, style_dist: np.ndarray, cfg: EngineConfig
-                 ) -> tuple[np.ndarray, float]:
-    """The warper's target for one window and the tracker's weight in it: (q (80,), w in [0, 1]).
-
-    density: T_m's (80,); cue: the tracked beats' bump curve (same convention) and confidence;
-    style_dist: (n_clips,) distances of the window's s_m to the library's clip styles. T_m's confidence
-    is how close the music is to the music it was trained with: exp(-d^2 / (2 tm_domain_scale^2)), d the
-    mean distance to the 16 nearest clips. "fused": q = (c_bt bumps + c_tm density) / (c_bt + c_tm);
-    "tm": the density (the paper); "tracker": the bumps (the density where the tracker has no beats)."""
-    d = np.asarray(density, np.float64)
-    if cue is None or cfg.tempo_target == "tm":
-        return d, 0.0
-    bumps = np.asarray(cue.bumps, np.float64)
-    if cfg.tempo_target == "tracker":
-        return (bumps, 1.0) if cue.beats.size else (d, 0.0)
-    n = min(16, style_dist.shape[0])
-    near = float(np.partition(style_dist, n - 1)[:n].mean()) if n else np.inf
-    c_tm = float(np.exp(-0.5 * (near / cfg.tm_domain_scale) ** 2))
-    c_bt = float(cue.confidence) if cue.beats.size else 0.0
-    if c_bt + c_tm <= 0.0:
-        return d, 0.0
-    w = c_bt / (c_bt + c_tm)
-    return w * bumps + (1.0 - w) * d, w
 
 
 @dataclass

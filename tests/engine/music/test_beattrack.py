@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from engine.choreography.choreographer import EngineConfig, tempo_target
+from engine.choreography.choreographer import EngineConfig
+from engine.choreography.target import tempo_target
 from engine.config import RATES
 from engine.errors import ConfigError
 from engine.models.warper import beat_curve
