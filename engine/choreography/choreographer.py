@@ -14,7 +14,7 @@ from ..models.numpy_infer import MusicInference
 from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
-from ..music.style_features import style_features
+from ..music.style_features import cue_bpm, style_features
 from .blend import best_yaw, bone_inertialization, inertial_offset, inertial_weights, topological, yaw_matrix
 from .clipindex import ClipIndex
 from .dtw import warp_batch
@@ -141,18 +141,35 @@ class Choreographer:
         self.recent = RecentUse(len(ix.names), c.repeat_tau_s / self.rates.hop_seconds)  # variety (eq. 4's extra)
         self._energy_pct = percentile_of(ix.energy, np.sort(ix.energy))  # (C,) clip motion energy percentiles
         self._music_energy_ref = np.sort(ix.music_ref_energy)
-        self.style = parse_style(self.cfg.style, ix.genre, ix.family)
         self.family: str | None = None  # the family of the last step's mask (auto: the decided one)
-        self._mask = style_mask(self.style, ix.genre, ix.family)
+        self._setting(parse_style(self.cfg.style, ix.genre, ix.family))
+        self._mask = self._style_mask(None)
         self.idle = IdlePlayer(ix.idle, fps, self.idle_cfg) if ix.idle is not None else None
 
     def set_style(self, style: str | StyleSetting) -> StyleSetting:
         """Change the style setting (a genre, a family or auto); the next step selects with it and the
         Dynamic Graph's next choice takes only clips it allows. ConfigError for a style the library lacks."""
         ix = self.index
-        self.style = style if isinstance(style, StyleSetting) else parse_style(style, ix.genre, ix.family)
+        self._setting(style if isinstance(style, StyleSetting) else parse_style(style, ix.genre, ix.family))
         self._forget_style()
         return self.style
+
+    def _setting(self, style: StyleSetting) -> None:
+        """Take a style setting: what it allows is derived once per setting, not at every step (``_style_mask``)."""
+        ix = self.index
+        self.style = style
+        self._masks: dict[str | None, np.ndarray] = {}  # (C,) bool per family decided under this setting
+        self._setting_family: str | None = style.name if style.kind == "family" else None
+        if style.kind == "genre":
+            fams = {f for g, f in zip(ix.genre, ix.family, strict=True) if g == style.name}
+            self._setting_family = fams.pop() if len(fams) == 1 else None
+
+    def _style_mask(self, family: str | None) -> np.ndarray:
+        """(C,) bool, the clips the setting allows with ``family`` decided (styles.style_mask), built once each."""
+        if family not in self._masks:
+            ix = self.index
+            self._masks[family] = style_mask(self.style, ix.genre, ix.family, family)
+        return self._masks[family]
 
     def _forget_style(self) -> None:
         """The family and genre decisions start over (a new style setting, or music after an idle)."""
@@ -234,24 +251,16 @@ class Choreographer:
     def _music_bpm(self, target: np.ndarray | BeatCue | None) -> float:
         """The tracked tempo of the window in bpm (0: unknown: no tracker, no beats, or tempo_target "tm",
         the paper's variant, which ignores the tracker)."""
-        if (self.cfg.tempo_target == "tm" or not isinstance(target, BeatCue) or not target.beats.size
-                or not target.period > 0):
+        if self.cfg.tempo_target == "tm" or not isinstance(target, BeatCue):
             return 0.0
-        return 60.0 * self.rates.mel_fps / float(target.period)
+        return cue_bpm(target, self.rates)
 
     def _set_mask(self, s_m: np.ndarray, bpm: float, triple: float = 0.0, feats: np.ndarray | None = None) -> None:
         """The clips this step may take: the style setting's, under auto the family decided for this hop; in the
         ballroom family (auto or the family set) the genre the style heads decided, where they are loaded
         (``feats``: the window's style features, (1, F))."""
-        ix = self.index
-        if self.style.kind == AUTO:
-            self.family = self.auto.decide(s_m, bpm, triple, feats)
-        elif self.style.kind == "family":
-            self.family = self.style.name
-        else:
-            fams = {ix.family[c] for c in range(ix.n_clips) if ix.genre[c] == self.style.name}
-            self.family = fams.pop() if len(fams) == 1 else None
-        self._mask = style_mask(self.style, ix.genre, ix.family, self.family)
+        self.family = self.auto.decide(s_m, bpm, triple, feats) if self.style.kind == AUTO else self._setting_family
+        self._mask = self._style_mask(self.family)
         self.genre_now = None
         if self.genre is not None and self.family != BALLROOM:
             self.genre.reset()  # the genre is decided afresh when the music comes back to ballroom

@@ -287,12 +287,14 @@ class GenreChoice:
     def reset(self) -> None:
         self.smoothed: np.ndarray | None = None
         self.genre: str | None = None
+        self._pos: int | None = None  # the genre's position in ``cols``
 
-    def state(self) -> tuple[np.ndarray | None, str | None]:
-        return (None if self.smoothed is None else self.smoothed.copy(), self.genre)
+    def state(self) -> tuple[np.ndarray | None, int | None]:
+        return (None if self.smoothed is None else self.smoothed.copy(), self._pos)
 
-    def set_state(self, st: tuple[np.ndarray | None, str | None]) -> None:
-        self.smoothed, self.genre = (None if st[0] is None else st[0].copy()), st[1]
+    def set_state(self, st: tuple[np.ndarray | None, int | None]) -> None:
+        self.smoothed, self._pos = (None if st[0] is None else st[0].copy()), st[1]
+        self.genre = None if self._pos is None else self.heads.genres[int(self.cols[self._pos])]
 
     def decide(self, s_m: np.ndarray, feats: np.ndarray) -> str | None:
         """The genre for this hop (None: the heads know no genre the index has)."""
@@ -301,11 +303,8 @@ class GenreChoice:
         lp = self.heads.genre_log_proba(s_m, feats)[0][self.cols]
         a = 1.0 / self.tau_hops
         self.smoothed = lp if self.smoothed is None else self.smoothed + a * (lp - self.smoothed)
-        best = self.heads.genres[int(self.cols[int(np.argmax(self.smoothed))])]
-        if self.genre is None or self.genre not in self.heads.genres:
-            self.genre = best
-        else:
-            cur = float(self.smoothed[list(self.cols).index(self.heads.genres.index(self.genre))])
-            if float(self.smoothed.max()) > cur + self.margin:
-                self.genre = best
+        best = int(np.argmax(self.smoothed))  # position in cols
+        if self._pos is None or float(self.smoothed[best]) > float(self.smoothed[self._pos]) + self.margin:
+            self._pos = best
+        self.genre = self.heads.genres[int(self.cols[self._pos])]
         return self.genre

@@ -12,6 +12,7 @@ from torch import nn
 from ..config import Rates
 from ..errors import CheckpointError
 from ..motion.skeleton import Skeleton
+from .checkpoint import check_style_tempo, check_trained_for
 from .config import CHECKPOINT_VERSION, StyleConfig, TempoConfig, config_from_dict, config_to_dict
 from .style import BeatHead, MotionStyle, MusicStyle
 from .tempo import MotionTempo, MotionTempoDecoder, MusicTempo
@@ -146,16 +147,7 @@ class ModelBundle:
     @staticmethod
     def from_checkpoints(style: dict[str, Any], tempo: dict[str, Any], where: str = "checkpoint") -> ModelBundle:
         """Rebuild from the two dicts (strict state-dict loading). CheckpointError on any mismatch."""
-        for ck, kind in ((style, "style"), (tempo, "tempo")):
-            if not isinstance(ck, dict) or ck.get("kind") != kind:
-                raise CheckpointError(f"{where}: not a {kind} checkpoint")
-            if ck.get("format_version") != CHECKPOINT_VERSION:
-                raise CheckpointError(
-                    f"{where}: {kind} checkpoint format version {ck.get('format_version')}, "
-                    f"this build reads {CHECKPOINT_VERSION}"
-                )
-        if style["skeleton"] != tempo["skeleton"] or style["rates"] != tempo["rates"]:
-            raise CheckpointError(f"{where}: style and tempo checkpoints were trained for different skeletons or rates")
+        check_style_tempo(style, tempo, CHECKPOINT_VERSION, where)
         try:
             skel = Skeleton.from_json(style["skeleton"])
             rates = Rates.from_dict(style["rates"])
@@ -182,11 +174,4 @@ class ModelBundle:
 
     def check_library(self, skeleton: Skeleton, rates: Rates, where: str) -> None:
         """CheckpointError if the models were trained for another skeleton or rates than a library's."""
-        if skeleton != self.skeleton:
-            raise CheckpointError(
-                f"{where}: models were trained for skeleton {self.skeleton.name} "
-                f"({self.skeleton.n_joints} joints), the library has {skeleton.name} "
-                f"({skeleton.n_joints} joints)"
-            )
-        if rates != self.rates:
-            raise CheckpointError(f"{where}: models were trained with other rates than the library's")
+        check_trained_for(self.skeleton, self.rates, skeleton, rates, where)

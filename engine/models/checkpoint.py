@@ -1,10 +1,13 @@
-"""The header every small checkpoint dictionary carries (format name, version), checked the same way for all."""
+"""Checkpoint dictionaries' headers (format, version, what they were trained for), checked the same way for all."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
+from ..config import Rates
 from ..errors import CheckpointError
+from ..motion.skeleton import Skeleton
 
 
 def checked_config(ck: Any, fmt: str, version: int, kind: str, where: str) -> dict[str, Any]:
@@ -18,3 +21,27 @@ def checked_config(ck: Any, fmt: str, version: int, kind: str, where: str) -> di
     if not isinstance(cfg, dict):
         raise CheckpointError(f"{where}: its config is not a mapping")
     return cfg
+
+
+def check_style_tempo(style: Any, tempo: Any, version: int, where: str) -> None:
+    """The style and tempo checkpoint dicts (engine.models.bundle) of this build's format, made for one skeleton and
+    one set of rates; CheckpointError naming ``where`` otherwise. Torch bundle and numpy models read them alike."""
+    for ck, kind in ((style, "style"), (tempo, "tempo")):
+        if not isinstance(ck, Mapping) or ck.get("kind") != kind:
+            raise CheckpointError(f"{where}: not a {kind} checkpoint")
+        if ck.get("format_version") != version:
+            raise CheckpointError(f"{where}: {kind} checkpoint format version {ck.get('format_version')}, "
+                                  f"this build reads {version}")
+    if style.get("skeleton") != tempo.get("skeleton") or style.get("rates") != tempo.get("rates"):
+        raise CheckpointError(f"{where}: style and tempo checkpoints were trained for different skeletons or rates")
+
+
+def check_trained_for(models_skeleton: Skeleton, models_rates: Rates, skeleton: Skeleton, rates: Rates,
+                      where: str) -> None:
+    """CheckpointError if models trained for ``models_skeleton`` and ``models_rates`` do not fit a library's."""
+    if skeleton != models_skeleton:
+        raise CheckpointError(
+            f"{where}: models were trained for skeleton {models_skeleton.name} ({models_skeleton.n_joints} joints), "
+            f"the library has {skeleton.name} ({skeleton.n_joints} joints)")
+    if rates != models_rates:
+        raise CheckpointError(f"{where}: models were trained with other rates than the library's")

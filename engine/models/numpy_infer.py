@@ -12,6 +12,7 @@ from ..config import Rates
 from ..errors import CheckpointError
 from ..motion.skeleton import Skeleton
 from . import numpy_layers as L
+from .checkpoint import check_style_tempo, check_trained_for
 from .config import CHECKPOINT_VERSION, StyleConfig, TempoConfig, config_from_dict
 
 SERVING_MODULES = {"style": ("music_style", "beat_head"), "tempo": ("music_tempo",)}
@@ -203,14 +204,7 @@ class MusicModels:
                          s_m_digest: str = "") -> MusicModels:
         """From the style and tempo checkpoint dicts (engine.models.bundle; arrays or CPU tensors, only the serving
         modules needed): strict, CheckpointError on any mismatch."""
-        for ck, kind in ((style, "style"), (tempo, "tempo")):
-            if not isinstance(ck, Mapping) or ck.get("kind") != kind:
-                raise CheckpointError(f"{where}: not a {kind} checkpoint")
-            if ck.get("format_version") != CHECKPOINT_VERSION:
-                raise CheckpointError(f"{where}: {kind} checkpoint format version {ck.get('format_version')}, "
-                                      f"this build reads {CHECKPOINT_VERSION}")
-        if style.get("skeleton") != tempo.get("skeleton") or style.get("rates") != tempo.get("rates"):
-            raise CheckpointError(f"{where}: style and tempo checkpoints were trained for different skeletons or rates")
+        check_style_tempo(style, tempo, CHECKPOINT_VERSION, where)
         try:
             skel, rates = Skeleton.from_json(style["skeleton"]), Rates.from_dict(style["rates"])
             scfg = config_from_dict(StyleConfig, style["config"])
@@ -247,9 +241,4 @@ class MusicModels:
 
     def check_library(self, skeleton: Skeleton, rates: Rates, where: str) -> None:
         """CheckpointError if the models were trained for another skeleton or rates than a library's."""
-        if skeleton != self.skeleton:
-            raise CheckpointError(
-                f"{where}: models were trained for skeleton {self.skeleton.name} ({self.skeleton.n_joints} joints), "
-                f"the library has {skeleton.name} ({skeleton.n_joints} joints)")
-        if rates != self.rates:
-            raise CheckpointError(f"{where}: models were trained with other rates than the library's")
+        check_trained_for(self.skeleton, self.rates, skeleton, rates, where)

@@ -160,25 +160,50 @@ class KernelJob:
         self.proc = proc
         self.t0 = time.monotonic()
         self.done: list[str] = []
+        self._lock = threading.Lock()
+        self._ended = False  # its stdout closed (it exited)
+        self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None  # set by ``wait``
         self._reader = threading.Thread(target=self._read, name="kernel-job", daemon=True)
         self._reader.start()
 
     def _read(self) -> None:
-        if self.proc.stdout is not None:
-            for line in self.proc.stdout:
-                if line.startswith("compiled "):
+        for line in self.proc.stdout or ():
+            if line.startswith("compiled "):
+                with self._lock:
                     self.done.append(line[len("compiled "):].strip())
+                self._notify()
+        with self._lock:
+            self._ended = True
+        self._notify()
+
+    def _notify(self) -> None:
+        """Wake ``wait`` (from the reader thread)."""
+        with self._lock:
+            wake = self._wake
+        if wake is not None:
+            try:
+                wake[0].call_soon_threadsafe(wake[1].set)
+            except RuntimeError:  # the loop closed: nobody waits any more
+                pass
 
     async def wait(self, report: Report | None = None) -> bool:
         """Wait for it, telling ``report`` each family it compiled; True when it compiled everything (else the
         warm-up compiles what is missing)."""
+        event = asyncio.Event()
+        with self._lock:
+            self._wake = (asyncio.get_running_loop(), event)
         told = 0
-        while self.proc.poll() is None or told < len(self.done):
-            if report is not None and told < len(self.done):
-                told = len(self.done)
-                report("compiling numba kernels in a second process", f"{', '.join(self.done)} ({told}/{FAMILIES})",
+        while True:
+            with self._lock:
+                done, ended = list(self.done), self._ended
+                event.clear()  # a line read after this sets it again
+            if report is not None and told < len(done):
+                told = len(done)
+                report("compiling numba kernels in a second process", f"{', '.join(done)} ({told}/{FAMILIES})",
                        told / FAMILIES)
-            await asyncio.sleep(0.2)
+            if ended:
+                break
+            await event.wait()
         rc = await asyncio.to_thread(self.proc.wait)
         if rc != 0:
             log.warning("compiling the kernels in a second process failed (exit %s): the warm-up compiles them", rc)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pickle
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -59,14 +60,20 @@ def serving_part(ck: dict[str, Any]) -> dict[str, Any]:
     return {**ck, "state": {k: v for k, v in state.items() if k in keep}} if isinstance(state, dict) else ck
 
 
+def _save_with_export(ck: dict[str, Any], path: str | Path,
+                      serving: Callable[[dict[str, Any]], dict[str, Any]] = dict) -> Path:
+    """A checkpoint dict and, beside it, its inference export of ``serving(ck)`` (stream.storage.inference_io)."""
+    out = save_checkpoint(ck, path)
+    write_export(serving(ck), out)
+    return out
+
+
 def save_models(bundle: ModelBundle, out_dir: str | Path, meta: dict[str, Any]) -> list[Path]:
     """style.pt and tempo.pt, each with its inference export."""
     cks = bundle.to_checkpoints(meta)
     d = Path(out_dir)
-    paths = [save_checkpoint(cks["style"], d / STYLE_FILE), save_checkpoint(cks["tempo"], d / TEMPO_FILE)]
-    for kind, p in zip(("style", "tempo"), paths, strict=True):
-        write_export(serving_part(cks[kind]), p)
-    return paths
+    return [_save_with_export(cks["style"], d / STYLE_FILE, serving_part),
+            _save_with_export(cks["tempo"], d / TEMPO_FILE, serving_part)]
 
 
 def _present(checkpoint: Path) -> bool:
@@ -116,11 +123,6 @@ def load_listener(model_dir: str | Path | None = None) -> ListenerModel:
     return ListenerModel.from_checkpoint(load_serving(p, load_checkpoint, dict), str(p))
 
 
-def _save_with_export(ck: dict[str, Any], path: str | Path) -> Path:
-    """A checkpoint dict and, beside it, its inference export (stream.storage.inference_io)."""
-    out = save_checkpoint(ck, path)
-    write_export(ck, out)
-    return out
 
 
 def save_listener(model: ListenerModel, path: str | Path) -> Path:
