@@ -14,10 +14,11 @@ where there are several, and every new figure has its same-run baseline:
   time). Baseline: the same with `--lead 0` (the node computed when it is due, as before this change).
 - idle: the same server with no viewer at all: its CPU share of one core, 1 and 3 rooms.
 - start: `python -c "import torch, librosa, numba"` (the imports of the issue's target), `python -c "import numpy,
-  librosa, numba, websockets"` (what the server imports now) and, on a warm machine, `choreograph serve`'s
-  ready time (its "ready" line) and streaming time (the first pose frame a viewer connected at once receives),
-  both from launch; --starts runs each, interleaved; streaming - imports is the start's own cost (the issue's
-  figure: at most 1 s), printed on stderr too.
+  librosa, numba, websockets"` (the packages the server imports now), every module the server imports
+  (SERVER_MODULES: its own, and those numba imports at its first kernel call) and, on a warm machine,
+  `choreograph serve`'s ready time (its "ready" line) and streaming time (the first pose frame a viewer
+  connected at once receives), both from launch; --starts runs each, interleaved; streaming - imports is the
+  start's own cost (the issue's figure: at most 1 s), printed on stderr too.
 - cold: one first start after installing (empty numba and clip-index caches): ready and streaming time and
   what it said.
 - memory: `choreograph serve` with 1, 2 and 3 rooms and no viewer, --warm seconds after ready: VmRSS, RssAnon,
@@ -213,7 +214,13 @@ def bench_idle(args: argparse.Namespace, env: dict[str, Any]) -> None:
 IMPORTS = "import torch, librosa, numba"
 """The imports baseline of issue 23 (what the server imported before it stopped importing torch)."""
 SERVER_IMPORTS = "import numpy, librosa, numba, websockets"
-"""What the server imports now (no torch): the second baseline."""
+"""What the server imports now (no torch), the packages alone: the second baseline."""
+SERVER_MODULES = ("import stream.cli.main, stream.live.sources, stream.net.server, stream.storage.loader; "
+                  "from numba.core.registry import cpu_target; cpu_target.target_context.refresh()")
+"""Every module `choreograph serve` imports before it reads anything (stream/cli/serve.py `_import_engine`):
+the CLI, the server, the engine, and the modules numba imports at its first kernel call (its CPU target:
+numba.np.arraymath and scipy.linalg for its BLAS check), the third baseline: the start's own cost is what the
+server does beyond importing its code."""
 
 
 def _timed(code: str) -> float:
@@ -223,26 +230,29 @@ def _timed(code: str) -> float:
 
 
 def bench_start(args: argparse.Namespace, env: dict[str, Any]) -> None:
-    imports, own, ready, streaming = [], [], [], []
+    imports, own, modules, ready, streaming = [], [], [], [], []
     for i in range(args.starts):
         imports.append(_timed(IMPORTS))
         own.append(_timed(SERVER_IMPORTS))
+        modules.append(_timed(SERVER_MODULES))
         srv = Server(args, 1, [])
         ready.append(srv.ready_s or float("nan"))
         streaming.append(srv.first_pose_s())
         srv.stop()
-        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s (without torch {own[-1]:.2f} s), "
-            f"ready {ready[-1]:.2f} s, streaming {streaming[-1]:.2f} s")
-    imp, mine = float(np.median(imports)), float(np.median(own))
+        log(f"start {i + 1}/{args.starts}: imports {imports[-1]:.2f} s (without torch {own[-1]:.2f} s, the "
+            f"server's modules {modules[-1]:.2f} s), ready {ready[-1]:.2f} s, streaming {streaming[-1]:.2f} s")
+    imp, mine, mods = float(np.median(imports)), float(np.median(own)), float(np.median(modules))
     rdy, stm = float(np.median(ready)), float(np.median(streaming))
     log(f"start (median of {args.starts}): imports {imp:.2f} s, streaming {stm:.2f} s: the start's own cost "
-        f"{stm - imp:.2f} s (issue 23: at most 1 s); against the server's own imports ({mine:.2f} s) "
-        f"{stm - mine:.2f} s")
+        f"{stm - imp:.2f} s (issue 23: at most 1 s); against the packages the server imports ({mine:.2f} s) "
+        f"{stm - mine:.2f} s; against every module it imports ({mods:.2f} s) {stm - mods:.2f} s")
     emit(bench="start", runs=args.starts, imports=IMPORTS, imports_s=round(imp, 2), server_imports=SERVER_IMPORTS,
-         server_imports_s=round(mine, 2), ready_s=round(rdy, 2),
-         streaming_s=round(stm, 2), ready_minus_imports_s=round(rdy - imp, 2),
+         server_imports_s=round(mine, 2), server_modules=SERVER_MODULES, server_modules_s=round(mods, 2),
+         ready_s=round(rdy, 2), streaming_s=round(stm, 2), ready_minus_imports_s=round(rdy - imp, 2),
          streaming_minus_imports_s=round(stm - imp, 2), streaming_minus_server_imports_s=round(stm - mine, 2),
+         streaming_minus_server_modules_s=round(stm - mods, 2),
          imports_runs=[round(x, 2) for x in imports], server_imports_runs=[round(x, 2) for x in own],
+         server_modules_runs=[round(x, 2) for x in modules],
          ready_runs=[round(x, 2) for x in ready], streaming_runs=[round(x, 2) for x in streaming],
          loadavg=loadavg(), **env)
 

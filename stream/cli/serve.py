@@ -214,10 +214,20 @@ async def _serve(args: argparse.Namespace, t0: float) -> int:
 
 
 def _import_engine() -> None:
-    """The heavy imports (numpy, librosa, numba; not torch), in a worker thread so the event loop keeps answering."""
+    """The heavy imports (numpy, librosa, numba; not torch), in a worker thread so the event loop keeps answering
+    and beside the thread that reads the library: numba's CPU target included, whose modules numba imports at
+    the first call of any kernel (about 0.4 s: ``numba.np.arraymath``, scipy.linalg for its BLAS check), which
+    would otherwise fall in the warm-up after the library is read."""
     from ..live import sources  # noqa: F401
     from ..net import server  # noqa: F401
     from ..storage import loader  # noqa: F401
+
+    try:
+        from numba.core.registry import cpu_target
+
+        cpu_target.target_context.refresh()
+    except (ImportError, AttributeError) as exc:  # numba moved it: the warm-up's first kernel call imports them
+        log.debug("numba's CPU target not initialised early: %s", exc)
 
 
 def _read_library(path: str | None) -> Any:
