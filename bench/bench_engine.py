@@ -43,15 +43,18 @@ def bench_steps(args: argparse.Namespace) -> None:
     wins.extend(LogMel(loaded.library.rates).offline(audio))
     wins.close()
     chor = loaded.choreographer(EngineConfig(k=args.k))
-    for t in range(3):  # warm-up (JIT, first inference)
-        chor.step(wins.window(t))
-    chor.reset()
-    times = []
-    for t in range(args.steps):
-        t0 = time.perf_counter()
-        chor.step(wins.window(t))
-        times.append(time.perf_counter() - t0)
-    ms = np.array(times) * 1000
+    base = loaded.choreographer(EngineConfig(k=args.k, lambda_still=0.0))  # the same run's baseline: no stillness
+    for c in (chor, base):
+        for t in range(3):  # warm-up (JIT, first inference)
+            c.step(wins.window(t))
+        c.reset()
+    times, base_times = [], []
+    for t in range(args.steps):  # interleaved, so that a busy moment of the machine falls on both
+        for c, out in ((chor, times), (base, base_times)):
+            t0 = time.perf_counter()
+            c.step(wins.window(t))
+            out.append(time.perf_counter() - t0)
+    ms, base_ms = np.array(times) * 1000, np.array(base_times) * 1000
     emit(
         bench="engine_step",
         k=chor.k,
@@ -61,6 +64,9 @@ def bench_steps(args: argparse.Namespace) -> None:
         max_ms=round(float(ms.max()), 2),
         target_median_ms=40,
         target_p99_ms=120,
+        baseline="lambda_still=0 (no stillness term), interleaved",
+        baseline_median_ms=round(float(np.median(base_ms)), 2),
+        median_ratio=round(float(np.median(ms) / np.median(base_ms)), 3),
     )
     # DTW: the batched kernel against looping librosa over the same K candidates
     rng = np.random.default_rng(0)

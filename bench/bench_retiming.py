@@ -190,30 +190,38 @@ def main() -> int:
         line = summary(set_name, rows, per_piece, baseline.get(set_name), time.monotonic() - t0, args.quick)
         line["style"] = args.style
         if set_name == "songs":  # the songs have no real dance: real AIST++ dancers (solo, street) stand in
-            ref = real_street_jump(loaded.library)
+            ref = real_street_reference(loaded.library)
             line["real_aistpp"] = ref
             ch = line["rows"].get(WARPED, {}).get("jump_p999_m")
             if ch is not None and ref["jump_p999_m"]:
                 line["done_when"]["jump_p999_vs_real"] = {"value": round(ch / ref["jump_p999_m"], 3), "target": 1.1,
                                                          "kind": "max", "met": ch / ref["jump_p999_m"] <= 1.1}
+            fs = line["rows"].get(WARPED, {}).get("floor_spread_m")
+            if fs is not None and ref.get("floor_spread_m"):  # a reference, not a target
+                line["floor_spread_vs_real"] = round(fs / ref["floor_spread_m"], 3)
         print(json.dumps(line), flush=True)
     return 0
 
 
-def real_street_jump(lib: Any) -> dict[str, Any]:
-    """The largest per-frame joint displacement (p99.9, max) of the library's real AIST++ performances as
-    recorded (on the canonical rig, at the library's frame rate): the songs' reference, like the pairs' real
-    dances."""
+def real_street_reference(lib: Any) -> dict[str, Any]:
+    """The library's real AIST++ performances as recorded (on the canonical rig, at the library's frame rate): the
+    songs' reference, like the pairs' real dances. The largest per-frame joint displacement (p99.9 and max, over
+    every frame step pooled) and, as the rows give them (means over performances), joint speed, its CV and the
+    floor spread."""
+    from engine.evaluation.character import floor_spread, speed_stats
     from engine.evaluation.metrics import per_frame_motion
 
-    jumps = [per_frame_motion(j + r[:, None, :]) for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True)
-             if s == "aist++"]
-    if not jumps:
+    worlds = [j + r[:, None, :] for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True) if s == "aist++"]
+    if not worlds:
         return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
-    x = np.concatenate(jumps)
-    return {"performances": len(jumps), "jump_p999_m": round(float(np.percentile(x, 99.9)), 4),
-            "jump_max_m": round(float(x.max()), 4)}
-
+    x = np.concatenate([per_frame_motion(w) for w in worlds])
+    fps = lib.rates.motion_fps
+    stats = np.array([speed_stats(w, lib.skeleton.root, fps) for w in worlds])
+    spread = np.array([floor_spread(w, fps) for w in worlds])
+    return {"performances": len(worlds), "jump_p999_m": round(float(np.percentile(x, 99.9)), 4),
+            "jump_max_m": round(float(x.max()), 4), "speed_ms": round(float(np.nanmean(stats[:, 0])), 4),
+            "speed_cv": round(float(np.nanmean(stats[:, 1])), 4),
+            "floor_spread_m": round(float(np.nanmean(spread)), 4)}
 
 if __name__ == "__main__":
     sys.exit(main())

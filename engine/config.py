@@ -154,6 +154,9 @@ class EngineConfig:
     lambda_repeat: float = 1.0  # node cost per unit of the chosen performance's recent share of the nodes
     max_recent_share: float = 0.33  # a performance above this recent share is not chosen while another can be (1: off)
     repeat_tau_s: float = 20.0  # the recent share's memory (exponential), seconds
+    # stillness: a node that barely moves while the music plays costs (1 - its speed / the family's slow speed)
+    lambda_still: float = 1.0  # node cost of a node that does not move at all (0: off), as L_S and L_C weigh
+    still_quantile: float = 0.10  # the family's slow speed: this quantile of its clips' per-second speeds
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
     variant: str = "choreograph"
@@ -180,6 +183,8 @@ class EngineConfig:
             raise ConfigError("auto_head_clip, auto_head_hysteresis, genre_margin and lambda_repeat must be >= 0, "
                               "genre_tau_hops >= 1, max_per_performance and max_recent_share within (0, 1], "
                               "repeat_tau_s > 0")
+        if self.lambda_still < 0 or not 0.0 < self.still_quantile < 1.0:
+            raise ConfigError("lambda_still must be >= 0 and still_quantile within (0, 1)")
         if self.auto_k < 1 or not 0.0 < self.auto_quantile < 1.0 or self.auto_tau_hops < 1:
             raise ConfigError("auto_k must be >= 1, auto_quantile within (0, 1), auto_tau_hops >= 1")
         if not self.style.strip():

@@ -19,6 +19,7 @@ from .blend import best_yaw, bone_inertialization, inertial_offset, inertial_wei
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
+from .stillness import node_speed, slow_speeds, stillness
 from .styles import (
     AUTO,
     BALLROOM,
@@ -140,6 +141,7 @@ class Choreographer:
         self.genre_now: str | None = None  # the ballroom genre the heads chose for the last step (None: none)
         self.recent = RecentUse(len(ix.names), c.repeat_tau_s / self.rates.hop_seconds)  # variety (eq. 4's extra)
         self._energy_pct = percentile_of(ix.energy, np.sort(ix.energy))  # (C,) clip motion energy percentiles
+        self._slow = slow_speeds(ix, c.still_quantile)  # (C,) the stillness term's speed of each clip's family
         self._music_energy_ref = np.sort(ix.music_ref_energy)
         self.family: str | None = None  # the family of the last step's mask (auto: the decided one)
         self._setting(parse_style(self.cfg.style, ix.genre, ix.family))
@@ -365,6 +367,9 @@ class Choreographer:
             share = self.recent.share(self.index.clip_perf[seg.clips])
             if cfg.variant != "motion-graph":
                 cost = cost + cfg.lambda_repeat * share
+                if cfg.lambda_still > 0:
+                    v = node_speed(self.index, seg.clips, seg.pos, a, n)
+                    cost = cost + cfg.lambda_still * stillness(v, self._slow[seg.clips])
             if cfg.variant == "random":
                 assert self._rng is not None
                 cost = self._rng.random(ks.shape[0])

@@ -36,7 +36,10 @@ class ClipIndex:
     joint speed of the middle 4 s (m/s; ``clip_energy``); music_ref (R, 32) S_m of the library's music windows
     (every ``music_ref_stride``-th clip's middle 4 s), music_ref_perf (R,) their performance, music_ref_tempo
     (R,), music_ref_energy (R,) their onset energy (styles.music_energy). max_rate (C,): the fastest the warp
-    may play each clip (``clip_max_rate``). idle: the library's idle stretches.
+    may play each clip (``clip_max_rate``). idle: the library's idle stretches. frame_speed (N,) float32 the
+    mean joint speed of the step into each frame (``frame_speeds``) and second_speed (C, F // 20) float32 each
+    clip's per-second mean of it, as recorded: what the node cost's stillness term reads (derived at
+    construction, 0.1 s for the default library).
     """
 
     frames: np.ndarray
@@ -59,6 +62,8 @@ class ClipIndex:
     music_ref_energy: np.ndarray = field(default_factory=lambda: np.zeros(0))
     max_rate: np.ndarray = field(default_factory=lambda: np.zeros(0))
     idle: IdleIndex | None = None  # the idle's calm standing motion (None: the engine cannot idle)
+    frame_speed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    second_speed: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
 
     def __post_init__(self) -> None:
         n = self.n_clips
@@ -72,6 +77,12 @@ class ClipIndex:
             self.energy = clip_energy(self.frames, self.clip_first, self.clip_len, 20)
         if self.max_rate.shape[0] != n:
             self.max_rate = clip_max_rate(self.frames, self.clip_first, self.clip_len, 20, self.family)
+        if self.frame_speed.shape[0] != self.frames.shape[0]:
+            self.frame_speed = frame_speeds(self.frames, 20)
+        if self.second_speed.shape[0] != n:
+            f = self.clip_len - self.clip_len % 20
+            per = self.frame_speed[self.clip_first[:, None] + np.arange(1, f)]  # (C, f - 1): a clip's own steps
+            self.second_speed = np.concatenate([per[:, :1], per], axis=1).reshape(n, -1, 20).mean(axis=2)
 
     @staticmethod
     def from_clips(joints: np.ndarray, root: np.ndarray, **rest: Any) -> ClipIndex:
@@ -153,10 +164,12 @@ class ClipIndex:
               music_ref_stride: int = 2,
               music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
               energy: np.ndarray | None = None, beat_cum: np.ndarray | None = None,
-              max_rate: np.ndarray | None = None, idle: IdleIndex | None = None) -> ClipIndex:
+              max_rate: np.ndarray | None = None, idle: IdleIndex | None = None,
+              speeds: tuple[np.ndarray, np.ndarray] | None = None) -> ClipIndex:
         """Index every clip; ``learned`` may supply cached ``learned_features``, ``music_ref`` a cached
-        ``music_reference``, ``energy`` a cached ``clip_energy``, and ``beat_cum``, ``max_rate`` and ``idle``
-        (the default IdleConfig's) those of an index built before from the same library and models."""
+        ``music_reference``, ``energy`` a cached ``clip_energy``, and ``beat_cum``, ``max_rate``, ``idle``
+        (the default IdleConfig's) and ``speeds`` (frame_speed, second_speed) those of an index built before from
+        the same library and models."""
         models.check_library(lib.skeleton, lib.rates, "library")
         r = lib.rates
         frames, frame_root = lib.frames()
@@ -182,6 +195,10 @@ class ClipIndex:
             raise ValueError("cached beat counts do not match the library")
         if max_rate is not None and max_rate.shape != (lib.n_clips,):
             raise ValueError("cached clip rates do not match the library")
+        frame_speed, second_speed = speeds if speeds is not None else (np.zeros(0, np.float32),
+                                                                       np.zeros((0, 0), np.float32))
+        if speeds is not None and (frame_speed.shape != (frames.shape[0],) or second_speed.shape[0] != lib.n_clips):
+            raise ValueError("cached clip speeds do not match the library")
         return ClipIndex(
             frames,
             frame_root,
@@ -200,6 +217,7 @@ class ClipIndex:
             max_rate=max_rate if max_rate is not None else np.zeros(0),
             idle=idle if idle is not None else IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps,
                                                                 lib.skeleton),
+            frame_speed=frame_speed, second_speed=second_speed,
             **dict(zip(("music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy"),
                        music_ref if music_ref is not None else ClipIndex.music_reference(lib, models, music_ref_stride),
                        strict=True)),
@@ -213,6 +231,19 @@ def clip_energy(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int, 
     span = np.arange(lo, hi)
     out = [motion_energy(frames[first[i: i + step, None] + span], fps) for i in range(0, first.shape[0], step)]
     return np.concatenate(out) if out else np.zeros(0)
+
+
+def frame_speeds(frames: np.ndarray, fps: int, step: int = 16384) -> np.ndarray:
+    """(N,) float32 mean joint speed (m/s, root-relative: the body's own motion, not its travel; the mean over all J
+    joints, the root's own 0 included) of the step into every frame from the one before, frames (N, J, 3) metres;
+    frame 0 has none (0). Where two takes meet in the
+    block the step is meaningless: a clip reads only its own frames' steps (its first frame: its second's)."""
+    out = np.zeros(frames.shape[0], np.float32)
+    for i in range(1, frames.shape[0], step):
+        j = min(i + step, frames.shape[0])
+        d = frames[i:j].astype(np.float32) - frames[i - 1: j - 1].astype(np.float32)
+        out[i:j] = np.sqrt(np.square(d).sum(axis=-1)).mean(axis=-1) * fps
+    return out
 
 
 def clip_max_rate(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int,

@@ -35,7 +35,7 @@ def without_performances(index: ClipIndex, names: Iterable[str]) -> ClipIndex:
         clip_first=index.clip_first[ci], style=index.style[ci], density=index.density[ci],
         mid_beats=index.mid_beats[ci], beat_cum=index.beat_cum[ci], clip_perf=index.clip_perf[ci],
         clip_start=index.clip_start[ci], genre=[index.genre[c] for c in ci], family=[index.family[c] for c in ci],
-        tempo=index.tempo[ci], energy=index.energy[ci],
+        tempo=index.tempo[ci], energy=index.energy[ci], second_speed=index.second_speed[ci],
         music_ref=index.music_ref[rk], music_ref_perf=index.music_ref_perf[rk],
         music_ref_tempo=index.music_ref_tempo[rk], music_ref_energy=index.music_ref_energy[rk],
     )

@@ -93,8 +93,9 @@ def blocks(ix: ClipIndex) -> tuple[np.ndarray, np.ndarray]:
     return ix.frames[i], ix.frame_root[i]
 
 
-PAPER = {"lambda_repeat": 0.0, "max_recent_share": 1.0, "max_per_performance": 1.0}
-"""The variety terms off (engine.choreography.variety): the paper's eq. (1) and eq. (4) exactly."""
+PAPER = {"lambda_repeat": 0.0, "max_recent_share": 1.0, "max_per_performance": 1.0, "lambda_still": 0.0}
+"""The variety terms (engine.choreography.variety) and the stillness term (engine.choreography.stillness) off: the
+paper's eq. (1) and eq. (4) exactly."""
 
 
 def engine(ix: ClipIndex, **cfg: object) -> Choreographer:

@@ -1,0 +1,94 @@
+"""Side-by-side stick-figure frames of one song danced under two or more engine settings, for looking at a change.
+
+    .venv/bin/python bench/preview_compare.py SONG --from 26 --to 38 -o docs/previews/NAME.png \\
+        --row "before: no stillness term" lambda_still=0 --row "after: the default"
+
+Each --row is a label and EngineConfig overrides (key=value; numbers and words as the dataclass types them); the
+song is danced in forced dance mode (auto style, K 512, the models' held-out performances out of the auto
+reference, as bench_retiming) once per row over its first --to + 2 s. One row of frames per setting, a frame
+every 0.5 s from --from to --to, and under each second its mean root-relative joint speed (red below 0.3 m/s:
+standing). Prints the share of still seconds per row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
+
+sys.path.insert(0, str(REPO))
+
+from engine.config import EngineConfig  # noqa: E402
+from engine.evaluation.character import root_relative_speed  # noqa: E402
+from stream.cli.dance import choreograph_audio  # noqa: E402
+from stream.cli.evaluate import load_music, model_split  # noqa: E402
+from stream.storage.loader import load_all  # noqa: E402
+from stream.storage.preview import render_frames  # noqa: E402
+
+log = logger("preview_compare")
+STILL_MS = 0.3
+
+
+def overrides(pairs: list[str]) -> dict[str, object]:
+    """key=value strings as EngineConfig field values (typed like the defaults)."""
+    fields = {f.name: f for f in dataclasses.fields(EngineConfig)}
+    out: dict[str, object] = {}
+    for p in pairs:
+        key, _, value = p.partition("=")
+        if key not in fields:
+            raise SystemExit(f"preview_compare: EngineConfig has no field {key!r}")
+        default = getattr(EngineConfig(), key)
+        out[key] = type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true", "yes")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("song", type=Path)
+    ap.add_argument("--from", dest="t0", type=float, default=20.0, help="first second shown (default 20)")
+    ap.add_argument("--to", dest="t1", type=float, default=32.0, help="last second shown (default 32)")
+    ap.add_argument("--row", nargs="+", action="append", required=True, metavar=("LABEL", "KEY=VALUE"),
+                    help="a row: its label, then EngineConfig overrides")
+    ap.add_argument("-o", "--output", type=Path, required=True, help="the .png to write")
+    args = ap.parse_args(argv)
+    from PIL import Image, ImageDraw, ImageFont
+
+    loaded = load_all()
+    sk = loaded.library.skeleton
+    split = model_split(loaded)
+    name, audio, beats = load_music([args.song], loaded, args.t1 + 2.0)[0]
+    size, rows = 200, []
+    for label, *pairs in args.row:
+        cfg = EngineConfig(style="auto", style_ref_exclude=tuple(split.held_out), mode="dance", **overrides(pairs))
+        log(f"dancing {name} with {label!r}")
+        res = choreograph_audio(loaded, audio, cfg, name, progress=False)
+        frames = list(render_frames(res, sk, beats, size=size, fps=2))[int(args.t0 * 2): int(args.t1 * 2)]
+        v = root_relative_speed(res.world.astype(np.float64), sk.root, res.fps)
+        per = v[: len(v) // res.fps * res.fps].reshape(-1, res.fps).mean(axis=1)[int(args.t0): int(args.t1)]
+        rows.append((label, frames, per))
+        print(f"{label}: still seconds (< {STILL_MS} m/s) {float((per < STILL_MS).mean()):.3f}, "
+              f"mean speed {float(per.mean()):.2f} m/s", flush=True)
+    cols = max(len(f) for _, f, _ in rows)
+    sheet = Image.new("RGB", (size * cols, (size + 40) * len(rows)), "white")
+    d, font = ImageDraw.Draw(sheet), ImageFont.load_default()
+    for r, (label, frames, per) in enumerate(rows):
+        y0 = r * (size + 40)
+        d.text((5, y0 + 3), f"{label}  ({args.song.stem[:48]}, {args.t0:g}-{args.t1:g} s, a frame every 0.5 s; "
+               "the second's mean joint speed under it)", fill="black", font=font)
+        for i, f in enumerate(frames):
+            sheet.paste(f.convert("RGB"), (i * size, y0 + 16))
+            if i % 2 == 0 and i // 2 < len(per):
+                s = float(per[i // 2])
+                d.text((i * size + 5, y0 + 22 + size), f"{args.t0 + i / 2:.0f} s: {s:.2f} m/s"
+                       + ("  still" if s < STILL_MS else ""), fill="red" if s < STILL_MS else "black", font=font)
+    sheet.convert("P", palette=Image.Palette.ADAPTIVE, colors=32).save(args.output, optimize=True)
+    log(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
