@@ -368,8 +368,8 @@ class Choreographer:
             if cfg.variant != "motion-graph":
                 cost = cost + cfg.lambda_repeat * share
                 if cfg.lambda_still > 0:
-                    v = node_speed(self.index, seg.clips, seg.pos, a, n)
-                    cost = cost + cfg.lambda_still * stillness(v, self._slow[seg.clips])
+                    speed = node_speed(self.index, seg.clips, seg.pos, a, n)
+                    cost = cost + cfg.lambda_still * stillness(speed, self._slow[seg.clips])
             if cfg.variant == "random":
                 assert self._rng is not None
                 cost = self._rng.random(ks.shape[0])
