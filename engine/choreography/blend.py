@@ -32,6 +32,16 @@ def inertial_weights(n: int, b: int) -> tuple[np.ndarray, np.ndarray]:
     return h0, h1
 
 
+def floor_lift(low: np.ndarray, src_low: np.ndarray, prev_low: float, h0: np.ndarray) -> np.ndarray:
+    """(n,) metres to raise a switch's frames by, so that the blend puts no joint further below the floor (y = 0)
+    than the motions it joins go: low (n,) the lowest joint's height of the blended frames; src_low (n,) the new
+    source motion's, capped at 0 (above the floor it may blend down to it); prev_low the old motion's last. The
+    allowed depth starts at the lower of the two motions' and follows the switch's decay h0 (n,) to the
+    source's, so the lift is 0 where the blend stays above it and never jumps at the switch."""
+    allowed = src_low + h0 * np.minimum(prev_low - src_low, 0.0)
+    return np.maximum(allowed - low, 0.0)
+
+
 def inertial_offset(off: np.ndarray, rate: np.ndarray, h0: np.ndarray, h1: np.ndarray) -> np.ndarray:
     """(n, ...) offsets from a switch's offset ``off`` (...) and its rate ``rate`` (... per frame).
 

@@ -15,7 +15,15 @@ from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
 from ..music.style_features import cue_bpm, style_features
-from .blend import best_yaw, bone_inertialization, inertial_offset, inertial_weights, topological, yaw_matrix
+from .blend import (
+    best_yaw,
+    bone_inertialization,
+    floor_lift,
+    inertial_offset,
+    inertial_weights,
+    topological,
+    yaw_matrix,
+)
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
@@ -89,6 +97,7 @@ class _Chosen:
     last_height: float  # root height of the last frame (metres)
     local_vel: np.ndarray  # (J, 3) last output step of the root-relative joints (metres per frame)
     height_vel: float  # last output step of the root height (metres per frame)
+    last_low: float = 0.0  # height of the lowest joint in the last frame (metres; the floor is y = 0)
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -475,6 +484,7 @@ class Choreographer:
         vel = vel @ rot.T
         height = src_root[:, 1].copy()
         if prev is not None and not cont:
+            src_low = np.minimum(height + local[:, :, 1].min(axis=1), 0.0)  # how far below the floor the source goes
             # inertialization: the new motion turned, bone by bone, to start where the old motion would go next
             # (its last frame plus its last step), the turn decaying to none, with its rate, over inertia_s
             # (engine.choreography.blend: no bone stretches, so the rig's pose is the blended one)
@@ -483,6 +493,7 @@ class Choreographer:
             height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
                                               np.array(prev.height_vel - (height[1] - height[0])), h0, h1)
             vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])
+            height = height + floor_lift(height + local[:, :, 1].min(axis=1), src_low, prev.last_low, h0)
         root = np.empty((n, 3))
         pos = self._root_pos.copy()
         keep = self._leak if leak is None else leak
@@ -493,5 +504,6 @@ class Choreographer:
         self._root_pos = pos
         last = int(beats[-1]) if beats.size else -n
         self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]),
-                             local[-1] - local[-2], float(height[-1] - height[-2]))
+                             local[-1] - local[-2], float(height[-1] - height[-2]),
+                             float(height[-1] + local[-1, :, 1].min()))
         return local, root, last

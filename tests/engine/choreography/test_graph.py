@@ -577,3 +577,39 @@ def test_variety_keeps_one_performance_from_taking_the_dance() -> None:
     assert counts["varied"].max() <= 0.5 and (counts["varied"] > 0).sum() >= 2
     share = varied.recent.share(ix.clip_perf)
     assert share.max() > 0 and np.allclose(varied.recent.share(np.array([0, 1, 2])).sum(), share[:3].sum())
+
+
+def test_floor_lift_allows_the_lower_motion_at_the_switch_and_the_source_after() -> None:
+    """floor_lift: the allowed depth decays with h0 from the lower of the two motions to the source's (capped at
+    the floor); frames above it are not moved."""
+    from engine.choreography.blend import floor_lift, inertial_weights
+
+    h0, _ = inertial_weights(20, 6)
+    src = np.full(20, -0.02)  # the new motion's toe 2 cm into the floor, as recorded
+    low = np.full(20, -0.08)  # the blend takes it to 8 cm
+    lift = floor_lift(low, src, -0.05, h0)  # the old motion's last frame stood 5 cm in
+    assert lift[0] == pytest.approx(0.03)  # at the switch: down to the old motion's -0.05
+    np.testing.assert_allclose(lift[6:], 0.06)  # once the switch has decayed: down to the source's -0.02
+    assert np.all(np.diff(lift) >= -1e-12)  # no jump, no step back
+    np.testing.assert_array_equal(floor_lift(np.zeros(20), src, -0.05, h0), np.zeros(20))  # above it: unmoved
+
+
+def test_a_switch_takes_no_joint_further_below_the_floor_than_its_motions(tiny_index, random_models,
+                                                                           clicks30) -> None:
+    """Every frame of a dance: the lowest joint is no lower than the floor, the source motion's lowest joint there
+    and the previous node's last frame allow (a continuing node plays its source as recorded)."""
+    from engine.models.warper import sample_frames
+
+    cfg = EngineConfig(k=16, lambda_s=0.2, **PAPER)  # type: ignore[arg-type]
+    res = dance_array(Choreographer(tiny_index, random_models, cfg), clicks30)
+    nodes, prev_low = 0, None
+    for nd in res.nodes:
+        src = sample_frames(tiny_index.clip_joints(nd.clip).astype(np.float64), nd.source_pos)
+        src_root = sample_frames(tiny_index.clip_root(nd.clip).astype(np.float64), nd.source_pos)
+        src_low = np.minimum(src_root[:, 1] + src[:, :, 1].min(axis=1), 0.0)
+        low = nd.world[:, :, 1].min(axis=1)
+        floor = src_low if prev_low is None else np.minimum(src_low, prev_low)
+        assert np.all(low >= floor - 1e-4), (nd.t, float((floor - low).max()))
+        nodes += prev_low is not None
+        prev_low = float(low[-1])
+    assert nodes > 10
