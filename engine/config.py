@@ -156,7 +156,10 @@ class EngineConfig:
     repeat_tau_s: float = 20.0  # the recent share's memory (exponential), seconds
     # stillness: a node that barely moves while the music plays costs (1 - its speed / the family's slow speed)
     lambda_still: float = 1.0  # node cost of a node that does not move at all (0: off), as L_S and L_C weigh
-    still_quantile: float = 0.10  # the family's slow speed: this quantile of its clips' per-second speeds
+    # the family's slow speed: this quantile of its clips' per-second speeds (bench/calibrate_stillness.py: on
+    # 17 Dance with Melody songs nobody reports on, own performances out, 0.05 stands still as often as the real
+    # dances, 9.6 % of seconds; 0.1: 8.2 %, off: 15.3 %)
+    still_quantile: float = 0.05
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
     variant: str = "choreograph"

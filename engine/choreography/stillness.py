@@ -10,7 +10,8 @@ from .clipindex import ClipIndex
 def slow_speeds(index: ClipIndex, quantile: float) -> np.ndarray:
     """(C,) float32 per clip: the ``quantile`` of its family's per-second speeds as recorded (ClipIndex.second_speed
     over every clip of the family; clips without a family share one reference). Real dancers of the family move
-    slower than this ``quantile`` of the time (10 %: 0.30 m/s ballroom, 0.45 m/s street in the default library)."""
+    slower than this ``quantile`` of the time (5 %, the default: 0.20 m/s ballroom, 0.32 m/s street in the default
+    library; 10 %: 0.30 and 0.45)."""
     fam = np.array([f or "" for f in index.family])
     out = np.zeros(index.n_clips, np.float32)
     if index.n_clips == 0 or index.second_speed.size == 0:
