@@ -23,6 +23,7 @@ from .blend import (
     inertial_weights,
     topological,
     yaw_matrix,
+    yaw_rotate,
 )
 from .clipindex import ClipIndex
 from .dtw import warp_batch
@@ -360,8 +361,7 @@ class Choreographer:
                 yaw = best_yaw(first, prev.last_local)
                 if cont:
                     yaw[prev.k] = prev.yaw
-                rot = yaw_matrix(yaw)
-                moved = np.einsum("kij,kpj->kpi", rot, first)
+                moved = yaw_rotate(first, yaw)
                 l_t = np.linalg.norm((moved - prev.last_local).reshape(ks.shape[0], -1), axis=1)
             if cfg.variant == "motion-graph":
                 cost = cfg.lambda_t * l_t
@@ -462,8 +462,7 @@ class Choreographer:
         ix = self.idle.index
         first = np.stack([ix.joints[ix.spans[e.span, 0] if e.psi == 0.0 else ix.spans[e.span, 1] - 1]
                           for e in entries]).astype(np.float64)
-        rot = yaw_matrix(best_yaw(first, prev.last_local))
-        moved = np.einsum("kij,kpj->kpi", rot, first)
+        moved = yaw_rotate(first, best_yaw(first, prev.last_local))
         cost = np.linalg.norm((moved - prev.last_local).reshape(len(entries), -1), axis=1)
         return entries[int(np.argmin(cost))]
 

@@ -17,24 +17,29 @@ _ERF_Q = (2.36012909523441209e01, 2.44024637934444173e02, 1.28261652607737228e03
 
 
 def erf(x: np.ndarray) -> np.ndarray:
-    """erf in float64 (absolute error below 1.2e-7; no scipy.special): any shape -> the same shape."""
+    """erf in float64 (absolute error below 1.2e-7; no scipy.special): any shape -> the same shape. Each branch is
+    computed only where it applies (the same numbers as computing both everywhere and choosing, bit for bit)."""
     x = np.asarray(x, np.float64)
     a = np.abs(x)
+    out = np.empty_like(a)
+    near = a < 0.5
     # |x| >= 0.5: erfc by Numerical Recipes' Chebyshev fit
-    t = 1.0 / (1.0 + 0.5 * a)
-    poly = np.full_like(a, _ERFC_C[-1])
+    af = a[~near]
+    t = 1.0 / (1.0 + 0.5 * af)
+    poly = np.full_like(af, _ERFC_C[-1])
     for c in _ERFC_C[-2::-1]:
         poly = poly * t + c
-    big = 1.0 - t * np.exp(-a * a + poly)
+    out[~near] = 1.0 - t * np.exp(-af * af + poly)
     # |x| < 0.5: Cody's rational function (near machine precision)
-    z = x * x
+    an = a[near]
+    z = an * an
     num = _ERF_P[4] * z
     den = z.copy()
     for i in range(3):
         num = (num + _ERF_P[i]) * z
         den = (den + _ERF_Q[i]) * z
-    small = a * (num + _ERF_P[3]) / (den + _ERF_Q[3])
-    return np.sign(x) * np.where(a < 0.5, small, big)
+    out[near] = an * (num + _ERF_P[3]) / (den + _ERF_Q[3])
+    return np.sign(x) * out
 
 
 def gelu(x: np.ndarray) -> np.ndarray:
