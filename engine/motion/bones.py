@@ -67,6 +67,19 @@ its twist instead of spinning; from 30 degrees on the plane alone sets the twist
 _SIDES = ("left", "right")
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of (..., 3) vectors (broadcast), written out: the same numbers bit for bit, without np.cross's
+    axis handling, which is most of its time on the solver's small arrays."""
+    a, b = np.asarray(a), np.asarray(b)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, 1e-12)
@@ -111,7 +124,7 @@ def _frame(a: np.ndarray, s: np.ndarray) -> np.ndarray:
     alt = np.where(np.abs(e1[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
     alt = alt - np.sum(alt * e1, axis=-1, keepdims=True) * e1
     e2 = _unit(np.where(n > 1e-9, s2, alt))
-    e3 = np.cross(e1, e2)
+    e3 = cross3(e1, e2)
     return np.stack([e1, e2, e3], axis=-1)
 
 
@@ -141,10 +154,10 @@ def _rest_direction(bone: str) -> np.ndarray:
 
 def _swing_vector(a: np.ndarray, b: np.ndarray, h: np.ndarray) -> np.ndarray:
     """h rotated by the minimal rotation taking unit a onto unit b (rows); opposite a, b leave h as it is."""
-    v = np.cross(a, b)
+    v = cross3(a, b)
     c = np.sum(a * b, axis=-1, keepdims=True)
     k = np.where(c > -1.0 + 1e-6, 1.0 / np.maximum(1.0 + c, 1e-6), 0.0)
-    return h * c + np.cross(v, h) + v * np.sum(v * h, axis=-1, keepdims=True) * k
+    return h * c + cross3(v, h) + v * np.sum(v * h, axis=-1, keepdims=True) * k
 
 
 def _hinge(n: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -178,8 +191,8 @@ def _vectors(bone: str, p: dict[str, np.ndarray], parent_w: np.ndarray) -> tuple
         u1, u2 = _unit(j("elbow") - j("shoulder")), _unit(j("wrist") - j("elbow"))
         if bone.endswith("UpperArm"):  # the shoulder's hinge, swung (no twist) onto the upper arm
             carried = _swing_vector(parent_w @ _rest_direction(bone), u1, carried)
-            return j("elbow") - j("shoulder"), _hinge(np.cross(u1, u2), carried)
-        return j("wrist") - j("elbow"), _hinge(np.cross(u1, u2), carried)
+            return j("elbow") - j("shoulder"), _hinge(cross3(u1, u2), carried)
+        return j("wrist") - j("elbow"), _hinge(cross3(u1, u2), carried)
     if bone.endswith("Hand"):
         return j("hand") - j("wrist"), carried
     if bone.endswith("UpperLeg") or bone.endswith("LowerLeg"):
@@ -187,7 +200,7 @@ def _vectors(bone: str, p: dict[str, np.ndarray], parent_w: np.ndarray) -> tuple
         if bone.endswith("UpperLeg"):
             carried = _swing_vector(parent_w @ _rest_direction(bone), u1, carried)
         toe_dir = _unit(j("toe") - j("heel"))
-        hinge = _hinge(np.cross(u1, u2), np.cross(toe_dir, u1) + carried)
+        hinge = _hinge(cross3(u1, u2), cross3(toe_dir, u1) + carried)
         return (j("knee") - j("hip") if bone.endswith("UpperLeg") else j("ankle") - j("knee")), hinge
     if bone.endswith("Foot"):
         return j("toe") - j("ankle"), j("ankle") - j("heel")
@@ -238,7 +251,7 @@ def _body_frames(p: dict[str, np.ndarray]) -> np.ndarray:
     """(T, 3, 3) upright body frames, columns x (the horizontal hip line), y (world up), z = x cross y (forward)."""
     x = _unit((p["left_hip"] - p["right_hip"]) * np.array([1.0, 0.0, 1.0]))
     y = np.broadcast_to(np.array([0.0, 1.0, 0.0]), x.shape)
-    return np.stack([x, y, np.cross(x, y)], axis=-1)
+    return np.stack([x, y, cross3(x, y)], axis=-1)
 
 
 def build_rig(skeleton: Skeleton, world: np.ndarray) -> Rig:

@@ -166,3 +166,16 @@ def test_other_skeletons_are_refused_and_helpers_behave():
     mid = nlerp(q0, -q1, 0.5)  # the other hemisphere is taken care of
     assert np.allclose(Rotation.from_quat(mid).as_euler("xyz", degrees=True), [20, 0, 0], atol=1e-4)
     assert np.allclose(quat_matrix(q1), Rotation.from_quat(q1).as_matrix())
+
+
+def test_cross3_is_np_cross_bit_for_bit() -> None:
+    """The solver's written-out cross product: np.cross's numbers, broadcasting as it does."""
+    from engine.motion.bones import cross3
+
+    rng = np.random.default_rng(11)
+    a, b = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))
+    np.testing.assert_array_equal(cross3(a, b[0]), np.cross(a, b[0]))  # (T, 3) x (3,)
+    f32 = a.astype(np.float32)
+    assert cross3(f32, f32[::-1]).dtype == np.float32
+    np.testing.assert_array_equal(cross3(f32, f32[::-1]), np.cross(f32, f32[::-1]))
