@@ -223,5 +223,6 @@ def real_street_reference(lib: Any) -> dict[str, Any]:
             "speed_cv": round(float(np.nanmean(stats[:, 1])), 4),
             "floor_spread_m": round(float(np.nanmean(spread)), 4)}
 
+
 if __name__ == "__main__":
     sys.exit(main())

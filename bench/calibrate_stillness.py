@@ -25,20 +25,13 @@ sys.path.insert(0, str(REPO))
 
 from engine.choreography.holdout import without_performances  # noqa: E402
 from engine.config import EngineConfig  # noqa: E402
-from engine.evaluation.character import root_relative_speed  # noqa: E402
+from engine.evaluation.character import per_second_speed  # noqa: E402
 from stream.cli.evaluate import dance_pieces, load_pairs, model_split  # noqa: E402
 from stream.storage.loader import load_all  # noqa: E402
 
 log = logger("calibrate_stillness")
 DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
 STILL_MS = 0.3
-
-
-def per_second(world: np.ndarray, root: int, fps: int) -> np.ndarray:
-    """(S,) mean root-relative joint speed (m/s) of each whole second of a dance (T, J, 3)."""
-    v = root_relative_speed(np.asarray(world, np.float64), root, fps)
-    n = v.shape[0] // fps
-    return v[: n * fps].reshape(n, fps).mean(axis=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,10 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     for i, name in enumerate(names):
         music, real = load_pairs(DWM, loaded, [name], args.seconds)
         run = dataclasses.replace(loaded, index=without_performances(loaded.index, [name]))
-        speeds["real"].append(per_second(real[0].world, root, fps))
+        speeds["real"].append(per_second_speed(real[0].world, root, fps))
         for label, over in settings:
             cfg = EngineConfig(k=args.k, style="auto", style_ref_exclude=tuple(split.held_out), mode="dance", **over)
-            speeds[label].append(per_second(dance_pieces(run, music, cfg)[0].world, root, fps))
+            speeds[label].append(per_second_speed(dance_pieces(run, music, cfg)[0].world, root, fps))
         log(f"{i + 1}/{len(names)} {name}: still share real {float((speeds['real'][-1] < STILL_MS).mean()):.2f}, "
             + ", ".join(f"{lb} {float((speeds[lb][-1] < STILL_MS).mean()):.2f}" for lb, _ in settings))
     pooled = {k: np.concatenate(v) for k, v in speeds.items()}

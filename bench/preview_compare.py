@@ -17,13 +17,12 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import numpy as np
 from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
 
 sys.path.insert(0, str(REPO))
 
 from engine.config import EngineConfig  # noqa: E402
-from engine.evaluation.character import root_relative_speed  # noqa: E402
+from engine.evaluation.character import per_second_speed  # noqa: E402
 from stream.cli.dance import choreograph_audio  # noqa: E402
 from stream.cli.evaluate import load_music, model_split  # noqa: E402
 from stream.storage.loader import load_all  # noqa: E402
@@ -67,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"dancing {name} with {label!r}")
         res = choreograph_audio(loaded, audio, cfg, name, progress=False)
         frames = list(render_frames(res, sk, beats, size=size, fps=2))[int(args.t0 * 2): int(args.t1 * 2)]
-        v = root_relative_speed(res.world.astype(np.float64), sk.root, res.fps)
-        per = v[: len(v) // res.fps * res.fps].reshape(-1, res.fps).mean(axis=1)[int(args.t0): int(args.t1)]
+        per = per_second_speed(res.world, sk.root, res.fps)[int(args.t0): int(args.t1)]
         rows.append((label, frames, per))
         print(f"{label}: still seconds (< {STILL_MS} m/s) {float((per < STILL_MS).mean()):.3f}, "
               f"mean speed {float(per.mean()):.2f} m/s", flush=True)

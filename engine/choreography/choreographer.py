@@ -28,6 +28,7 @@ from .blend import (
 from .clipindex import ClipIndex
 from .dtw import warp_batch
 from .idle import DEFAULT_IDLE, IdleConfig, IdlePlay, IdlePlayer
+from .nodes import DANCE, HELD, IDLE, Node, Segment
 from .stillness import node_speed, slow_speeds, stillness
 from .styles import (
     AUTO,
@@ -47,39 +48,7 @@ from .variety import RecentUse, select_top_k
 
 __all__ = ["DANCE", "HELD", "IDLE", "VARIANTS", "Choreographer", "EngineConfig", "Node", "Segment", "tempo_target"]
 
-DANCE = "dance"
-IDLE = "idle"
-HELD = "held"  # a second the engine failed on: the last pose held (engine.choreography.live)
-
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class Segment:
-    """K warped 4-s candidates inserted at second ``t``: clip ids and source positions per frame."""
-
-    t: int
-    clips: np.ndarray  # (K,) clip index
-    pos: np.ndarray  # (K, 80) fractional source frame for each warped frame
-    style: np.ndarray  # (K, 32)
-
-
-@dataclass
-class Node:
-    """The blended output for one second: 20 frames of world positions and what was chosen."""
-
-    t: int
-    world: np.ndarray  # (20, J, 3) metres, y up
-    local: np.ndarray  # (20, J, 3) root-relative, after alignment and blending
-    root: np.ndarray  # (20, 3) metres
-    beats: np.ndarray  # (b,) motion-beat frames within the node (from the warped source beats)
-    clip: int
-    segment_t: int
-    node_index: int  # which of the segment's four nodes (0..3)
-    cost: float
-    candidates: int
-    source_pos: np.ndarray  # (20,) fractional frame of the clip played at each output frame (the time map)
-    mode: str = DANCE  # DANCE: a node of the Dynamic Graph; IDLE: calm standing motion; HELD: a held pose (clip -1)
 
 
 @dataclass
@@ -98,7 +67,6 @@ class _Chosen:
     last_height: float  # root height of the last frame (metres)
     local_vel: np.ndarray  # (J, 3) last output step of the root-relative joints (metres per frame)
     height_vel: float  # last output step of the root height (metres per frame)
-    last_low: float = 0.0  # height of the lowest joint in the last frame (metres; the floor is y = 0)
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -492,7 +460,8 @@ class Choreographer:
             height = height + inertial_offset(np.array(prev.last_height + prev.height_vel - height[0]),
                                               np.array(prev.height_vel - (height[1] - height[0])), h0, h1)
             vel[:, [0, 2]] += h0[:, None] * (prev.root_vel[[0, 2]] - vel[0, [0, 2]])
-            height = height + floor_lift(height + local[:, :, 1].min(axis=1), src_low, prev.last_low, h0)
+            prev_low = prev.last_height + float(prev.last_local[:, 1].min())  # the old motion's lowest joint
+            height = height + floor_lift(height + local[:, :, 1].min(axis=1), src_low, prev_low, h0)
         root = np.empty((n, 3))
         pos = self._root_pos.copy()
         keep = self._leak if leak is None else leak
@@ -503,6 +472,5 @@ class Choreographer:
         self._root_pos = pos
         last = int(beats[-1]) if beats.size else -n
         self._prev = _Chosen(seg, k, a, yaw, local[-1].copy(), last, vel[-1].copy(), float(height[-1]),
-                             local[-1] - local[-2], float(height[-1] - height[-2]),
-                             float(height[-1] + local[-1, :, 1].min()))
+                             local[-1] - local[-2], float(height[-1] - height[-2]))
         return local, root, last

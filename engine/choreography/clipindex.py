@@ -236,8 +236,8 @@ def clip_energy(frames: np.ndarray, first: np.ndarray, clip_len: int, fps: int, 
 def frame_speeds(frames: np.ndarray, fps: int, step: int = 16384) -> np.ndarray:
     """(N,) float32 mean joint speed (m/s, root-relative: the body's own motion, not its travel; the mean over all J
     joints, the root's own 0 included) of the step into every frame from the one before, frames (N, J, 3) metres;
-    frame 0 has none (0). Where two takes meet in the
-    block the step is meaningless: a clip reads only its own frames' steps (its first frame: its second's)."""
+    frame 0 has none (0). Where two takes meet in the block the step is meaningless: a clip reads only its own
+    frames' steps (its first frame: its second's)."""
     out = np.zeros(frames.shape[0], np.float32)
     for i in range(1, frames.shape[0], step):
         j = min(i + step, frames.shape[0])

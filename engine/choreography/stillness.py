@@ -35,7 +35,7 @@ def node_speed(index: ClipIndex, clips: np.ndarray, pos: np.ndarray, a: int, fps
 
 def stillness(speed: np.ndarray, slow: np.ndarray) -> np.ndarray:
     """(n,) in [0, 1]: 1 - speed / slow where a node moves slower than its family's slow speed, else 0; speed (n,)
-    m/s (Choreographer._node_speed), slow (n,) m/s (``slow_speeds``; 0: no term)."""
+    m/s (``node_speed``), slow (n,) m/s (``slow_speeds``; 0: no term)."""
     s = np.asarray(slow, np.float64)
     ratio = np.divide(np.asarray(speed, np.float64), s, out=np.ones_like(s), where=s > 0)
     return np.clip(1.0 - ratio, 0.0, 1.0)

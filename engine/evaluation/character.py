@@ -82,6 +82,14 @@ def root_relative_speed(world: np.ndarray, root: int, fps: float) -> np.ndarray:
     return np.linalg.norm(np.diff(rel, axis=0), axis=2).mean(axis=1) * fps
 
 
+def per_second_speed(world: np.ndarray, root: int, fps: int) -> np.ndarray:
+    """(S,) m/s: :func:`root_relative_speed` averaged over each whole second of a dance (T, J, 3) (the tail shorter
+    than a second dropped); below 0.3 m/s the dancer is standing."""
+    v = root_relative_speed(world, root, fps)
+    n = v.shape[0] // fps
+    return v[: n * fps].reshape(n, fps).mean(axis=1)
+
+
 def speed_stats(world: np.ndarray, root: int, fps: float) -> tuple[float, float]:
     """(mean, coefficient of variation = std / mean) of :func:`root_relative_speed` over frames.
 

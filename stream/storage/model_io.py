@@ -123,8 +123,6 @@ def load_listener(model_dir: str | Path | None = None) -> ListenerModel:
     return ListenerModel.from_checkpoint(load_serving(p, load_checkpoint, dict), str(p))
 
 
-
-
 def save_listener(model: ListenerModel, path: str | Path) -> Path:
     """The listener checkpoint and its inference export."""
     return _save_with_export(model.to_checkpoint(), path)

@@ -17,6 +17,7 @@ from engine.evaluation.character import (
     foot_joints,
     foot_skating,
     jump_stats,
+    per_second_speed,
     pool_beat_rms,
     rate_shares,
     root_relative_speed,
@@ -292,3 +293,16 @@ def test_piece_and_row_metrics() -> None:
     assert row["jump_max_m"] == pytest.approx(0.04)
     no_feet = piece_character(slow, root)
     assert math.isnan(no_feet["skate_ms"]) and no_feet["contacts"] == 0
+
+
+def test_per_second_speed_averages_whole_seconds() -> None:
+    """A hand that moves in the first second and stands in the second: one speed per whole second, the tail
+    shorter than a second dropped."""
+    t = 2 * FPS + 5
+    w = np.zeros((t, 2, 3))
+    w[: FPS + 1, 1, 0] = np.arange(FPS + 1) * 0.5 / FPS  # 0.5 m/s for the first second's steps
+    w[FPS + 1:, 1, 0] = w[FPS, 1, 0]
+    got = per_second_speed(w, 0, FPS)
+    assert got.shape == (2,)
+    np.testing.assert_allclose(got, [0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(got, root_relative_speed(w, 0, FPS)[: 2 * FPS].reshape(2, FPS).mean(axis=1))
