@@ -2,6 +2,8 @@
 
     .venv/bin/python bench/preview_compare.py SONG --from 26 --to 38 -o docs/previews/NAME.png \\
         --row "before: no stillness term" lambda_still=0 --row "after: the default"
+    .venv/bin/python bench/preview_compare.py ../shared/data/dance-with-melody/DANCE_W_8/audio.ogg \\
+        --leave-out DANCE_W_8 -o x.png --row warped --row unwarped variant=no-retempo
 
 Each --row is a label and EngineConfig overrides (key=value; numbers and words as the dataclass types them); the
 song is danced in forced dance mode (auto style, K 512, the models' held-out performances out of the auto
@@ -21,6 +23,7 @@ from common import REPO, logger  # bench/common.py (bench/ is the script's folde
 
 sys.path.insert(0, str(REPO))
 
+from engine.choreography.holdout import without_performances  # noqa: E402
 from engine.config import EngineConfig  # noqa: E402
 from engine.evaluation.character import per_second_speed  # noqa: E402
 from stream.cli.dance import choreograph_audio  # noqa: E402
@@ -52,11 +55,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--to", dest="t1", type=float, default=32.0, help="last second shown (default 32)")
     ap.add_argument("--row", nargs="+", action="append", required=True, metavar=("LABEL", "KEY=VALUE"),
                     help="a row: its label, then EngineConfig overrides")
+    ap.add_argument("--leave-out", nargs="+", default=[], metavar="PERFORMANCE",
+                    help="performances out of the clip index (a Dance with Melody song's own: DANCE_W_8)")
     ap.add_argument("-o", "--output", type=Path, required=True, help="the .png to write")
     args = ap.parse_args(argv)
     from PIL import Image, ImageDraw, ImageFont
 
     loaded = load_all()
+    if args.leave_out:
+        loaded = dataclasses.replace(loaded, index=without_performances(loaded.index, args.leave_out))
     sk = loaded.library.skeleton
     split = model_split(loaded)
     name, audio, beats = load_music([args.song], loaded, args.t1 + 2.0)[0]
