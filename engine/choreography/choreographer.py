@@ -374,7 +374,9 @@ class Choreographer:
         c = int(seg.clips[k])
         self.recent.add(int(self.index.clip_perf[c]))
         src_root = sample_frames(self.index.clip_root(c), p)
-        # the step into the node's first frame follows the warp: from the segment's previous frame
+        src_root[:, 1] += sample_frames(self.index.clip_lift(c), p)  # every moment's lowest point on one floor
+        # the step into the node's first frame follows the warp: from the segment's previous frame (its height
+        # is not used: only the root's horizontal steps)
         prev_p = seg.pos[k, a * n - 1] if a > 0 else p[0] - (p[1] - p[0])
         before = sample_frames(self.index.clip_root(c), np.array([max(prev_p, 0.0)]))[0]
         cont = prev is not None and prev.seg is seg and prev.a == a - 1 and prev.k == k

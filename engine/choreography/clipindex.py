@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from ..models.numpy_infer import MusicInference
+from ..motion.ground import frame_lifts
 from .idle import IdleIndex
 from .library import Library
 from .styles import family_of, motion_energy, music_energy
@@ -39,7 +40,9 @@ class ClipIndex:
     may play each clip (``clip_max_rate``). idle: the library's idle stretches. frame_speed (N,) float32 the
     mean joint speed of the step into each frame (``frame_speeds``) and second_speed (C, F // 20) float32 each
     clip's per-second mean of it, as recorded: what the node cost's stillness term reads (derived at
-    construction, 0.1 s for the default library).
+    construction, 0.1 s for the default library). frame_lift (N,) float32 metres added to every frame's root
+    height when it is danced (engine.motion.ground: each moment's lowest point on one floor, y = 0; derived at
+    construction when not given).
     """
 
     frames: np.ndarray
@@ -64,6 +67,7 @@ class ClipIndex:
     idle: IdleIndex | None = None  # the idle's calm standing motion (None: the engine cannot idle)
     frame_speed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     second_speed: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    frame_lift: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def __post_init__(self) -> None:
         n = self.n_clips
@@ -83,6 +87,8 @@ class ClipIndex:
             f = self.clip_len - self.clip_len % 20
             per = self.frame_speed[self.clip_first[:, None] + np.arange(1, f)]  # (C, f - 1): a clip's own steps
             self.second_speed = np.concatenate([per[:, :1], per], axis=1).reshape(n, -1, 20).mean(axis=2)
+        if self.frame_lift.shape[0] != self.frames.shape[0]:
+            self.frame_lift = frame_lifts(self.frames, self.frame_root, self.clip_first, self.clip_len, 20)
 
     @staticmethod
     def from_clips(joints: np.ndarray, root: np.ndarray, **rest: Any) -> ClipIndex:
@@ -113,6 +119,11 @@ class ClipIndex:
         """(F, 3) root trajectory of clip c (a view)."""
         f = int(self.clip_first[c])
         return self.frame_root[f: f + self.clip_len]
+
+    def clip_lift(self, c: int) -> np.ndarray:
+        """(F,) the ground lift of clip c's frames (metres, a view): added to ``clip_root``'s height when danced."""
+        f = int(self.clip_first[c])
+        return self.frame_lift[f: f + self.clip_len]
 
     def joints_at(self, clips: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """(..., J, 3) joints of frames ``frames`` (0..F-1) of clips ``clips`` (broadcast together)."""
@@ -165,11 +176,11 @@ class ClipIndex:
               music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
               energy: np.ndarray | None = None, beat_cum: np.ndarray | None = None,
               max_rate: np.ndarray | None = None, idle: IdleIndex | None = None,
-              speeds: tuple[np.ndarray, np.ndarray] | None = None) -> ClipIndex:
+              speeds: tuple[np.ndarray, np.ndarray] | None = None, lift: np.ndarray | None = None) -> ClipIndex:
         """Index every clip; ``learned`` may supply cached ``learned_features``, ``music_ref`` a cached
         ``music_reference``, ``energy`` a cached ``clip_energy``, and ``beat_cum``, ``max_rate``, ``idle``
-        (the default IdleConfig's) and ``speeds`` (frame_speed, second_speed) those of an index built before from
-        the same library and models."""
+        (the default IdleConfig's), ``speeds`` (frame_speed, second_speed) and ``lift`` (frame_lift) those of an
+        index built before from the same library and models."""
         models.check_library(lib.skeleton, lib.rates, "library")
         r = lib.rates
         frames, frame_root = lib.frames()
@@ -199,6 +210,8 @@ class ClipIndex:
                                                                        np.zeros((0, 0), np.float32))
         if speeds is not None and (frame_speed.shape != (frames.shape[0],) or second_speed.shape[0] != lib.n_clips):
             raise ValueError("cached clip speeds do not match the library")
+        if lift is not None and lift.shape != (frames.shape[0],):
+            raise ValueError("cached ground lifts do not match the library")
         return ClipIndex(
             frames,
             frame_root,
@@ -218,6 +231,7 @@ class ClipIndex:
             idle=idle if idle is not None else IdleIndex.gather(lib.joints, lib.root, lib.idle_spans, r.motion_fps,
                                                                 lib.skeleton),
             frame_speed=frame_speed, second_speed=second_speed,
+            frame_lift=lift if lift is not None else np.zeros(0, np.float32),
             **dict(zip(("music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy"),
                        music_ref if music_ref is not None else ClipIndex.music_reference(lib, models, music_ref_stride),
                        strict=True)),

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..motion.ground import ground_lift, lowest_heights
 from ..motion.skeleton import Skeleton
 
 log = logging.getLogger(__name__)
@@ -168,8 +169,9 @@ class IdleIndex:
         if not rows:
             raise ConfigError("the library has no motion to idle on")
         sm = cfg.smooth_frames
+        lifted = {p: _lifted(joints[p], root[p], fps) for p in {p for p, _, _ in rows}}
         js = [_smooth(np.asarray(joints[p][a:b], np.float32), sm) for p, a, b in rows]
-        rs = [_smooth(np.asarray(root[p][a:b], np.float32), sm) for p, a, b in rows]
+        rs = [_smooth(lifted[p][a:b], sm) for p, a, b in rows]
         swap = mirror_order(skeleton) if skeleton is not None and cfg.mirror else None
         if swap is not None:
             flip = np.array([-1.0, 1.0, 1.0], np.float32)
@@ -179,6 +181,14 @@ class IdleIndex:
         ends = np.cumsum([j.shape[0] for j in js])
         out = np.stack([ends - [j.shape[0] for j in js], ends], axis=1).astype(np.int64)
         return IdleIndex(np.concatenate(js), np.concatenate(rs), out, np.array([p for p, _, _ in rows], np.int64))
+
+
+def _lifted(joints: np.ndarray, root: np.ndarray, fps: int) -> np.ndarray:
+    """(T, 3) float32 a performance's root with its ground lift (engine.motion.ground) added to the height, as the
+    dance's frames get theirs (ClipIndex.frame_lift): the idle stands on the dance's floor."""
+    r = np.array(root, np.float32)
+    r[:, 1] += ground_lift(lowest_heights(joints, r[:, 1]), fps)
+    return r
 
 
 def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:

@@ -158,7 +158,7 @@ class LiveDancer:
         library's first clip, root above the origin)."""
         ix = self.chor.index
         pose = ix.clip_joints(0)[0].astype(np.float64)
-        pose[:, 1] += float(ix.clip_root(0)[0, 1])
+        pose[:, 1] += float(ix.clip_root(0)[0, 1]) + float(ix.clip_lift(0)[0])
         return pose.astype(np.float32)
 
     def hop(self, hop: Hop) -> HopResult:

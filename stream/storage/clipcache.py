@@ -22,23 +22,24 @@ from .model_io import STYLE_FILE, TEMPO_FILE, load_models
 
 log = logging.getLogger(__name__)
 Report = Callable[[str, str, "float | None"], None]
-FEATURES_CACHE = "clipfeatures-v5"
+FEATURES_CACHE = "clipfeatures-v6"
 """The cache's version, in its key: bump it (and regenerate the shipped copy) when what it holds is computed
 differently (the models' code, clip_energy, clip_max_rate, the beat counts, IdleIndex.gather or DEFAULT_IDLE,
-frame_speeds). v5: the clip speeds of the node cost's stillness term."""
+frame_speeds, engine.motion.ground). v5: the clip speeds of the node cost's stillness term. v6: the ground lift
+of every frame and the idle on the same floor."""
 SHIPPED_FEATURES = "clipfeatures.npz"
 """The default models' folder ships the cache of the default library (key inside), so a first start skips it."""
 _ARRAYS = ("style", "density", "music_ref", "music_ref_perf", "music_ref_tempo", "music_ref_energy", "energy",
            "beat_cum", "max_rate", "idle_joints", "idle_root", "idle_spans", "idle_perf", "frame_speed",
-           "second_speed")
+           "second_speed", "frame_lift")
 
 
 @dataclass(frozen=True)
 class ClipFeatures:
     """What ClipIndex.build derives that takes time: learned (S_d (C, 32), T_d (C, 160)) of every clip, the music
     reference (ClipIndex.music_reference), every clip's energy (C,) (clipindex.clip_energy), beat_cum (C, 161),
-    max_rate (C,), the idle index (engine.choreography.idle.IdleIndex of the default IdleConfig) and the clip speeds
-    (ClipIndex.frame_speed (N,), second_speed (C, 8))."""
+    max_rate (C,), the idle index (engine.choreography.idle.IdleIndex of the default IdleConfig), the clip speeds
+    (ClipIndex.frame_speed (N,), second_speed (C, 8)) and the ground lift (ClipIndex.frame_lift (N,))."""
 
     learned: tuple[np.ndarray, np.ndarray]
     music_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -47,18 +48,19 @@ class ClipFeatures:
     max_rate: np.ndarray
     idle: IdleIndex
     speeds: tuple[np.ndarray, np.ndarray]
+    lift: np.ndarray
 
     def arrays(self) -> dict[str, np.ndarray]:
         i = self.idle
         return dict(zip(_ARRAYS, (*self.learned, *self.music_ref, self.energy, self.beat_cum, self.max_rate,
-                                  i.joints, i.root, i.spans, i.perf, *self.speeds), strict=True))
+                                  i.joints, i.root, i.spans, i.perf, *self.speeds, self.lift), strict=True))
 
     @staticmethod
     def from_arrays(a: dict[str, np.ndarray]) -> ClipFeatures:
         return ClipFeatures((a["style"], a["density"]), (a["music_ref"], a["music_ref_perf"], a["music_ref_tempo"],
                             a["music_ref_energy"]), a["energy"], a["beat_cum"], a["max_rate"],
                             IdleIndex(a["idle_joints"], a["idle_root"], a["idle_spans"], a["idle_perf"]),
-                            (a["frame_speed"], a["second_speed"]))
+                            (a["frame_speed"], a["second_speed"]), a["frame_lift"])
 
 
 def read_features(path: Path, key: str | None = None) -> ClipFeatures | None:
@@ -96,7 +98,7 @@ def derived_features(lib: Library, music: MusicModels, learned: tuple[np.ndarray
     index = ClipIndex.build(lib, music, learned, music_ref=ref, energy=energy)
     assert index.idle is not None  # build gathers it
     return ClipFeatures(learned, ref, energy, index.beat_cum, index.max_rate, index.idle,
-                        (index.frame_speed, index.second_speed))
+                        (index.frame_speed, index.second_speed), index.frame_lift)
 
 
 def cached_features(lib: Library, music: MusicModels, lp: Path, mp: Path, say: Report,

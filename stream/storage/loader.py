@@ -102,7 +102,7 @@ def load_all(library: str | Path | None = None, models: str | Path | None = None
     music.check_library(lib.skeleton, lib.rates, f"{mp} with {lp}")
     f = cached_features(lib, music, lp, mp, say, build_threads)
     index = ClipIndex.build(lib, music, f.learned, music_ref=f.music_ref, energy=f.energy, beat_cum=f.beat_cum,
-                            max_rate=f.max_rate, idle=f.idle, speeds=f.speeds)
+                            max_rate=f.max_rate, idle=f.idle, speeds=f.speeds, lift=f.lift)
     limit_blas_threads(inference_threads)
     if "torch" in sys.modules:  # it built an export or the cache
         sys.modules["torch"].set_num_threads(inference_threads)

@@ -54,11 +54,12 @@ def window(s_m: np.ndarray, density: np.ndarray | None = None, beats: float = 8.
 
 def hand_index(n_clips: int = 6, seed: int = 0, beats: list[list[int]] | None = None,
                style: np.ndarray | None = None, root_speed: float = 0.0,
-               root_height: np.ndarray | None = None, same_pose: bool = False) -> ClipIndex:
+               root_height: np.ndarray | None = None, same_pose: bool = False, ground: bool = True) -> ClipIndex:
     """Clips of a 3-joint figure (root, 'hand', 'foot') in the x-y plane with x > 0.
 
     beats[c]: motion-beat source frames of clip c; style (C, 32); every root walks along +x at
-    root_speed metres per frame at height root_height[c]."""
+    root_speed metres per frame at height root_height[c]; ``ground`` False: no ground lift (the heights danced
+    as recorded)."""
     rng = np.random.default_rng(seed)
     t = np.arange(F) / FPS
     joints = np.zeros((n_clips, F, 3, 3), np.float32)
@@ -84,7 +85,7 @@ def hand_index(n_clips: int = 6, seed: int = 0, beats: list[list[int]] | None = 
                      density=rng.random((n_clips, F)).astype(np.float32),
                      mid_beats=mask[:, MID: MID + RATES.window_frames].sum(axis=1).astype(np.float32),
                      beat_cum=beat_cum, clip_perf=np.zeros(n_clips, np.int64), clip_start=np.arange(n_clips),
-                     names=["hand"])
+                     names=["hand"], **({} if ground else {"frame_lift": np.zeros(n_clips * F, np.float32)}))
 
 
 def blocks(ix: ClipIndex) -> tuple[np.ndarray, np.ndarray]:
@@ -339,7 +340,7 @@ def test_root_height_is_continuous_at_a_switch() -> None:
     the new clip's height after inertia_s, never faster than the Hermite decay's steepest step."""
     style = np.zeros((2, STYLE_DIM), np.float32)
     style[0, 0] = style[1, 1] = 5.0
-    ix = hand_index(n_clips=2, style=style, root_height=np.array([0.9, 0.6]), same_pose=True)
+    ix = hand_index(n_clips=2, style=style, root_height=np.array([0.9, 0.6]), same_pose=True, ground=False)
     chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=0.3)
     nodes = [chor.step(window(style[0])), chor.step(window(style[1])), chor.step(window(style[1]))]
     assert [n.clip for n in nodes] == [0, 1, 1]
@@ -357,6 +358,24 @@ def test_root_height_is_continuous_at_a_switch() -> None:
     hard = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=0.0)
     unblended = np.concatenate([hard.step(window(style[0])).world, hard.step(window(style[1])).world])
     assert np.abs(np.diff(unblended[:, :, 1], axis=0)).max() > 0.25  # the drop the inertialization removes
+
+
+def test_clips_recorded_on_other_floors_are_danced_on_one() -> None:
+    """The same two clips, their floors 10 cm apart (the foot's lowest point 0.15 m and 0.05 m above y = 0): with
+    the ground lift (engine.motion.ground) every second's lowest point is on y = 0 in both, so the switch moves
+    the body by no more than the clip's own motion; without it the second clip stands 10 cm lower."""
+    style = np.zeros((2, STYLE_DIM), np.float32)
+    style[0, 0] = style[1, 1] = 5.0
+    heights = np.array([1.0, 0.9])  # the foot at -0.8 - 0.05 .. -0.8 + 0.05 below the root
+    for ground, gap in ((True, 0.0), (False, 0.1)):
+        ix = hand_index(n_clips=2, style=style, root_height=heights, same_pose=True, ground=ground)
+        chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=0.3)
+        nodes = [chor.step(window(style[s])) for s in (0, 1, 1)]
+        assert [n.clip for n in nodes] == [0, 1, 1]
+        low = [float(n.world[:, :, 1].min()) for n in nodes]
+        assert low[0] - low[2] == pytest.approx(gap, abs=0.01)
+        if ground:
+            np.testing.assert_allclose(low, 0.0, atol=0.01)
 
 
 def test_inertial_weights() -> None:
@@ -384,7 +403,7 @@ def test_inertialization_keeps_pose_and_velocity_continuous_at_a_switch() -> Non
     step and height go on without a jump."""
     style = np.zeros((2, STYLE_DIM), np.float32)
     style[0, 0] = style[1, 1] = 5.0
-    ix = hand_index(n_clips=2, style=style, root_speed=0.02, root_height=np.array([0.9, 0.7]), seed=3)
+    ix = hand_index(n_clips=2, style=style, root_speed=0.02, root_height=np.array([0.9, 0.7]), seed=3, ground=False)
     runs = {}
     for s in (0.0, 0.3):
         chor = engine(ix, k=2, variant="no-retempo", lambda_t=0.0, inertia_s=s, root_tau_s=0.0)

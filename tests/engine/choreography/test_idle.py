@@ -110,6 +110,18 @@ def test_mirrored_stretches_double_the_idle_and_swap_the_sides() -> None:
     assert plain.n_spans == 1
 
 
+def test_the_idle_stands_on_the_dances_floor() -> None:
+    """A take recorded with its floor 4 cm off (the feet 4 cm below y = 0): its idle stretch gets the ground lift the
+    dance's frames get (engine.motion.ground), so the idle's feet are on y = 0 and a join to the dance does not
+    move the body up or down."""
+    world = standing_figure(4.0)
+    world[..., 1] -= float(world[..., 1].min()) + 0.04
+    root = world[:, CANONICAL_SKELETON.root].copy()
+    ix = IdleIndex.gather([world - root[:, None, :]], [root], np.array([[0, 10, 70]]), FPS, CANONICAL_SKELETON)
+    low = (ix.joints[..., 1] + ix.root[:, None, 1]).min(axis=1)
+    np.testing.assert_allclose(low, 0.0, atol=1e-4)
+
+
 def test_a_library_without_standing_stretches_idles_on_its_calmest_windows() -> None:
     world = np.concatenate([dancing_figure(6.0), dancing_figure(5.0, seed=3) * 1.0])
     root = world[:, CANONICAL_SKELETON.root].copy()

@@ -16,11 +16,12 @@ def test_the_shipped_cache_holds_what_build_derives(default_library) -> None:
     assert f is not None, "stream/assets/models/clipfeatures.npz is stale: regenerate it"
     fresh = ClipIndex.build(lib, music, f.learned, music_ref=f.music_ref, energy=f.energy)
     cached = ClipIndex.build(lib, music, f.learned, music_ref=f.music_ref, energy=f.energy, beat_cum=f.beat_cum,
-                             max_rate=f.max_rate, idle=f.idle, speeds=f.speeds)
+                             max_rate=f.max_rate, idle=f.idle, speeds=f.speeds, lift=f.lift)
     np.testing.assert_array_equal(cached.beat_cum, fresh.beat_cum)
     np.testing.assert_array_equal(cached.max_rate, fresh.max_rate)
     np.testing.assert_array_equal(cached.frame_speed, fresh.frame_speed)
     np.testing.assert_array_equal(cached.second_speed, fresh.second_speed)
+    np.testing.assert_array_equal(cached.frame_lift, fresh.frame_lift)
     assert fresh.idle is not None and cached.idle is not None
     for k in ("joints", "root", "spans", "perf"):
         np.testing.assert_array_equal(getattr(cached.idle, k), getattr(fresh.idle, k))

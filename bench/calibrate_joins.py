@@ -1,0 +1,138 @@
+"""Calibrate how the dance joins its nodes on Dance with Melody songs nobody reports on.
+
+    .venv/bin/python bench/calibrate_joins.py [--param inertia_s] [--values 0.3 0.4 0.5] [--seconds 60] [--every 2]
+
+A join (a node that does not continue the last one) is inertialized: the old motion's pose and velocity offset
+decays into the new one's over EngineConfig.inertia_s. The decaying offset adds its own velocity: the joints
+move 10-20 % faster than either motion for the 0.1-0.2 s after a join, and the frames either side of that
+bump read as speed minima: motion beats nobody danced, off the music's beat (1.7 beats per second within 0.35 s
+after a join, 1.3 elsewhere). --param names the EngineConfig field to try (inertia_s: a slower decay, a
+smaller bump; any float field of EngineConfig).
+
+For every Dance with Melody performance the models' split trains on (never the held-out pairs that
+bench/bench_retiming.py reports, nor the shared songs), its own performance out of the clip index
+(engine.choreography.holdout): its first --seconds danced in forced dance mode (auto style, K 512) with each --value
+of --param. Per value one JSON line, pooled over the songs: the beat RMS against the music's beats (s) and within
+0.35 s after a join and elsewhere, motion beats per second there, joins per minute, the largest per-frame joint
+jump's p99.9, mean joint speed and its CV. The last line names the value with the lowest beat RMS among those whose
+jump p99.9 is no worse than the first value's (+1 %) and whose mean speed is within 3 % of it. About 10 s per
+song and value on the shared 2-core machine (--every N: every N-th song; --every 4: 9 songs, 3 values in 4 min).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+import numpy as np
+from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
+
+sys.path.insert(0, str(REPO))
+
+from engine.choreography.holdout import without_performances  # noqa: E402
+from engine.config import EngineConfig  # noqa: E402
+from engine.evaluation.character import speed_stats  # noqa: E402
+from engine.music.features import motion_beats  # noqa: E402
+from stream.cli.dance import choreograph_audio  # noqa: E402
+from stream.cli.evaluate import load_pairs, model_split  # noqa: E402
+from stream.storage.loader import load_all  # noqa: E402
+
+log = logger("calibrate_joins")
+DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
+AFTER_S = 0.35  # a beat this soon after a join is the join's (the blend lasts 0.3 s)
+
+
+def join_frames(nodes: list) -> np.ndarray:
+    """(S,) first frames of the nodes that do not continue the node before (a new clip, segment or place in it)."""
+    n = nodes[0].world.shape[0] if nodes else 0  # frames per node
+    return np.array([b.t * n for a, b in zip(nodes[:-1], nodes[1:], strict=True)
+                     if not (b.clip == a.clip and b.segment_t == a.segment_t and b.node_index == a.node_index + 1)],
+                    np.int64)
+
+
+def beat_split(beats_s: np.ndarray, music_s: np.ndarray, joins_s: np.ndarray, duration_s: float) -> dict[str, float]:
+    """Squared distances of the motion beats to the nearest music beat, summed after joins and elsewhere, with the
+    counts and the time each part covers (for pooling over songs)."""
+    d = beats_s[(beats_s >= music_s[0]) & (beats_s <= music_s[-1])]
+    i = np.clip(np.searchsorted(music_s, d, side="right") - 1, 0, music_s.size - 2)
+    dist2 = np.minimum(d - music_s[i], music_s[i + 1] - d) ** 2
+    def since(t: np.ndarray) -> np.ndarray:
+        j = np.searchsorted(joins_s, t, side="right") - 1
+        return np.where(j >= 0, t - joins_s[np.maximum(j, 0)], np.inf)
+    near = since(d) < AFTER_S
+    grid = np.arange(int(duration_s * 100)) / 100.0
+    t_near = float((since(grid) < AFTER_S).mean() * duration_s)
+    return {"sq_near": float(dist2[near].sum()), "n_near": int(near.sum()), "sq_far": float(dist2[~near].sum()),
+            "n_far": int((~near).sum()), "t_near": t_near, "t_far": duration_s - t_near}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="the first seconds of every song (default 60)")
+    floats = sorted(f.name for f in dataclasses.fields(EngineConfig) if f.type in ("float", float))
+    ap.add_argument("--param", default="inertia_s", choices=floats, metavar="FIELD",
+                    help="the EngineConfig float field to try (default inertia_s)")
+    ap.add_argument("--values", type=float, nargs="+", default=[0.3, 0.4, 0.5],
+                    help="its values, the first the reference (default 0.3 0.4 0.5)")
+    ap.add_argument("--every", type=int, default=2, help="every N-th training song (default 2)")
+    ap.add_argument("--k", type=int, default=512)
+    args = ap.parse_args(argv)
+    loaded = load_all()
+    lib = loaded.library
+    split = model_split(loaded)
+    names = sorted(n for n in split.train if n.startswith("DANCE_") and (DWM / n).is_dir())[:: args.every]
+    fps, root = lib.rates.motion_fps, lib.skeleton.root
+    acc: dict[float, dict[str, list]] = {v: {} for v in args.values}
+    for i, name in enumerate(names):
+        music, _ = load_pairs(DWM, loaded, [name], args.seconds)
+        run = dataclasses.replace(loaded, index=without_performances(loaded.index, [name]))
+        _, audio, music_s = music[0]
+        for v in args.values:
+            cfg = EngineConfig(k=args.k, style="auto", style_ref_exclude=tuple(split.held_out), mode="dance",
+                               **{args.param: v})
+            res = choreograph_audio(run, audio, cfg, name, progress=False)
+            world = res.world
+            joins = join_frames(list(res.nodes))
+            part = beat_split(motion_beats(world, fps, lib.beat_config) / fps, np.asarray(music_s, np.float64),
+                              joins / fps, world.shape[0] / fps)
+            speed, cv = speed_stats(world, root, fps)
+            a = acc[v]
+            for k, x in part.items():
+                a.setdefault(k, []).append(x)
+            a.setdefault("joins", []).append(joins.size)
+            a.setdefault("minutes", []).append(world.shape[0] / fps / 60)
+            a.setdefault("steps", []).append(np.linalg.norm(np.diff(world, axis=0), axis=-1).max(axis=1))
+            a.setdefault("speed", []).append(speed)
+            a.setdefault("cv", []).append(cv)
+        def last_rms(a: dict[str, list]) -> float:
+            return float(np.sqrt((a["sq_near"][-1] + a["sq_far"][-1]) / max(a["n_near"][-1] + a["n_far"][-1], 1)))
+        log(f"{i + 1}/{len(names)} {name}: " + ", ".join(f"{v:g}: rms {last_rms(acc[v]):.4f}" for v in args.values))
+    lines = []
+    for v in args.values:
+        a = {k: (np.concatenate(x) if k == "steps" else np.asarray(x, np.float64)) for k, x in acc[v].items()}
+        n_near, n_far = a["n_near"].sum(), a["n_far"].sum()
+        line = {"bench": "joins_calibration", "param": args.param, "value": v, "songs": len(names),
+                "seconds": args.seconds,
+                "beat_rms_s": round(float(np.sqrt((a["sq_near"].sum() + a["sq_far"].sum()) / (n_near + n_far))), 4),
+                "beat_rms_after_join_s": round(float(np.sqrt(a["sq_near"].sum() / max(n_near, 1))), 4),
+                "beat_rms_elsewhere_s": round(float(np.sqrt(a["sq_far"].sum() / max(n_far, 1))), 4),
+                "beats_per_s_after_join": round(float(n_near / a["t_near"].sum()), 3),
+                "beats_per_s_elsewhere": round(float(n_far / a["t_far"].sum()), 3),
+                "joins_per_min": round(float(a["joins"].sum() / a["minutes"].sum()), 2),
+                "jump_p999_m": round(float(np.percentile(a["steps"], 99.9)), 4),
+                "speed_ms": round(float(a["speed"].mean()), 4), "speed_cv": round(float(a["cv"].mean()), 4)}
+        lines.append(line)
+        print(json.dumps(line), flush=True)
+    base = lines[0]
+    ok = [ln for ln in lines if ln["jump_p999_m"] <= base["jump_p999_m"] * 1.01
+          and abs(ln["speed_ms"] / base["speed_ms"] - 1) <= 0.03]
+    best = min(ok, key=lambda ln: ln["beat_rms_s"])
+    print(json.dumps({"bench": "joins_calibration_choice", "param": args.param, "value": best["value"],
+                      "beat_rms_s": best["beat_rms_s"], "first_value_beat_rms_s": base["beat_rms_s"]}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
