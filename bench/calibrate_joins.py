@@ -14,8 +14,9 @@ bench/bench_retiming.py reports, nor the shared songs), its own performance out 
 (engine.choreography.holdout): its first --seconds danced in forced dance mode (auto style, K 512) with each --value
 of --param. Per value one JSON line, pooled over the songs: the beat RMS against the music's beats (s) and within
 0.35 s after a join and elsewhere, motion beats per second there, joins per minute, the largest per-frame joint
-jump's p99.9, mean joint speed and its CV. The last line names the value with the lowest beat RMS among those whose
-jump p99.9 is no worse than the first value's (+1 %) and whose mean speed is within 3 % of it. About 10 s per
+jump's p99.9, mean joint speed and its CV, and the same of the real dances. The last line names the value with the
+lowest beat RMS among those whose jump p99.9 is at most 1.1x the real dances' (issue 22's bound), whose mean speed is
+within 3 % of the first value's and whose speed CV is at most 3 % above it. About 10 s per
 song and value on the shared 2-core machine (--every N: every N-th song; --every 4: 9 songs, 3 values in 4 min).
 """
 
@@ -42,6 +43,8 @@ from stream.storage.loader import load_all  # noqa: E402
 log = logger("calibrate_joins")
 DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
 AFTER_S = 0.35  # a beat this soon after a join is the join's (the blend lasts 0.3 s)
+JUMP_VS_REAL = 1.1  # a value may raise the jump p99.9 up to this times the real dances' (issue 22's bound) ...
+KEEP = 0.03  # ... and move the mean speed and its CV by at most this share of the first value's
 
 
 def join_frames(nodes: list) -> np.ndarray:
@@ -59,6 +62,8 @@ def beat_split(beats_s: np.ndarray, music_s: np.ndarray, joins_s: np.ndarray, du
     i = np.clip(np.searchsorted(music_s, d, side="right") - 1, 0, music_s.size - 2)
     dist2 = np.minimum(d - music_s[i], music_s[i + 1] - d) ** 2
     def since(t: np.ndarray) -> np.ndarray:
+        if joins_s.size == 0:
+            return np.full(t.shape, np.inf)
         j = np.searchsorted(joins_s, t, side="right") - 1
         return np.where(j >= 0, t - joins_s[np.maximum(j, 0)], np.inf)
     near = since(d) < AFTER_S
@@ -84,33 +89,40 @@ def main(argv: list[str] | None = None) -> int:
     split = model_split(loaded)
     names = sorted(n for n in split.train if n.startswith("DANCE_") and (DWM / n).is_dir())[:: args.every]
     fps, root = lib.rates.motion_fps, lib.skeleton.root
-    acc: dict[float, dict[str, list]] = {v: {} for v in args.values}
+    rows: list[float | str] = ["real", *args.values]
+    acc: dict[float | str, dict[str, list]] = {v: {} for v in rows}
+
+    def add(v: float | str, world: np.ndarray, joins: np.ndarray, music_s: np.ndarray) -> None:
+        part = beat_split(motion_beats(world, fps, lib.beat_config) / fps, music_s, joins / fps,
+                          world.shape[0] / fps)
+        speed, cv = speed_stats(world, root, fps)
+        a = acc[v]
+        for k, x in part.items():
+            a.setdefault(k, []).append(x)
+        a.setdefault("joins", []).append(joins.size)
+        a.setdefault("minutes", []).append(world.shape[0] / fps / 60)
+        a.setdefault("steps", []).append(np.linalg.norm(np.diff(world, axis=0), axis=-1).max(axis=1))
+        a.setdefault("speed", []).append(speed)
+        a.setdefault("cv", []).append(cv)
+
+    def last_rms(a: dict[str, list]) -> float:
+        return float(np.sqrt((a["sq_near"][-1] + a["sq_far"][-1]) / max(a["n_near"][-1] + a["n_far"][-1], 1)))
+
     for i, name in enumerate(names):
-        music, _ = load_pairs(DWM, loaded, [name], args.seconds)
+        music, real = load_pairs(DWM, loaded, [name], args.seconds)
         run = dataclasses.replace(loaded, index=without_performances(loaded.index, [name]))
-        _, audio, music_s = music[0]
+        _, audio, beats = music[0]
+        music_s = np.asarray(beats, np.float64)
+        add("real", np.asarray(real[0].world, np.float64), np.zeros(0, np.int64), music_s)
         for v in args.values:
             cfg = EngineConfig(k=args.k, style="auto", style_ref_exclude=tuple(split.held_out), mode="dance",
                                **{args.param: v})
             res = choreograph_audio(run, audio, cfg, name, progress=False)
-            world = res.world
-            joins = join_frames(list(res.nodes))
-            part = beat_split(motion_beats(world, fps, lib.beat_config) / fps, np.asarray(music_s, np.float64),
-                              joins / fps, world.shape[0] / fps)
-            speed, cv = speed_stats(world, root, fps)
-            a = acc[v]
-            for k, x in part.items():
-                a.setdefault(k, []).append(x)
-            a.setdefault("joins", []).append(joins.size)
-            a.setdefault("minutes", []).append(world.shape[0] / fps / 60)
-            a.setdefault("steps", []).append(np.linalg.norm(np.diff(world, axis=0), axis=-1).max(axis=1))
-            a.setdefault("speed", []).append(speed)
-            a.setdefault("cv", []).append(cv)
-        def last_rms(a: dict[str, list]) -> float:
-            return float(np.sqrt((a["sq_near"][-1] + a["sq_far"][-1]) / max(a["n_near"][-1] + a["n_far"][-1], 1)))
-        log(f"{i + 1}/{len(names)} {name}: " + ", ".join(f"{v:g}: rms {last_rms(acc[v]):.4f}" for v in args.values))
+            add(v, res.world, join_frames(list(res.nodes)), music_s)
+        log(f"{i + 1}/{len(names)} {name}: " + ", ".join(f"{v:g}: rms {last_rms(acc[v]):.4f}" for v in args.values)
+            + f", real {last_rms(acc['real']):.4f}")
     lines = []
-    for v in args.values:
+    for v in rows:
         a = {k: (np.concatenate(x) if k == "steps" else np.asarray(x, np.float64)) for k, x in acc[v].items()}
         n_near, n_far = a["n_near"].sum(), a["n_far"].sum()
         line = {"bench": "joins_calibration", "param": args.param, "value": v, "songs": len(names),
@@ -118,19 +130,20 @@ def main(argv: list[str] | None = None) -> int:
                 "beat_rms_s": round(float(np.sqrt((a["sq_near"].sum() + a["sq_far"].sum()) / (n_near + n_far))), 4),
                 "beat_rms_after_join_s": round(float(np.sqrt(a["sq_near"].sum() / max(n_near, 1))), 4),
                 "beat_rms_elsewhere_s": round(float(np.sqrt(a["sq_far"].sum() / max(n_far, 1))), 4),
-                "beats_per_s_after_join": round(float(n_near / a["t_near"].sum()), 3),
+                "beats_per_s_after_join": round(float(n_near / max(a["t_near"].sum(), 1e-9)), 3),
                 "beats_per_s_elsewhere": round(float(n_far / a["t_far"].sum()), 3),
                 "joins_per_min": round(float(a["joins"].sum() / a["minutes"].sum()), 2),
                 "jump_p999_m": round(float(np.percentile(a["steps"], 99.9)), 4),
                 "speed_ms": round(float(a["speed"].mean()), 4), "speed_cv": round(float(a["cv"].mean()), 4)}
         lines.append(line)
         print(json.dumps(line), flush=True)
-    base = lines[0]
-    ok = [ln for ln in lines if ln["jump_p999_m"] <= base["jump_p999_m"] * 1.01
-          and abs(ln["speed_ms"] / base["speed_ms"] - 1) <= 0.03]
-    best = min(ok, key=lambda ln: ln["beat_rms_s"])
+    real_line, base = lines[0], lines[1]
+    ok = [ln for ln in lines[1:] if ln["jump_p999_m"] <= JUMP_VS_REAL * real_line["jump_p999_m"]
+          and abs(ln["speed_ms"] / base["speed_ms"] - 1) <= KEEP and ln["speed_cv"] <= base["speed_cv"] * (1 + KEEP)]
+    best = min(ok or [base], key=lambda ln: ln["beat_rms_s"])
     print(json.dumps({"bench": "joins_calibration_choice", "param": args.param, "value": best["value"],
-                      "beat_rms_s": best["beat_rms_s"], "first_value_beat_rms_s": base["beat_rms_s"]}), flush=True)
+                      "beat_rms_s": best["beat_rms_s"], "first_value_beat_rms_s": base["beat_rms_s"],
+                      "real_beat_rms_s": real_line["beat_rms_s"]}), flush=True)
     return 0
 
 

@@ -125,7 +125,10 @@ class EngineConfig:
     warp_step_penalty: float = 0.2  # added to each (1, 2) and (2, 1) step (density units)
     warp_smooth: float = 3000.0  # weight of the squared change of rate in the time-map fit (0: the raw path)
     warp_steady: float = 3.0  # weight of the squared deviation of the rate from the map's mean rate in the fit
-    warp_peak_weight: float = 1.0  # fit weight of the path at the target density's peaks (1: all frames alike)
+    # fit weight of the path at the target density's peaks (1: all frames alike); 2 calibrated on 17 Dance with
+    # Melody songs nobody reports on (bench/calibrate_joins.py --every 2 --param warp_peak_weight --values 1 2): beat
+    # RMS 0.1349 -> 0.1328 s, speed +0.7 %, CV -1.1 %, jump p99.9 0.425 -> 0.430 m (their real dances: 0.591)
+    warp_peak_weight: float = 2.0
     warp_taper: float = 10.0  # the fit's weight ramps up from 1/taper over the first and last this many frames
     # the tempo target (engine/music/beattrack.py): see TEMPO_TARGETS
     tempo_target: str = "fused"
