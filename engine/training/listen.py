@@ -40,6 +40,8 @@ class ListenTrainConfig:
     seed: int = 0
     music_segments: int = 3  # stretches of each piece of music ...
     music_segment_s: float = 25.0  # ... this long, spread over it
+    music_opening: bool = True  # the first stretch is the piece's opening: a live stream hears a song from its start,
+    # and an intro (a lone synth, a filtered loop, stop-time hits) sounds like no stretch from inside the song
     speech_variants: int = 40  # vary_speech variants of each speech recording ...
     speech_seconds: float = 16.0  # ... the re-spliced ones this long
     quiet_seconds: float = 12.0
@@ -90,7 +92,8 @@ class _Piece:
 def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray],
                cfg: ListenTrainConfig = ListenTrainConfig(), rates: Rates = RATES,
                progress: Callable[[int, int, str], None] | None = None) -> FeatureBank:
-    """Streams of: ``music_segments`` stretches of every piece of ``music`` (group: its name), ``speech_variants``
+    """Streams of: ``music_segments`` stretches of every piece of ``music`` (group: its name; the first its opening
+    with ``music_opening``), ``speech_variants``
     variants of each speech recording (group ``speech:<name>``), and every QUIET_KINDS sound at each of
     ``quiet_levels`` (group ``quiet:<kind>``; babble is built from each speech recording). Each stream starts with
     a lead-in (a quiet room, a stretch of another class, the same quiet softer, or nothing), labelled as what it
@@ -113,6 +116,8 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
         for j in range(cfg.music_segments):
             hi = max(y.shape[0] - seg, 0)
             at = int(hi * (j + rng.uniform(0.2, 0.8)) / cfg.music_segments)
+            if j == 0 and cfg.music_opening:
+                at = 0
             items.append((f"{name}@{j}", partial(music_piece, y, at, seg, name)))
     for name, y in speech.items():
         for v in range(cfg.speech_variants):
