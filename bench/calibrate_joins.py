@@ -28,7 +28,7 @@ import json
 import sys
 
 import numpy as np
-from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
+from common import DWM, REPO, calibration_set, logger  # bench/common.py (bench/ is the script's folder)
 
 sys.path.insert(0, str(REPO))
 
@@ -37,11 +37,9 @@ from engine.config import EngineConfig  # noqa: E402
 from engine.evaluation.character import speed_stats  # noqa: E402
 from engine.music.features import motion_beats  # noqa: E402
 from stream.cli.dance import choreograph_audio  # noqa: E402
-from stream.cli.evaluate import load_pairs, model_split  # noqa: E402
-from stream.storage.loader import load_all  # noqa: E402
+from stream.cli.evaluate import load_pairs  # noqa: E402
 
 log = logger("calibrate_joins")
-DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
 AFTER_S = 0.35  # a beat this soon after a join is the join's (the blend lasts 0.3 s)
 JUMP_VS_REAL = 1.1  # a value may raise the jump p99.9 up to this times the real dances' (issue 22's bound) ...
 KEEP = 0.03  # ... and move the mean speed and its CV by at most this share of the first value's
@@ -84,10 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", type=int, default=2, help="every N-th training song (default 2)")
     ap.add_argument("--k", type=int, default=512)
     args = ap.parse_args(argv)
-    loaded = load_all()
+    loaded, split, names = calibration_set(args.every)
     lib = loaded.library
-    split = model_split(loaded)
-    names = sorted(n for n in split.train if n.startswith("DANCE_") and (DWM / n).is_dir())[:: args.every]
     fps, root = lib.rates.motion_fps, lib.skeleton.root
     rows: list[float | str] = ["real", *args.values]
     acc: dict[float | str, dict[str, list]] = {v: {} for v in rows}

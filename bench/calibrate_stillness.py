@@ -19,18 +19,16 @@ import json
 import sys
 
 import numpy as np
-from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
+from common import DWM, REPO, calibration_set, logger  # bench/common.py (bench/ is the script's folder)
 
 sys.path.insert(0, str(REPO))
 
 from engine.choreography.holdout import without_performances  # noqa: E402
 from engine.config import EngineConfig  # noqa: E402
 from engine.evaluation.character import per_second_speed  # noqa: E402
-from stream.cli.evaluate import dance_pieces, load_pairs, model_split  # noqa: E402
-from stream.storage.loader import load_all  # noqa: E402
+from stream.cli.evaluate import dance_pieces, load_pairs  # noqa: E402
 
 log = logger("calibrate_stillness")
-DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
 STILL_MS = 0.3
 
 
@@ -41,10 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", type=int, default=1, help="every N-th training song (default all)")
     ap.add_argument("--k", type=int, default=512)
     args = ap.parse_args(argv)
-    loaded = load_all()
+    loaded, split, names = calibration_set(args.every)
     lib = loaded.library
-    split = model_split(loaded)
-    names = sorted(n for n in split.train if n.startswith("DANCE_") and (DWM / n).is_dir())[:: args.every]
     settings = [("off", {"lambda_still": 0.0})] + [(f"q{q:g}", {"still_quantile": q}) for q in args.quantiles]
     speeds: dict[str, list[np.ndarray]] = {name: [] for name, _ in [("real", {}), *settings]}
     fps, root = lib.rates.motion_fps, lib.skeleton.root

@@ -11,6 +11,19 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 SONG = REPO.parent / "shared" / "data" / "music" / "Kevin_MacLeod_-_Vibe_Ace.hq.ogg"
+DWM = REPO.parent / "shared" / "data" / "dance-with-melody"
+
+
+def calibration_set(every: int = 1) -> tuple[Any, Any, list[str]]:
+    """(the default library and models loaded, their split, every ``every``-th Dance with Melody performance the
+    split trains on): the songs nobody reports on, where the calibration scripts choose their settings."""
+    from stream.cli.evaluate import model_split
+    from stream.storage.loader import load_all
+
+    loaded = load_all()
+    split = model_split(loaded)
+    names = sorted(n for n in split.train if n.startswith("DANCE_") and (DWM / n).is_dir())[::every]
+    return loaded, split, names
 
 
 def emit(**row: Any) -> None:
