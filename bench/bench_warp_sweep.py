@@ -182,8 +182,7 @@ def dance_metrics(loaded: Loaded, nodes: list[Any], world: np.ndarray, music_bea
     flat = sp.reshape(-1)
     joins = np.ones(flat.shape[0] - 1, bool)
     for i in range(1, len(nodes)):
-        a, b = nodes[i - 1], nodes[i]
-        joins[i * fps - 1] = b.segment_t == a.segment_t and b.clip == a.clip and b.node_index == a.node_index + 1
+        joins[i * fps - 1] = nodes[i].continues(nodes[i - 1])
     out = {f"dance_{k}": v for k, v in rate_stats(flat[None], fps, joins[None]).items()}
     local = np.concatenate([nd.local for nd in nodes])[: world.shape[0]]
     speed = np.linalg.norm(np.diff(local, axis=0), axis=-1).mean(-1) * fps  # (T-1,) m/s mean over joints

@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from engine.choreography.holdout import without_performances  # noqa: E402
 from engine.config import EngineConfig  # noqa: E402
-from engine.evaluation.character import speed_stats  # noqa: E402
+from engine.evaluation.character import beat_distances, speed_stats  # noqa: E402
 from engine.music.features import motion_beats  # noqa: E402
 from stream.cli.dance import choreograph_audio  # noqa: E402
 from stream.cli.evaluate import load_pairs  # noqa: E402
@@ -48,17 +48,14 @@ KEEP = 0.03  # ... and move the mean speed and its CV by at most this share of t
 def join_frames(nodes: list) -> np.ndarray:
     """(S,) first frames of the nodes that do not continue the node before (a new clip, segment or place in it)."""
     n = nodes[0].world.shape[0] if nodes else 0  # frames per node
-    return np.array([b.t * n for a, b in zip(nodes[:-1], nodes[1:], strict=True)
-                     if not (b.clip == a.clip and b.segment_t == a.segment_t and b.node_index == a.node_index + 1)],
-                    np.int64)
+    return np.array([b.t * n for a, b in zip(nodes[:-1], nodes[1:], strict=True) if not b.continues(a)], np.int64)
 
 
 def beat_split(beats_s: np.ndarray, music_s: np.ndarray, joins_s: np.ndarray, duration_s: float) -> dict[str, float]:
     """Squared distances of the motion beats to the nearest music beat, summed after joins and elsewhere, with the
     counts and the time each part covers (for pooling over songs)."""
-    d = beats_s[(beats_s >= music_s[0]) & (beats_s <= music_s[-1])]
-    i = np.clip(np.searchsorted(music_s, d, side="right") - 1, 0, music_s.size - 2)
-    dist2 = np.minimum(d - music_s[i], music_s[i + 1] - d) ** 2
+    d, dist, _ = beat_distances(beats_s, music_s)
+    dist2 = dist ** 2
     def since(t: np.ndarray) -> np.ndarray:
         if joins_s.size == 0:
             return np.full(t.shape, np.inf)

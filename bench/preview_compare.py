@@ -39,19 +39,25 @@ STILL_MS = 0.3
 STRIP, STRIP_M = 56, 0.12  # the lowest-joint strip under a row: its height (px) and the +- range it shows (m)
 
 
-def overrides(pairs: list[str]) -> dict[str, object]:
-    """key=value strings as EngineConfig field values (typed like the defaults)."""
-    fields = {f.name: f for f in dataclasses.fields(EngineConfig)}
+def _typed(default: object, value: str) -> object:
+    return value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value)
+
+
+def overrides(pairs: list[str]) -> tuple[dict[str, object], bool]:
+    """(key=value strings as EngineConfig field values, typed like the defaults; whether the clip index keeps its
+    ground lift: the pseudo-field ground, default true)."""
+    fields = {f.name for f in dataclasses.fields(EngineConfig)}
     out: dict[str, object] = {}
+    ground = True
     for p in pairs:
         key, _, value = p.partition("=")
         if key == "ground":
-            continue
-        if key not in fields:
+            ground = bool(_typed(True, value))
+        elif key in fields:
+            out[key] = _typed(getattr(EngineConfig(), key), value)
+        else:
             raise SystemExit(f"preview_compare: EngineConfig has no field {key!r}")
-        default = getattr(EngineConfig(), key)
-        out[key] = type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true", "yes")
-    return out
+    return out, ground
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,9 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     name, audio, beats = load_music([args.song], loaded, args.t1 + 2.0)[0]
     size, rows = 200, []
     for label, *pairs in args.row:
-        cfg = EngineConfig(style="auto", style_ref_exclude=tuple(split.held_out), mode="dance", **overrides(pairs))
+        over, ground = overrides(pairs)
+        cfg = EngineConfig(style="auto", style_ref_exclude=tuple(split.held_out), mode="dance", **over)
         run = loaded
-        if "ground=0" in pairs:
+        if not ground:
             ix = loaded.index
             run = dataclasses.replace(loaded, index=dataclasses.replace(ix, frame_lift=np.zeros_like(ix.frame_lift)))
         log(f"dancing {name} with {label!r}")

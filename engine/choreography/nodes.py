@@ -37,3 +37,9 @@ class Node:
     candidates: int
     source_pos: np.ndarray  # (20,) fractional frame of the clip played at each output frame (the time map)
     mode: str = DANCE  # DANCE: a node of the Dynamic Graph; IDLE: calm standing motion; HELD: a held pose (clip -1)
+
+    def continues(self, prev: Node) -> bool:
+        """Whether this node is the next node of the same warped candidate as ``prev`` (same segment, same clip,
+        node index one higher: a segment's K clips are distinct, so segment and clip name the candidate); a node
+        that does not is a join."""
+        return self.segment_t == prev.segment_t and self.clip == prev.clip and self.node_index == prev.node_index + 1

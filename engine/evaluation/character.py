@@ -210,9 +210,10 @@ def foot_skating(world: np.ndarray, feet: Sequence[int], fps: float, cfg: Contac
         return Skating(float("nan"), float("nan"), float("nan"), 0)
     h = f[..., up_axis]
     low = h.min(axis=1)
+    from scipy.ndimage import minimum_filter1d
+
     half = max(0, int(round(cfg.floor_window_s * fps)) // 2)
-    pad = np.pad(low, half, mode="edge")
-    floor = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1).min(axis=1)  # (T,)
+    floor = minimum_filter1d(low, 2 * half + 1, mode="nearest")  # (T,) the lowest foot within the window
     vel = np.gradient(f, axis=0) * fps
     horiz = [a for a in range(3) if a != up_axis]
     h_speed = np.linalg.norm(vel[..., horiz], axis=2)
@@ -269,18 +270,24 @@ def beat_rms(motion_beats_s: np.ndarray | Sequence[float], music_beats_s: np.nda
     reference is the mean of that over the same motion beats (computed analytically, no sampling).
     Fewer than 2 music beats or no motion beat inside gives n = 0 (``nan`` RMS and ratio).
     """
+    _, dist, period = beat_distances(motion_beats_s, music_beats_s)
+    if dist.size == 0:
+        return BeatRms(0, float("nan"), float("nan"))
+    return BeatRms(int(dist.size), float(np.mean(dist**2)), float(np.mean(period**2) / 12.0))
+
+
+def beat_distances(motion_beats_s: np.ndarray | Sequence[float], music_beats_s: np.ndarray | Sequence[float]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the motion beats within [first, last] music beat (B,) s, each one's distance to the nearest music beat (B,)
+    s, the music beat interval it lies in (B,) s); all empty with fewer than 2 music beats (:func:`beat_rms`)."""
     d = _beat_times(motion_beats_s, "motion beats")
     m = _beat_times(music_beats_s, "music beats")
     if m.size < 2:
-        return BeatRms(0, float("nan"), float("nan"))
+        return np.zeros(0), np.zeros(0), np.zeros(0)
     d = d[(d >= m[0]) & (d <= m[-1])]
-    if d.size == 0:
-        return BeatRms(0, float("nan"), float("nan"))
     i = np.clip(np.searchsorted(m, d, side="right") - 1, 0, m.size - 2)
     lo, hi = m[i], m[i + 1]
-    dist = np.minimum(d - lo, hi - d)
-    period = hi - lo
-    return BeatRms(int(d.size), float(np.mean(dist**2)), float(np.mean(period**2) / 12.0))
+    return d, np.minimum(d - lo, hi - d), hi - lo
 
 
 def pool_beat_rms(parts: Sequence[BeatRms]) -> BeatRms:

@@ -79,13 +79,11 @@ def result_steps(res: DanceResult) -> np.ndarray:
     """Source frames per output frame of a generated dance (see engine.evaluation.character.time_map_steps).
 
     A node continues the previous one (the step into its first frame counts) when it is the next
-    node of the same warped candidate: same segment, same clip, node index one higher (a
-    segment's K clips are distinct, so segment and clip name the candidate)."""
+    node of the same warped candidate (Node.continues)."""
     if not res.nodes:
         return np.zeros(0)
     pos = np.stack([nd.source_pos for nd in res.nodes])
-    cont = [False] + [b.segment_t == a.segment_t and b.clip == a.clip and b.node_index == a.node_index + 1
-                      for a, b in zip(res.nodes[:-1], res.nodes[1:], strict=True)]
+    cont = [False] + [b.continues(a) for a, b in zip(res.nodes[:-1], res.nodes[1:], strict=True)]
     return time_map_steps(pos, np.array(cont), res.world.shape[0])
 
 

@@ -40,15 +40,12 @@ class GroundConfig:
 DEFAULT_GROUND = GroundConfig()
 
 
-def _rolling(x: np.ndarray, n: int, how: str) -> np.ndarray:
-    """(T,) the min or mean of x (T,) over the n (odd) frames centred on each frame, the ends held."""
+def _box_mean(x: np.ndarray, n: int) -> np.ndarray:
+    """(T,) the mean of x (T,) over the n (odd) frames centred on each frame, the ends held."""
     h = n // 2
     if h == 0 or x.shape[0] == 0:
         return x.copy()
-    p = np.pad(x, h, mode="edge")
-    if how == "min":
-        return np.lib.stride_tricks.sliding_window_view(p, n).min(axis=1)
-    c = np.concatenate([[0.0], np.cumsum(p)])
+    c = np.concatenate([[0.0], np.cumsum(np.pad(x, h, mode="edge"))])
     return (c[n:] - c[:-n]) / n
 
 
@@ -69,8 +66,10 @@ def ground_lift(low: np.ndarray, fps: int, cfg: GroundConfig = DEFAULT_GROUND) -
         raise InputError(f"ground_lift: expected (T,), got shape {x.shape}")
     if x.shape[0] == 0:
         return np.zeros(0, np.float32)
-    floor = _rolling(x, int(round(cfg.window_s * fps)) | 1, "min")
-    floor = _rolling(floor, int(round(cfg.smooth_s * fps)) | 1, "mean")
+    from scipy.ndimage import minimum_filter1d  # build time only: the server never computes a lift
+
+    floor = minimum_filter1d(x, int(round(cfg.window_s * fps)) | 1, mode="nearest")  # the ends held
+    floor = _box_mean(floor, int(round(cfg.smooth_s * fps)) | 1)
     return np.clip(-floor, -cfg.max_lift_m, cfg.max_lift_m).astype(np.float32)
 
 

@@ -21,3 +21,19 @@ def test_best_yaw_undoes_a_turn() -> None:
     theta = np.array([0.3, -2.0, 1.4])
     turned = yaw_rotate(np.broadcast_to(q, (3, 21, 3)), -theta)
     np.testing.assert_allclose(best_yaw(turned, q), theta, atol=1e-9)
+
+
+def test_a_node_continues_only_the_next_node_of_its_candidate() -> None:
+    """Node.continues: same segment, same clip, the next of the segment's nodes; anything else is a join."""
+    from engine.choreography.nodes import Node
+
+    def node(t: int, clip: int, seg: int, a: int) -> Node:
+        z = np.zeros((20, 3, 3))
+        return Node(t, z, z, z[:, 0], np.zeros(0, np.int64), clip, seg, a, 0.0, 1, np.zeros(20))
+
+    prev = node(5, 7, 4, 1)
+    assert node(6, 7, 4, 2).continues(prev)
+    assert not node(6, 8, 4, 2).continues(prev)  # another clip
+    assert not node(6, 7, 5, 1).continues(prev)  # the same clip warped in a newer segment
+    assert not node(6, 7, 4, 1).continues(prev)  # the same node again
+    assert not node(6, 7, 4, 3).continues(prev)  # a node skipped
