@@ -10,6 +10,7 @@ measured in the same run are what to compare.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -43,7 +44,10 @@ def bench_steps(args: argparse.Namespace) -> None:
     wins.extend(LogMel(loaded.library.rates).offline(audio))
     wins.close()
     chor = loaded.choreographer(EngineConfig(k=args.k))
-    base = loaded.choreographer(EngineConfig(k=args.k, lambda_still=0.0))  # the same run's baseline: no stillness
+    key, _, value = args.baseline.partition("=")
+    if key not in {f.name for f in dataclasses.fields(EngineConfig)}:
+        raise SystemExit(f"bench_engine: --baseline {args.baseline!r}: EngineConfig has no field {key!r}")
+    base = loaded.choreographer(EngineConfig(k=args.k, **{key: float(value)}))  # the same run's baseline
     for c in (chor, base):
         for t in range(3):  # warm-up (JIT, first inference)
             c.step(wins.window(t))
@@ -64,7 +68,7 @@ def bench_steps(args: argparse.Namespace) -> None:
         max_ms=round(float(ms.max()), 2),
         target_median_ms=40,
         target_p99_ms=120,
-        baseline="lambda_still=0 (no stillness term), interleaved",
+        baseline=f"{args.baseline}, interleaved",
         baseline_median_ms=round(float(np.median(base_ms)), 2),
         median_ratio=round(float(np.median(ms) / np.median(base_ms)), 3),
     )
@@ -176,6 +180,9 @@ def main() -> None:
     p.add_argument("--k", type=int, default=512)
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--skip-dance", action="store_true")
+    p.add_argument("--baseline", default="lambda_still=0", metavar="FIELD=NUMBER",
+                   help="the step's same-run baseline: the engine with this EngineConfig number changed (default "
+                        "lambda_still=0, no stillness term; warp_peak_weight=1: the time map's fit as before)")
     args = p.parse_args()
     bench_steps(args)
     if not args.skip_dance:
