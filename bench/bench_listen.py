@@ -89,6 +89,7 @@ def bank_for(music: dict[str, np.ndarray], speech: dict[str, np.ndarray], cfg: L
     bank = build_bank(music, speech, cfg, progress=lambda i, n, name: log(f"  bank {i}/{n} {name}") if i % 20 == 0
                       else None)
     names = list(bank.frames)
+    path.parent.mkdir(parents=True, exist_ok=True)  # a fresh machine has no cache folder yet
     arrays = {f"x{i}": bank.frames[n] for i, n in enumerate(names)}
     arrays.update({f"y{i}": bank.labels[n] for i, n in enumerate(names)})
     np.savez(path, names=np.array(names), groups=np.array(["\x1f".join(bank.groups[n]) for n in names]), **arrays)

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import real_street_reference  # bench/common.py (bench/ is the script's folder)
 
 from engine.choreography.holdout import without_performances
 from engine.evaluation.dance_eval import CHARACTER_KEYS, RELATIVE_KEYS
@@ -47,9 +48,10 @@ GRIDS = {  # (BPM, first beat s): the rhythm-game charts' beat grids (../shared/
     "Ace_of_Beat_-_B-Happy.ogg": (134.0, 0.0),
     "Juan_Linietsky_-_The_Second_Comeback.ogg": (116.052, 8.283),
 }
-ROW_KEYS = ("motion2audio", "fpd", "fmd", "max_boundary_jump_m", *CHARACTER_KEYS, *RELATIVE_KEYS, "grid_beat_rms_ratio")
+ROW_KEYS = ("motion2audio", "fpd", "fmd", "max_boundary_jump_m", *CHARACTER_KEYS, *RELATIVE_KEYS, "grid_beat_rms_ratio",
+            "charted_beat_rms_s", "charted_beat_rms_ratio")
 PIECE_KEYS = ("seconds", "frames", "steps", "contact_share", "motion2audio", "beat_n", *CHARACTER_KEYS, *RELATIVE_KEYS,
-              "grid_beat_rms_ratio")
+              "grid_beat_rms_s", "grid_beat_rms_ratio")
 
 # (name, row key, target, "min" = at least / "max" = at most); checked on the choreograph row
 TARGETS = (
@@ -201,27 +203,6 @@ def main() -> int:
                 line["floor_spread_vs_real"] = round(fs / ref["floor_spread_m"], 3)
         print(json.dumps(line), flush=True)
     return 0
-
-
-def real_street_reference(lib: Any) -> dict[str, Any]:
-    """The library's real AIST++ performances as recorded (on the canonical rig, at the library's frame rate): the
-    songs' reference, like the pairs' real dances. The largest per-frame joint displacement (p99.9 and max, over
-    every frame step pooled) and, as the rows give them (means over performances), joint speed, its CV and the
-    floor spread."""
-    from engine.evaluation.character import floor_spread, speed_stats
-    from engine.evaluation.metrics import per_frame_motion
-
-    worlds = [j + r[:, None, :] for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True) if s == "aist++"]
-    if not worlds:
-        return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
-    x = np.concatenate([per_frame_motion(w) for w in worlds])
-    fps = lib.rates.motion_fps
-    stats = np.array([speed_stats(w, lib.skeleton.root, fps) for w in worlds])
-    spread = np.array([floor_spread(w, fps) for w in worlds])
-    return {"performances": len(worlds), "jump_p999_m": round(float(np.percentile(x, 99.9)), 4),
-            "jump_max_m": round(float(x.max()), 4), "speed_ms": round(float(np.nanmean(stats[:, 0])), 4),
-            "speed_cv": round(float(np.nanmean(stats[:, 1])), 4),
-            "floor_spread_m": round(float(np.nanmean(spread)), 4)}
 
 
 if __name__ == "__main__":

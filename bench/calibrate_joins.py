@@ -1,6 +1,7 @@
 """Calibrate how the dance joins its nodes on Dance with Melody songs nobody reports on.
 
     .venv/bin/python bench/calibrate_joins.py [--param inertia_s] [--values 0.3 0.4 0.5] [--seconds 60] [--every 2]
+                                              [--style auto]
 
 A join (a node that does not continue the last one) is inertialized: the old motion's pose and velocity offset
 decays into the new one's over EngineConfig.inertia_s. The decaying offset adds its own velocity: the joints
@@ -18,6 +19,10 @@ jump's p99.9, mean joint speed and its CV, and the same of the real dances. The 
 lowest beat RMS among those whose jump p99.9 is at most 1.1x the real dances' (issue 22's bound), whose mean speed is
 within 3 % of the first value's and whose speed CV is at most 3 % above it. About 10 s per
 song and value on the shared 2-core machine (--every N: every N-th song; --every 4: 9 songs, 3 values in 4 min).
+
+--style street (or a street genre) dances the same songs with street clips only: real music nobody reports on, danced
+the way the shared songs mostly are. The jump bound is then against the real AIST++ dancers (the street family's
+recordings; printed as the "real_aistpp" line) instead of the songs' ballroom dances.
 """
 
 from __future__ import annotations
@@ -28,7 +33,9 @@ import json
 import sys
 
 import numpy as np
-from common import DWM, REPO, calibration_set, logger  # bench/common.py (bench/ is the script's folder)
+
+# bench/common.py (bench/ is the script's folder)
+from common import DWM, REPO, calibration_set, logger, real_street_reference
 
 sys.path.insert(0, str(REPO))
 
@@ -68,6 +75,14 @@ def beat_split(beats_s: np.ndarray, music_s: np.ndarray, joins_s: np.ndarray, du
             "n_far": int((~near).sum()), "t_near": t_near, "t_far": duration_s - t_near}
 
 
+def street_style(style: str) -> bool:
+    """Whether style setting ``style`` picks street clips only (the family, or a genre of it)."""
+    from engine.choreography.styles import STREET, family_of
+
+    s = style.strip().lower()
+    return s == STREET or (s not in ("auto", "ballroom") and family_of(s) == STREET)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="the first seconds of every song (default 60)")
@@ -78,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="its values, the first the reference (default 0.3 0.4 0.5)")
     ap.add_argument("--every", type=int, default=2, help="every N-th training song (default 2)")
     ap.add_argument("--k", type=int, default=512)
+    ap.add_argument("--style", default="auto", help="the style setting of every dance (default auto; street: street "
+                                                    "clips only, the jump bound against real AIST++ dancers)")
     args = ap.parse_args(argv)
     loaded, split, names = calibration_set(args.every)
     lib = loaded.library
@@ -108,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         music_s = np.asarray(beats, np.float64)
         add("real", np.asarray(real[0].world, np.float64), np.zeros(0, np.int64), music_s)
         for v in args.values:
-            cfg = EngineConfig(k=args.k, style="auto", style_ref_exclude=tuple(split.held_out), mode="dance",
+            cfg = EngineConfig(k=args.k, style=args.style, style_ref_exclude=tuple(split.held_out), mode="dance",
                                **{args.param: v})
             res = choreograph_audio(run, audio, cfg, name, progress=False)
             add(v, res.world, join_frames(list(res.nodes)), music_s)
@@ -131,7 +148,13 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(line)
         print(json.dumps(line), flush=True)
     real_line, base = lines[0], lines[1]
-    ok = [ln for ln in lines[1:] if ln["jump_p999_m"] <= JUMP_VS_REAL * real_line["jump_p999_m"]
+    real_jump = real_line["jump_p999_m"]
+    if street_style(args.style):
+        ref = real_street_reference(lib)
+        real_jump = ref["jump_p999_m"]
+        print(json.dumps({"bench": "joins_calibration", "param": args.param, "value": "real_aistpp", **ref}),
+              flush=True)
+    ok = [ln for ln in lines[1:] if ln["jump_p999_m"] <= JUMP_VS_REAL * real_jump
           and abs(ln["speed_ms"] / base["speed_ms"] - 1) <= KEEP and ln["speed_cv"] <= base["speed_cv"] * (1 + KEEP)]
     best = min(ok or [base], key=lambda ln: ln["beat_rms_s"])
     print(json.dumps({"bench": "joins_calibration_choice", "param": args.param, "value": best["value"],

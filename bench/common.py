@@ -44,3 +44,26 @@ def cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process so far."""
     f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def real_street_reference(lib: Any) -> dict[str, Any]:
+    """The library's real AIST++ performances as recorded (on the canonical rig, at the library's frame rate): the
+    songs' reference, like the pairs' real dances. The largest per-frame joint displacement (p99.9 and max, over
+    every frame step pooled) and, as the rows give them (means over performances), joint speed, its CV and the
+    floor spread."""
+    import numpy as np
+
+    from engine.evaluation.character import floor_spread, speed_stats
+    from engine.evaluation.metrics import per_frame_motion
+
+    worlds = [j + r[:, None, :] for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True) if s == "aist++"]
+    if not worlds:
+        return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
+    x = np.concatenate([per_frame_motion(w) for w in worlds])
+    fps = lib.rates.motion_fps
+    stats = np.array([speed_stats(w, lib.skeleton.root, fps) for w in worlds])
+    spread = np.array([floor_spread(w, fps) for w in worlds])
+    return {"performances": len(worlds), "jump_p999_m": round(float(np.percentile(x, 99.9)), 4),
+            "jump_max_m": round(float(x.max()), 4), "speed_ms": round(float(np.nanmean(stats[:, 0])), 4),
+            "speed_cv": round(float(np.nanmean(stats[:, 1])), 4),
+            "floor_spread_m": round(float(np.nanmean(spread)), 4)}

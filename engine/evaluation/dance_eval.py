@@ -229,3 +229,13 @@ def relative_to(row: dict[str, float], ref: dict[str, float]) -> dict[str, float
     return {"speed_ratio": ratio(row["speed_ms"], ref["speed_ms"]), "cv_ratio": ratio(row["speed_cv"], ref["speed_cv"]),
             "beat_rms_vs_unwarped": ratio(row["beat_rms_s"], ref["beat_rms_s"]),
             "m2a_vs_unwarped": ratio(row["motion2audio"], ref["motion2audio"])}
+
+
+def charted_beat_rms(per_piece: Sequence[dict[str, float]], on_chart: dict[str, BeatRms]) -> BeatRms:
+    """Beat RMS pooled over pieces, each against its chart's beats where it has one (``on_chart``: music name ->
+    its BeatRms against the chart) and against its tracked music beats elsewhere (the ``music``, ``beat_n``,
+    ``beat_mean_sq`` and ``beat_random_mean_sq`` of :func:`piece_character`'s dicts). A tracker's beats can lie on
+    the off-beat (a song whose hi-hats are louder than its kick); a chart is the beat a player taps."""
+    parts = [on_chart.get(str(d["music"])) or BeatRms(int(d["beat_n"]), d["beat_mean_sq"], d["beat_random_mean_sq"])
+             for d in per_piece]
+    return pool_beat_rms(parts)

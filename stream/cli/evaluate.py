@@ -188,12 +188,17 @@ def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], var
     Every row and piece has ballroom_share, solo_share and idle_share (engine.evaluation.dance_eval.style_shares); the
     held-out performances' music is never an ``auto`` reference (EngineConfig.style_ref_exclude).
     ``grids``: music name -> known beat times (s), e.g. a chart's beat grid; those pieces also get
-    grid_beat_rms_s / grid_beat_rms_ratio against it, and each row the ratio pooled over them."""
+    grid_beat_rms_s / grid_beat_rms_ratio against it, and each row the ratio pooled over them, and
+    charted_beat_rms_s / charted_beat_rms_ratio: beat RMS pooled over all its pieces, each against its chart
+    where it has one and against the tracked beats (``music``'s) elsewhere. The tracked beats are an offline
+    tracker's guess: on a song whose hi-hats are louder than its kick they lie on the off-beat, and a dance on
+    the chart's beat then scores worse than random against them."""
     import numpy as np
 
-    from engine.evaluation.character import beat_rms, foot_joints, pool_beat_rms
+    from engine.evaluation.character import BeatRms, beat_rms, foot_joints, pool_beat_rms
     from engine.evaluation.dance_eval import (
         character_row,
+        charted_beat_rms,
         genre_shares,
         piece_character,
         relative_to,
@@ -222,15 +227,17 @@ def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], var
                             **piece_character(p, root, feet, lib.rates, lib.beat_config)}
                            for p in pieces]
         rows[name].update(style_shares([f for p in pieces for f in p.families]))
-        on_grid = []
+        on_grid: dict[str, BeatRms] = {}
         for p, d in zip(pieces, per_piece[name], strict=True):
             if grids and p.name in grids:
                 fps = lib.rates.motion_fps
                 br = beat_rms(motion_beats(p.world, fps, lib.beat_config) / fps, grids[p.name])
                 d["grid_beat_rms_s"], d["grid_beat_rms_ratio"] = br.rms_s, br.ratio
-                on_grid.append(br)
+                on_grid[p.name] = br
         if on_grid:
-            rows[name]["grid_beat_rms_ratio"] = pool_beat_rms(on_grid).ratio
+            rows[name]["grid_beat_rms_ratio"] = pool_beat_rms(list(on_grid.values())).ratio
+        pooled = charted_beat_rms(per_piece[name], on_grid)
+        rows[name]["charted_beat_rms_s"], rows[name]["charted_beat_rms_ratio"] = pooled.rms_s, pooled.ratio
         log.info("%s done", name)
     if UNWARPED in rows:
         ref_pieces = {d["music"]: d for d in per_piece[UNWARPED]}

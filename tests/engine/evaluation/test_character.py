@@ -24,7 +24,7 @@ from engine.evaluation.character import (
     speed_stats,
     time_map_steps,
 )
-from engine.evaluation.dance_eval import Piece, character_row, piece_character, relative_to
+from engine.evaluation.dance_eval import Piece, character_row, charted_beat_rms, piece_character, relative_to
 from engine.motion.skeleton import DWM_SKELETON, Skeleton
 from engine.motion.smpl import COCO_PELVIS_SKELETON, SMPL_SKELETON
 
@@ -255,6 +255,23 @@ def test_pooled_beat_rms_weights_every_beat() -> None:
     a, b = BeatRms(1, 0.04, 0.02), BeatRms(3, 0.0, 0.02)
     p = pool_beat_rms([a, b, BeatRms(0, float("nan"), float("nan"))])
     assert p.n == 4 and p.mean_sq == pytest.approx(0.01) and p.ratio == pytest.approx(math.sqrt(0.5))
+
+
+def test_charted_beat_rms_takes_the_chart_where_a_piece_has_one() -> None:
+    chart = np.arange(0.0, 30.0, 0.5)
+    tracked = chart + 0.25  # a tracker on the off-beat
+    dance = chart[1:-1]  # a dance on the chart's beat
+    on_tracked = beat_rms(dance, tracked)
+    assert on_tracked.ratio == pytest.approx(math.sqrt(3))
+    other = BeatRms(4, 0.01, 0.02)
+    per = [{"music": "charted", "beat_n": on_tracked.n, "beat_mean_sq": on_tracked.mean_sq,
+            "beat_random_mean_sq": on_tracked.random_mean_sq},
+           {"music": "plain", "beat_n": other.n, "beat_mean_sq": other.mean_sq,
+            "beat_random_mean_sq": other.random_mean_sq}]
+    both = charted_beat_rms(per, {"charted": beat_rms(dance, chart)})
+    assert both.n == len(dance) + 4
+    assert both.mean_sq == pytest.approx(4 * 0.01 / both.n)  # the charted piece on its chart's beat: 0
+    assert charted_beat_rms(per, {}).mean_sq == pytest.approx(pool_beat_rms([on_tracked, other]).mean_sq)
 
 
 # ----------------------------------------------------------------------------- rows
