@@ -49,9 +49,9 @@ GRIDS = {  # (BPM, first beat s): the rhythm-game charts' beat grids (../shared/
     "Juan_Linietsky_-_The_Second_Comeback.ogg": (116.052, 8.283),
 }
 ROW_KEYS = ("motion2audio", "fpd", "fmd", "max_boundary_jump_m", *CHARACTER_KEYS, *RELATIVE_KEYS, "grid_beat_rms_ratio",
-            "charted_beat_rms_s", "charted_beat_rms_ratio")
+            "charted_beat_rms_s", "charted_beat_rms_ratio", "genre_switches_per_min")
 PIECE_KEYS = ("seconds", "frames", "steps", "contact_share", "motion2audio", "beat_n", *CHARACTER_KEYS, *RELATIVE_KEYS,
-              "grid_beat_rms_s", "grid_beat_rms_ratio")
+              "grid_beat_rms_s", "grid_beat_rms_ratio", "genre_switches_per_min")
 
 # (name, row key, target, "min" = at least / "max" = at most); checked on the choreograph row
 TARGETS = (

@@ -20,9 +20,11 @@ lowest beat RMS among those whose jump p99.9 is at most 1.1x the real dances' (i
 within 3 % of the first value's and whose speed CV is at most 3 % above it. About 10 s per
 song and value on the shared 2-core machine (--every N: every N-th song; --every 4: 9 songs, 3 values in 4 min).
 
---style street (or a street genre) dances the same songs with street clips only: real music nobody reports on, danced
-the way the shared songs mostly are. The jump bound is then against the real AIST++ dancers (the street family's
-recordings; printed as the "real_aistpp" line) instead of the songs' ballroom dances.
+Every line also gives the genre switches per minute of the dance and its median genre run (s): the real dances
+keep one genre (a performance has one). --style street (or a street genre) dances the same songs with street clips
+only: real music nobody reports on, danced the way the shared songs mostly are. The jump bound is then against the
+real AIST++ dancers (the street family's recordings; printed as the "real_aistpp" line) instead of the songs'
+ballroom dances.
 """
 
 from __future__ import annotations
@@ -75,6 +77,14 @@ def beat_split(beats_s: np.ndarray, music_s: np.ndarray, joins_s: np.ndarray, du
             "n_far": int((~near).sum()), "t_near": t_near, "t_far": duration_s - t_near}
 
 
+def genre_runs(genres: list[str | None]) -> np.ndarray:
+    """(R,) seconds of each run of consecutive nodes of one genre."""
+    if not genres:
+        return np.zeros(0)
+    cuts = [i for i in range(1, len(genres)) if genres[i] != genres[i - 1]]
+    return np.diff(np.array([0, *cuts, len(genres)], np.float64))
+
+
 def street_style(style: str) -> bool:
     """Whether style setting ``style`` picks street clips only (the family, or a genre of it)."""
     from engine.choreography.styles import STREET, family_of
@@ -102,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[float | str] = ["real", *args.values]
     acc: dict[float | str, dict[str, list]] = {v: {} for v in rows}
 
-    def add(v: float | str, world: np.ndarray, joins: np.ndarray, music_s: np.ndarray) -> None:
+    def add(v: float | str, world: np.ndarray, joins: np.ndarray, music_s: np.ndarray,
+            genres: list[str | None] | None = None) -> None:
         part = beat_split(motion_beats(world, fps, lib.beat_config) / fps, music_s, joins / fps,
                           world.shape[0] / fps)
         speed, cv = speed_stats(world, root, fps)
@@ -114,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         a.setdefault("steps", []).append(np.linalg.norm(np.diff(world, axis=0), axis=-1).max(axis=1))
         a.setdefault("speed", []).append(speed)
         a.setdefault("cv", []).append(cv)
+        runs = genre_runs(genres or [])
+        a.setdefault("genre_switches", []).append(max(runs.size - 1, 0))
+        a.setdefault("genre_runs", []).append(runs)
 
     def last_rms(a: dict[str, list]) -> float:
         return float(np.sqrt((a["sq_near"][-1] + a["sq_far"][-1]) / max(a["n_near"][-1] + a["n_far"][-1], 1)))
@@ -128,12 +142,14 @@ def main(argv: list[str] | None = None) -> int:
             cfg = EngineConfig(k=args.k, style=args.style, style_ref_exclude=tuple(split.held_out), mode="dance",
                                **{args.param: v})
             res = choreograph_audio(run, audio, cfg, name, progress=False)
-            add(v, res.world, join_frames(list(res.nodes)), music_s)
+            add(v, res.world, join_frames(list(res.nodes)), music_s,
+                [run.index.genre[nd.clip] if nd.clip >= 0 else None for nd in res.nodes])
         log(f"{i + 1}/{len(names)} {name}: " + ", ".join(f"{v:g}: rms {last_rms(acc[v]):.4f}" for v in args.values)
             + f", real {last_rms(acc['real']):.4f}")
     lines = []
     for v in rows:
-        a = {k: (np.concatenate(x) if k == "steps" else np.asarray(x, np.float64)) for k, x in acc[v].items()}
+        a = {k: (np.concatenate(x) if k in ("steps", "genre_runs") else np.asarray(x, np.float64))
+             for k, x in acc[v].items()}
         n_near, n_far = a["n_near"].sum(), a["n_far"].sum()
         line = {"bench": "joins_calibration", "param": args.param, "value": v, "songs": len(names),
                 "seconds": args.seconds,
@@ -144,7 +160,9 @@ def main(argv: list[str] | None = None) -> int:
                 "beats_per_s_elsewhere": round(float(n_far / a["t_far"].sum()), 3),
                 "joins_per_min": round(float(a["joins"].sum() / a["minutes"].sum()), 2),
                 "jump_p999_m": round(float(np.percentile(a["steps"], 99.9)), 4),
-                "speed_ms": round(float(a["speed"].mean()), 4), "speed_cv": round(float(a["cv"].mean()), 4)}
+                "speed_ms": round(float(a["speed"].mean()), 4), "speed_cv": round(float(a["cv"].mean()), 4),
+                "genre_switches_per_min": round(float(a["genre_switches"].sum() / a["minutes"].sum()), 2),
+                "genre_run_median_s": float(np.median(a["genre_runs"])) if a["genre_runs"].size else None}
         lines.append(line)
         print(json.dumps(line), flush=True)
     real_line, base = lines[0], lines[1]

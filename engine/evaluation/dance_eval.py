@@ -65,6 +65,11 @@ def genre_shares(genres: Sequence[str | None]) -> dict[str, float]:
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
+def genre_switches(genres: Sequence[str | None]) -> int:
+    """How many times the dance changes genre from one node to the next (an idle node counts as its own genre)."""
+    return sum(a != b for a, b in zip(genres[:-1], genres[1:], strict=True))
+
+
 def style_shares(families: Sequence[str | None]) -> dict[str, float]:
     """Share of nodes from ballroom clips, from solo (street) clips, and idle (nan without nodes)."""
     n = len(families)

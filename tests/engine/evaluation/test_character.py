@@ -24,7 +24,16 @@ from engine.evaluation.character import (
     speed_stats,
     time_map_steps,
 )
-from engine.evaluation.dance_eval import Piece, character_row, charted_beat_rms, piece_character, relative_to
+from engine.evaluation.dance_eval import (
+    Piece,
+    character_row,
+    charted_beat_rms,
+    genre_shares,
+    genre_switches,
+    piece_character,
+    relative_to,
+    style_shares,
+)
 from engine.motion.skeleton import DWM_SKELETON, Skeleton
 from engine.motion.smpl import COCO_PELVIS_SKELETON, SMPL_SKELETON
 
@@ -272,6 +281,15 @@ def test_charted_beat_rms_takes_the_chart_where_a_piece_has_one() -> None:
     assert both.n == len(dance) + 4
     assert both.mean_sq == pytest.approx(4 * 0.01 / both.n)  # the charted piece on its chart's beat: 0
     assert charted_beat_rms(per, {}).mean_sq == pytest.approx(pool_beat_rms([on_tracked, other]).mean_sq)
+
+
+def test_genre_and_style_shares_and_switches() -> None:
+    genres = ["pop", "pop", "house", "idle", "pop"]
+    assert genre_shares(genres) == pytest.approx({"pop": 0.6, "house": 0.2, "idle": 0.2})
+    assert list(genre_shares(genres))[0] == "pop"  # largest first
+    assert genre_switches(genres) == 3 and genre_switches(["waltz"]) == 0 and genre_switches([]) == 0
+    shares = style_shares(["street", "ballroom", "idle", "street"])
+    assert shares == {"ballroom_share": 0.25, "solo_share": 0.5, "idle_share": 0.25}
 
 
 # ----------------------------------------------------------------------------- rows
