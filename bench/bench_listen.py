@@ -18,6 +18,8 @@ mixes from the other.
   the first dancing node after each music start (s after it) and the first idle node after the first song
   ends. Summary lines: medians, maxima and the share within the issue's targets (ratio <= 0.25; dancing
   within 2 s at latency 0 and 1 s at full latency; idle within 2 s of the music's end).
+  --no-room drops the quiet room: the speech starts the moment S stops, as when a streamer stops the music and
+  talks (the stop is then the listener telling speech from the music it follows).
 - songs: every shared song alone (its first 2 minutes) through the stream's own decisions at latency 0
   and full latency (the engine at K 8: the listener's decisions do not depend on K): the share of 4-s
   windows after the first 8 s holding an idle node (target <= 0.10).
@@ -106,16 +108,18 @@ def loo_model(banks: tuple[FeatureBank, FeatureBank], leave: list[str], half: in
                         meta={"left_out": leave, "speech_half": half})
 
 
-def make_mix(s: np.ndarray, t: np.ndarray, speech: np.ndarray, seed: int) -> Any:
+def make_mix(s: np.ndarray, t: np.ndarray, speech: np.ndarray, seed: int, room: bool = True) -> Any:
+    """S 30 s, a quiet room 10 s (``room`` False: none, the speech right after the music), speech 20 s, T 30 s."""
     rng = np.random.default_rng(seed)
-    room = quiet_sound("room", 10.0, rng, -60.0)
+    quiet = quiet_sound("room", 10.0, rng, -60.0)
     talk = at_db(np.resize(speech, 20 * SR), -24.0) + quiet_sound("room", 20.0, rng, -60.0)
 
     def cut(y: np.ndarray, a: float) -> np.ndarray:
         return y[int(a * SR): int((a + 30) * SR)] if y.shape[0] >= (a + 30) * SR else np.resize(y, 30 * SR)
 
-    return build_mix([Part(at_db(cut(s, 15.0), -14.0), "music", "S"), Part(room, "quiet", "room"),
-                      Part(talk, "speech", "speech"), Part(at_db(cut(t, 20.0), -16.0), "music", "T")])
+    parts = [Part(at_db(cut(s, 15.0), -14.0), "music", "S"), Part(quiet, "quiet", "room"),
+             Part(talk, "speech", "speech"), Part(at_db(cut(t, 20.0), -16.0), "music", "T")]
+    return build_mix(parts if room else [parts[0], *parts[2:]])
 
 
 def mix_metrics(mix: Any, world: np.ndarray, dancing: np.ndarray) -> dict[str, Any]:
@@ -131,18 +135,20 @@ def mix_metrics(mix: Any, world: np.ndarray, dancing: np.ndarray) -> dict[str, A
     m = float(np.concatenate(music).mean())
     out["speed_music"] = round(m, 4)
     for name in ("room", "speech"):
-        out[f"ratio_{name}"] = round(out[f"speed_{name}"] / m, 3)
+        if f"speed_{name}" in out:
+            out[f"ratio_{name}"] = round(out[f"speed_{name}"] / m, 3)
     node = dancing[::FPS]  # one flag per node
     ends = mix.bounds[:, 1]
     first_end = float(ends[0])
     k = np.flatnonzero(~node[int(math.ceil(first_end)) - 1:])
     out["stop_after_s"] = round(float(k[0] + math.ceil(first_end) - 1 - first_end), 2) if k.size else None
-    start = float(mix.bounds[3, 0])
+    start = float(mix.bounds[mix.names.index("T"), 0])
     k = np.flatnonzero(node[int(math.ceil(start)):])
     out["start_after_s"] = round(float(k[0] + math.ceil(start) - start), 2) if k.size else None
     k = np.flatnonzero(node)
     out["first_start_s"] = round(float(k[0]), 2) if k.size else None
-    out["dancing_in_speech"] = round(float(node[int(mix.bounds[2, 0]) + 2: int(mix.bounds[2, 1])].mean()), 3)
+    a, b = mix.bounds[mix.names.index("speech")]
+    out["dancing_in_speech"] = round(float(node[int(a) + 2: int(b)].mean()), 3)
     return out
 
 
@@ -189,18 +195,18 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
         t = names[(names.index(s) + 7) % len(names)]
         half = i % 2  # the speech the mix plays is the half the listener did not train on
         model = loo_model(banks, [s, t], 1 - half, cfg)
-        mix = make_mix(music[s], music[t], halves[half], i)
+        mix = make_mix(music[s], music[t], halves[half], i, room=not args.no_room)
         ld = dataclasses.replace(loaded, listener=model)
         chor = ld.choreographer(EngineConfig(k=args.k))
         res = dance_audio(LiveDancer(chor, FULL_LATENCY_S, RATES, rig=library_rig(ld), listener=model, lead_s=LEAD_S,
                                      keep_nodes=True), mix.audio)
         flags = np.repeat([n.mode == "dance" for n in res.nodes], FPS)[: res.world.shape[0]]
-        row = {"song": s, "other": t, "latency": "full", **mix_metrics(mix, res.world, flags)}
+        row = {"song": s, "other": t, "latency": "full", "room": not args.no_room, **mix_metrics(mix, res.world, flags)}
         rows["offline"].append(row)
         emit(bench="listen", part="mix", **row)
         if args.live:
             world, dancing = asyncio.run(record_live(ld, mix.audio, args.rate, args.k))
-            row = {"song": s, "other": t, "latency": 0.0, **mix_metrics(mix, world, dancing)}
+            row = {"song": s, "other": t, "latency": 0.0, "room": not args.no_room, **mix_metrics(mix, world, dancing)}
             rows["live"].append(row)
             emit(bench="listen", part="mix", **row)
         log(f"mix {i + 1}/{len(tests)} {s} + {t}")
@@ -210,12 +216,13 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
         target = 1.0 if kind == "offline" else 2.0
         starts = [r["start_after_s"] for r in rs]
         stops = [r["stop_after_s"] for r in rs]
-        emit(bench="listen", part="mix_summary", run=kind, mixes=len(rs),
-             ratio_room_median=float(np.median([r["ratio_room"] for r in rs])),
-             ratio_room_max=max(r["ratio_room"] for r in rs),
+        worst = [max(r.get("ratio_room", 0.0), r["ratio_speech"]) for r in rs]
+        emit(bench="listen", part="mix_summary", run=kind, mixes=len(rs), room=not args.no_room,
+             ratio_room_median=float(np.median([r["ratio_room"] for r in rs])) if not args.no_room else None,
+             ratio_room_max=max(r["ratio_room"] for r in rs) if not args.no_room else None,
              ratio_speech_median=float(np.median([r["ratio_speech"] for r in rs])),
              ratio_speech_max=max(r["ratio_speech"] for r in rs),
-             ratio_within_025=float(np.mean([max(r["ratio_room"], r["ratio_speech"]) <= 0.25 for r in rs])),
+             ratio_within_025=float(np.mean([w <= 0.25 for w in worst])),
              start_median_s=_median(starts), start_max_s=_max(starts),
              start_within_target=float(np.mean([x is not None and x <= target for x in starts])),
              stop_median_s=_median(stops), stop_max_s=_max(stops),
@@ -301,6 +308,9 @@ def main() -> int:
     p.add_argument("--k", type=int, default=128, help="clips per second for the mixes' dances (default 128)")
     p.add_argument("--rate", type=float, default=4.0, help="the live server's clock rate (default 4x)")
     p.add_argument("--no-live", dest="live", action="store_false", help="mixes offline only")
+    p.add_argument("--no-room", action="store_true",
+                   help="mixes without the quiet room: the speech starts as the first song stops (a streamer stops the "
+                        "music and talks)")
     p.add_argument("--song-seconds", type=float, default=120.0)
     p.add_argument("--cost-seconds", type=float, default=40.0)
     args = p.parse_args()
