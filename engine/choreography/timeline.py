@@ -115,13 +115,14 @@ class Timeline:
         return frame_node(i, fps, self.rates) in self.nodes
 
     def due(self, i: int, fps: int, music_s: float, latency_s: float) -> int:
-        """The first frame from ``i`` on that is not due yet when the music is at ``music_s``: frames [i, due) have
-        their node, are past their time (frame j plays when the music reaches j / fps + latency_s) and inside the
-        stream (``n_frames``). Pure arithmetic on the music position: the caller waits for the clock."""
-        j = max(i, math.floor((music_s - latency_s) * fps) + 1)
-        while j > i and not music_s >= (j - 1) / fps + latency_s:  # exact at the boundary, whatever the rounding
+        """The first frame from ``i`` on that the music has not passed at ``music_s``: frames [i, due) have their
+        node, are past their time (frame j plays when the music reaches j / fps + latency_s; a frame whose time is
+        ``music_s`` itself is not past: a viewer who comes at music time 0 gets frame 0) and inside the stream
+        (``n_frames``). Pure arithmetic on the music position: the caller waits for the clock."""
+        j = max(i, math.ceil((music_s - latency_s) * fps))
+        while j > i and not music_s > (j - 1) / fps + latency_s:  # exact at the boundary, whatever the rounding
             j -= 1
-        while music_s >= j / fps + latency_s:
+        while music_s > j / fps + latency_s:
             j += 1
         t = frame_node(i, fps, self.rates)
         while t in self.nodes:

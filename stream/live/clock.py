@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import deque
 
 
 class Clock:
@@ -18,6 +19,10 @@ class Clock:
     def now(self) -> float:
         """Clock seconds since the clock was made."""
         return (time.monotonic() - self._origin) * self.rate
+
+    def at(self, monotonic_s: float) -> float:
+        """The clock's reading at ``time.monotonic()`` = ``monotonic_s`` (past or future)."""
+        return (monotonic_s - self._origin) * self.rate
 
     def to_real(self, clock_seconds: float) -> float:
         """A clock duration in real seconds (for event-loop timeouts)."""
@@ -42,7 +47,11 @@ class MusicClock:
     is live, so frames stop when the audio stops; after ``end`` it runs on freely (the last frames play
     out). Before the first samples arrive it stays at 0: music time 0 is when the music comes, not when its
     stream began (a viewer who joins in between misses nothing). The position never goes backwards.
+    ``position(now)`` also answers for a moment already past, from the last ``HISTORY`` anchorings (a pacer that
+    wakes late asks where the music was when its first viewer came).
     """
+
+    HISTORY = 64
 
     def __init__(self, clock: Clock, ahead_s: float = 1.25) -> None:
         self.clock = clock
@@ -54,6 +63,9 @@ class MusicClock:
         self._live = True
         self._heard = False  # any samples yet
         self._changed = asyncio.Event()
+        # (clock time it took effect, anchor position, anchor time, floor, live, heard): the states, oldest first
+        self._states: deque[tuple[float, float, float, float, bool, bool]] = deque(maxlen=self.HISTORY)
+        self._record(now)
         self.epoch_t0 = clock.epoch(now)
         """Unix time at which music time 0 played (estimated when the stream began: its first samples follow at
         once from a file or a device, within a network hop from a publisher; the hello keeps this one value)."""
@@ -69,22 +81,35 @@ class MusicClock:
         self._anchor_pos = max(self._anchor_pos, music_pos)
         self._anchor_at = self.clock.now()
         self._heard = True
+        self._record(self._anchor_at)
         self._notify()
 
     def end(self) -> None:
         """The source ended: from now on the position runs freely with the clock."""
         self._floor = self.position()
         self._live = False
+        self._record(self.clock.now())
         self._notify()
 
+    def _record(self, at: float) -> None:
+        self._states.append((at, self._anchor_pos, self._anchor_at, self._floor, self._live, self._heard))
+
     def position(self, now: float | None = None) -> float:
+        """Music seconds at clock time ``now`` (default: now); a time before the oldest state kept reads that state."""
         now = self.clock.now() if now is None else now
-        if self._live and not self._heard:
-            return self._floor
-        p = self._anchor_pos + max(0.0, now - self._anchor_at)
-        if self._live:
-            p = min(p, self._anchor_pos + self.ahead_s)
-        return max(p, self._floor)
+        state = self._states[-1]
+        if now < state[0]:
+            for st in reversed(self._states):
+                state = st
+                if st[0] <= now:
+                    break
+        _, anchor_pos, anchor_at, floor, live, heard = state
+        if live and not heard:
+            return floor
+        p = anchor_pos + max(0.0, now - anchor_at)
+        if live:
+            p = min(p, anchor_pos + self.ahead_s)
+        return max(p, floor)
 
     async def wait_until(self, music_pos: float) -> None:
         """Wait until the music reaches ``music_pos`` seconds (wakes on arrivals, else at the deadline)."""

@@ -39,6 +39,11 @@ class FrameSink(Protocol):
         """Someone takes the messages now (frames are worth making)."""
         ...
 
+    @property
+    def active_since(self) -> float | None:
+        """``time.monotonic()`` when someone began taking them (None while nobody does)."""
+        ...
+
     def publish(self, msg: Message, is_frame: bool = True) -> None: ...
 
     async def wait_change(self, *also: Any) -> None:
@@ -302,10 +307,12 @@ class Pipeline:
             self._progress(s, fps, t)
 
     async def _idle(self, s: LiveStream, fps: int, sink: FrameSink, i: int) -> int:
-        """Wait while ``sink`` has no taker; returns the frame a pacer that counted every frame would be at."""
+        """Wait while ``sink`` has no taker; returns the frame a pacer that counted every frame would be at. The frames
+        skipped are those due before the taker came, however late this task wakes to see it."""
         session = s.session
         while True:
-            j = session.due(i, fps, s.music.position())
+            since = sink.active_since
+            j = session.due(i, fps, s.music.position(None if since is None else self.clock.at(since)))
             if j > i:
                 self.seq[fps] += j - i
                 i = j

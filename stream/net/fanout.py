@@ -235,13 +235,23 @@ class Group:
         self.taps: list[Tap] = _Taps(self._changed)
         self._change = asyncio.Event()
         self._snapshot: tuple[Subscriber, ...] | None = None
+        self._active_since: float | None = None
 
     @property
     def active(self) -> bool:
         """Someone takes this group's messages (a subscriber or a tap): frames are worth encoding."""
         return bool(self.subs or self.taps)
 
+    @property
+    def active_since(self) -> float | None:
+        """``time.monotonic()`` when the group last became active (None while it is not)."""
+        return self._active_since if self.active else None
+
     def _changed(self) -> None:
+        if not self.active:
+            self._active_since = None
+        elif self._active_since is None:
+            self._active_since = time.monotonic()
         self._snapshot = None
         self._change.set()
         self._change = asyncio.Event()

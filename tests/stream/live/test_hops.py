@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import numpy as np
 import pytest
@@ -105,6 +106,39 @@ async def test_music_clock_runs_with_the_clock_but_not_far_past_the_audio(timeou
     assert m.position() >= before
 
 
+def test_music_clock_answers_for_a_moment_already_past():
+    """position(t) for a clock time t before the last arrival: where the music was then, not where it is now (a
+    pacer that wakes late skips only the frames due before its first viewer came)."""
+    clock = Clock(rate=1.0)
+    m = MusicClock(clock, ahead_s=1.0)
+    before = clock.now()
+    assert m.position(before) == 0.0
+    m.advance(4.0)  # four seconds arrive at once
+    assert m.position() == pytest.approx(4.0, abs=0.01)
+    assert m.position(before) == 0.0  # before any sample: still at 0
+    at = clock.now()
+    m.advance(6.0)
+    assert m.position(at) == pytest.approx(4.0, abs=0.01) and m.position() >= 6.0
+    assert m.position(before - 10.0) == 0.0  # before the oldest state kept: that state
+
+
+def test_a_groups_active_since_is_when_its_first_taker_came():
+    from stream.net.fanout import Group
+
+    g = Group(20)
+    assert g.active_since is None
+    t0 = time.monotonic()
+    tap1, tap2 = (lambda data, is_frame: None), (lambda data, is_frame: None)
+    g.taps.append(tap1)
+    since = g.active_since
+    assert since is not None and since >= t0
+    g.taps.append(tap2)  # a second taker does not move it
+    assert g.active_since == since
+    g.taps.remove(tap1)
+    g.taps.remove(tap2)
+    assert g.active_since is None
+
+
 def _node(t: int, j: int = 2, beats=()) -> NodeFrames:
     world = np.zeros((20, j, 3), np.float32)
     world[:, :, 0] = (t * 20 + np.arange(20))[:, None]  # x = global 20-fps frame index
@@ -125,6 +159,20 @@ def test_timeline_interpolates_within_a_node_and_extrapolates_past_it():
     assert beats60 == [0, 21, 117]  # each beat once, on the first frame at or after it
     beats20 = [i for i in range(40) if tl.sample(i, 20)[1]]
     assert beats20 == [0, 7, 39]
+
+
+def test_timeline_due_counts_only_the_frames_the_music_has_passed():
+    """Timeline.due: frames strictly before the music position (plus latency) are past; the frame at the position
+    itself is not (a viewer who comes at music time 0, before any sample, gets frame 0); never past the nodes."""
+    tl = Timeline()
+    tl.add(_node(0))
+    tl.add(_node(1))
+    assert tl.due(0, 20, 0.0, 0.0) == 0  # at music 0 nothing has played yet
+    assert tl.due(0, 20, 0.05, 0.0) == 1  # frame 1 (t = 0.05) is at the position: not past
+    assert tl.due(0, 20, 0.051, 0.0) == 2
+    assert tl.due(0, 20, 0.5, 0.25) == 5  # latency: frame j plays at j / fps + 0.25
+    assert tl.due(0, 20, 9.0, 0.0) == 40  # no node past second 1: no frame past it
+    assert tl.due(7, 20, 0.0, 0.0) == 7  # never before i
 
 
 def test_timeline_length_follows_dance_rounding():
