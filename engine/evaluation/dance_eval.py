@@ -70,6 +70,13 @@ def genre_switches(genres: Sequence[str | None]) -> int:
     return sum(a != b for a, b in zip(genres[:-1], genres[1:], strict=True))
 
 
+def genre_switches_per_min(dances: Sequence[Sequence[str | None]], node_s: float = 1.0) -> float:
+    """Genre switches per minute pooled over dances (each its nodes' genres, one node per ``node_s`` seconds); nan
+    without nodes."""
+    nodes = sum(len(g) for g in dances)
+    return sum(genre_switches(g) for g in dances) * 60.0 / (nodes * node_s) if nodes else float("nan")
+
+
 def style_shares(families: Sequence[str | None]) -> dict[str, float]:
     """Share of nodes from ballroom clips, from solo (street) clips, and idle (nan without nodes)."""
     n = len(families)
@@ -208,7 +215,7 @@ def character_row(pieces: list[Piece], root: int, feet: Sequence[int] = (), rate
     steps = [float(d["steps"]) for d in per]
     contacts = [float(d["contacts"]) for d in per]
     jumps = np.concatenate([per_frame_motion(p.world) for p in pieces])
-    br = pool_beat_rms([BeatRms(int(d["beat_n"]), d["beat_mean_sq"], d["beat_random_mean_sq"]) for d in per])
+    br = pool_beat_rms([tracked_beat_rms(d) for d in per])
     return {
         "slow_share": _weighted([d["slow_share"] for d in per], steps),
         "fast_share": _weighted([d["fast_share"] for d in per], steps),
@@ -241,6 +248,10 @@ def charted_beat_rms(per_piece: Sequence[dict[str, float]], on_chart: dict[str, 
     its BeatRms against the chart) and against its tracked music beats elsewhere (the ``music``, ``beat_n``,
     ``beat_mean_sq`` and ``beat_random_mean_sq`` of :func:`piece_character`'s dicts). A tracker's beats can lie on
     the off-beat (a song whose hi-hats are louder than its kick); a chart is the beat a player taps."""
-    parts = [on_chart.get(str(d["music"])) or BeatRms(int(d["beat_n"]), d["beat_mean_sq"], d["beat_random_mean_sq"])
-             for d in per_piece]
-    return pool_beat_rms(parts)
+    return pool_beat_rms([on_chart[str(d["music"])] if str(d["music"]) in on_chart else tracked_beat_rms(d)
+                          for d in per_piece])
+
+
+def tracked_beat_rms(d: dict[str, float]) -> BeatRms:
+    """A piece's BeatRms against its tracked music beats, from :func:`piece_character`'s dict."""
+    return BeatRms(int(d["beat_n"]), d["beat_mean_sq"], d["beat_random_mean_sq"])

@@ -200,7 +200,7 @@ def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], var
         character_row,
         charted_beat_rms,
         genre_shares,
-        genre_switches,
+        genre_switches_per_min,
         piece_character,
         relative_to,
         style_shares,
@@ -225,14 +225,11 @@ def evaluate_variants(loaded: Loaded, music: list[Music], real: list[Piece], var
         rows[name] = variant_row(pieces, ref_motion, root, lib.rates, lib.beat_config, feet=feet)
         per_piece[name] = [{"music": p.name, "seconds": p.seconds, **style_shares(p.families),
                             "genre_shares": genre_shares(p.genres),
-                            "genre_switches_per_min": genre_switches(p.genres) * 60.0 / max(len(p.genres), 1)
-                            if p.genres else float("nan"),
+                            "genre_switches_per_min": genre_switches_per_min([p.genres], lib.rates.hop_seconds),
                             **piece_character(p, root, feet, lib.rates, lib.beat_config)}
                            for p in pieces]
         rows[name].update(style_shares([f for p in pieces for f in p.families]))
-        n_nodes = sum(len(p.genres) for p in pieces)
-        rows[name]["genre_switches_per_min"] = sum(genre_switches(p.genres) for p in pieces) * 60.0 / n_nodes \
-            if n_nodes else float("nan")
+        rows[name]["genre_switches_per_min"] = genre_switches_per_min([p.genres for p in pieces], lib.rates.hop_seconds)
         on_grid: dict[str, BeatRms] = {}
         for p, d in zip(pieces, per_piece[name], strict=True):
             if grids and p.name in grids:

@@ -91,19 +91,21 @@ class MusicClock:
         self._record(self.clock.now())
         self._notify()
 
+    def _state_at(self, now: float) -> tuple[float, float, float, float, bool, bool]:
+        """The state in effect at clock time ``now``: the newest one (the usual case), else the last kept before it,
+        else the oldest kept."""
+        states = self._states
+        if now >= states[-1][0]:
+            return states[-1]
+        return next((st for st in reversed(states) if st[0] <= now), states[0])
+
     def _record(self, at: float) -> None:
         self._states.append((at, self._anchor_pos, self._anchor_at, self._floor, self._live, self._heard))
 
     def position(self, now: float | None = None) -> float:
         """Music seconds at clock time ``now`` (default: now); a time before the oldest state kept reads that state."""
         now = self.clock.now() if now is None else now
-        state = self._states[-1]
-        if now < state[0]:
-            for st in reversed(self._states):
-                state = st
-                if st[0] <= now:
-                    break
-        _, anchor_pos, anchor_at, floor, live, heard = state
+        _, anchor_pos, anchor_at, floor, live, heard = self._state_at(now)
         if live and not heard:
             return floor
         p = anchor_pos + max(0.0, now - anchor_at)

@@ -244,8 +244,8 @@ class Group:
 
     @property
     def active_since(self) -> float | None:
-        """``time.monotonic()`` when the group last became active (None while it is not)."""
-        return self._active_since if self.active else None
+        """``time.monotonic()`` when the group last became active (None while it is not; kept by ``_changed``)."""
+        return self._active_since
 
     def _changed(self) -> None:
         if not self.active:

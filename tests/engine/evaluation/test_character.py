@@ -30,6 +30,7 @@ from engine.evaluation.dance_eval import (
     charted_beat_rms,
     genre_shares,
     genre_switches,
+    genre_switches_per_min,
     piece_character,
     relative_to,
     style_shares,
@@ -288,6 +289,8 @@ def test_genre_and_style_shares_and_switches() -> None:
     assert genre_shares(genres) == pytest.approx({"pop": 0.6, "house": 0.2, "idle": 0.2})
     assert list(genre_shares(genres))[0] == "pop"  # largest first
     assert genre_switches(genres) == 3 and genre_switches(["waltz"]) == 0 and genre_switches([]) == 0
+    assert genre_switches_per_min([genres, ["waltz"] * 5]) == pytest.approx(3 * 60.0 / 10)  # pooled over 10 nodes
+    assert math.isnan(genre_switches_per_min([[]]))
     shares = style_shares(["street", "ballroom", "idle", "street"])
     assert shares == {"ballroom_share": 0.25, "solo_share": 0.5, "idle_share": 0.25}
 
