@@ -22,6 +22,7 @@ from . import (
     serve,
     train,
     train_listener,
+    train_motion_style,
     train_style,
     warmup,
 )
@@ -37,8 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    for command in (library, train, train_listener, train_style, dance, evaluate, serve, devices, send_audio, relay,
-                    warmup, avatar):
+    for command in (library, train, train_motion_style, train_listener, train_style, dance, evaluate, serve, devices,
+                    send_audio, relay, warmup, avatar):
         command.add_parser(sub)
     from clients import cli as clients_cli
 

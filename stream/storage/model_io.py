@@ -76,6 +76,11 @@ def save_models(bundle: ModelBundle, out_dir: str | Path, meta: dict[str, Any]) 
             _save_with_export(cks["tempo"], d / TEMPO_FILE, serving_part)]
 
 
+def save_style_checkpoint(bundle: ModelBundle, out_dir: str | Path, meta: dict[str, Any]) -> Path:
+    """style.pt (S_m, S_d, B_m) alone, with its inference export: for training that changed only the style side."""
+    return _save_with_export(bundle.to_checkpoints(meta)["style"], Path(out_dir) / STYLE_FILE, serving_part)
+
+
 def _present(checkpoint: Path) -> bool:
     """Whether a checkpoint is there, as its torch file or its inference export."""
     return checkpoint.is_file() or export_path(checkpoint).is_file()
