@@ -72,8 +72,12 @@ def run_train_motion_style(args: argparse.Namespace) -> int:
     print(f"training S_d for {cfg.steps} steps on the {len(split.train)} performances the models' split trains on "
           f"(holding out {len(split.held_out)})", flush=True)
     bar = Progress(cfg.steps, "S_d")
-    history = tune_motion_style(bundle, lib, split, cfg, progress=bar.step_callback())
-    bar.close()
+    try:
+        history = tune_motion_style(bundle, lib, split, cfg, progress=bar.step_callback())
+    except ValueError as exc:  # a library that holds none of the split's training performances
+        raise InputError(f"{args.library or 'the default library'}: {exc}") from exc
+    finally:
+        bar.close()
     meta["motion_style_tune"] = {
         "command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "",
         "config": dataclasses.asdict(cfg), "history": history, "library_fingerprint": lib.fingerprint(),

@@ -54,3 +54,15 @@ def test_bad_settings_are_refused(models_with_split: Path, tmp_path: Path, capsy
     assert main(["train-motion-style", "--models", str(models_with_split), "--out", str(tmp_path / "o"),
                  "--steps", "0"]) == 2
     assert "steps >= 1" in capsys.readouterr().err
+
+
+def test_a_library_the_split_does_not_train_on_is_refused(random_models, tiny_library_path: Path, tmp_path: Path,
+                                                          capsys):
+    d = tmp_path / "from"
+    save_models(random_models, d, {"split": {"train": ["nobody"], "held_out": []}})
+    args = ["train-motion-style", "--models", str(d), "--library", str(tiny_library_path), "--out",
+            str(tmp_path / "out"), "--steps", "2"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "none of the split's training performances" in err
+    assert not (tmp_path / "out" / STYLE_FILE).exists()
