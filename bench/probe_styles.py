@@ -71,7 +71,7 @@ def _masked(songs: dict[str, Any], variant: str) -> dict[str, Any]:
 
 
 def part_heads(models: Any) -> None:
-    from engine.training.style_heads import STREET_LABEL, fit_style_heads, replay
+    from engine.training.style_heads import STREET_LABEL, leave_one_out, own_share, replay
     from stream.cli.train_style import held_out_songs
 
     songs = song_inputs(models)
@@ -80,13 +80,8 @@ def part_heads(models: Any) -> None:
         t0 = time.perf_counter()
         inputs = _masked(songs, variant)
         train = {k: v for k, v in inputs.items() if k not in held}
-        own: dict[str, float] = {}
-        for name in sorted(inputs):
-            heads = fit_style_heads({k: v for k, v in train.items() if k != name})
-            fams, genres = replay(heads, inputs[name])
-            lab = inputs[name].label
-            own[name] = float(np.mean([f == "street" for f in fams])) if lab == STREET_LABEL else \
-                float(np.mean([g == lab for g in genres]))
+        loo = leave_one_out(train, sorted(inputs))  # a held-out song's heads: fit on every training song
+        own = {name: own_share(inputs[name].label, *replay(heads, inputs[name])) for name, heads in loo.items()}
         by: dict[str, list[float]] = {}
         for name, share in own.items():
             by.setdefault(inputs[name].label, []).append(share)

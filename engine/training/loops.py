@@ -128,6 +128,36 @@ def genre_loss(models: dict[str, nn.Module], motion: torch.Tensor, genres: torch
     return per.mean()
 
 
+def style_batch(pairs: WindowSampler, every: WindowSampler, rng: np.random.Generator, n_pairs: int, n_genre: int,
+                frames: int, augment: bool) -> dict[str, torch.Tensor]:
+    """One batch of the style stage: ``n_pairs`` paired windows of ``pairs`` (mel, motion, n_beats) and, when
+    ``n_genre`` > 0, ``n_genre`` windows of ``every`` with their genre indices (motion_all, genres), drawn in that
+    order from ``rng``."""
+    j, mel, nb, _ = pairs.sample(rng, n_pairs, frames, augment)
+    out = {
+        "mel": torch.from_numpy(pairs.mel_tensor(mel)),
+        "motion": torch.from_numpy(pairs.motion_tensor(j)),
+        "n_beats": torch.from_numpy(nb),
+    }
+    if n_genre > 0:
+        ja, _, _, _ = every.sample(rng, n_genre, frames, augment)
+        out["motion_all"] = torch.from_numpy(every.motion_tensor(ja))
+        out["genres"] = torch.tensor(every.last_genres, dtype=torch.int64)
+    return out
+
+
+def style_stage_losses(models: dict[str, nn.Module], b: dict[str, torch.Tensor], cfg: TrainConfig,
+                       genre_weight: float) -> dict[str, torch.Tensor]:
+    """eq. (1)'s terms (``style_losses``) on a ``style_batch``, plus ``genre_weight`` times ``genre_loss`` on its
+    genre windows when it has them (``loss`` is the weighted total)."""
+    out = style_losses(models, b["mel"], b["motion"], b["n_beats"], cfg)
+    if "motion_all" in b:
+        g = genre_loss(models, b["motion_all"], b["genres"], cfg)
+        out["genre"] = g
+        out["loss"] = out["loss"] + genre_weight * g
+    return out
+
+
 def tempo_losses(
     models: dict[str, nn.Module],
     x: torch.Tensor,
@@ -200,17 +230,8 @@ class Trainer:
         r = self.lib.rates
         every = self.train_all if sampler is self.train_s else self.val_all
         if stage == "style":
-            j, mel, nb, _ = sampler.sample(rng, self.cfg.batch, r.window_frames, augment)
-            out = {
-                "mel": torch.from_numpy(sampler.mel_tensor(mel)),
-                "motion": torch.from_numpy(sampler.motion_tensor(j)),
-                "n_beats": torch.from_numpy(nb),
-            }
-            if self.cfg.lambda_genre > 0:
-                ja, _, _, _ = every.sample(rng, self.cfg.batch, r.window_frames, augment)
-                out["motion_all"] = torch.from_numpy(every.motion_tensor(ja))
-                out["genres"] = torch.tensor(every.last_genres, dtype=torch.int64)
-            return out
+            return style_batch(sampler, every, rng, self.cfg.batch, self.cfg.batch if self.cfg.lambda_genre > 0 else 0,
+                               r.window_frames, augment)
         if stage == "motion_tempo":
             sampler = every
         j, mel, _, beats = sampler.sample(rng, self.cfg.batch, r.clip_frames, augment)
@@ -239,12 +260,7 @@ class Trainer:
 
     def _losses(self, stage: str, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         if stage == "style":
-            out = style_losses(self.models, b["mel"], b["motion"], b["n_beats"], self.cfg)
-            if "motion_all" in b:
-                g = genre_loss(self.models, b["motion_all"], b["genres"], self.cfg)
-                out["genre"] = g
-                out["loss"] = out["loss"] + self.cfg.lambda_genre * g
-            return out
+            return style_stage_losses(self.models, b, self.cfg, self.cfg.lambda_genre)
         if stage == "motion_tempo":
             return tempo_losses(
                 self.models, b["x"], b["xw"], b["beats"], b["beats_w"], self.cfg, b["speed"], b["speed_w"]

@@ -12,7 +12,7 @@ import torch
 from ..choreography.library import Library
 from ..models.bundle import ModelBundle
 from .data import Norm, Split, WindowSampler
-from .loops import TrainConfig, genre_loss, style_losses
+from .loops import TrainConfig, style_batch, style_stage_losses
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +43,10 @@ def tune_motion_style(bundle: ModelBundle, lib: Library, split: Split,
     """Train ``bundle.motion_style`` (S_d) in place on ``lib``'s training performances (``split.train``; the
     held-out ones are never sampled): eq. (1)'s pull, in-batch contrastive and variance terms against the frozen
     S_m on paired windows, plus ``genre_weight`` times the supervised genre term (``loops.genre_loss``) on windows
-    of every training performance, with or without music. S_m, B_m, the T modules and the normalisation are not
-    touched, so the style heads (which read S_m) and the tempo-density models stay valid. Deterministic given
-    ``cfg.seed``. Returns the mean losses per ``log_every`` steps."""
+    of every training performance, with or without music: the style stage's batch and losses
+    (``loops.style_batch``, ``loops.style_stage_losses``) with S_d alone trained. S_m, B_m, the T modules and the
+    normalisation are not touched, so the style heads (which read S_m) and the tempo-density models stay valid.
+    Deterministic given ``cfg.seed``. Returns the mean losses per ``log_every`` steps."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     where = {n: i for i, n in enumerate(lib.names)}
@@ -72,20 +73,15 @@ def tune_motion_style(bundle: ModelBundle, lib: Library, split: Split,
     try:
         sd.train()
         for step in range(1, cfg.steps + 1):
-            j, mel, nb, _ = pairs.sample(rng, cfg.pair_batch, w, True)
-            out = style_losses(models, torch.from_numpy(pairs.mel_tensor(mel)),
-                               torch.from_numpy(pairs.motion_tensor(j)), torch.from_numpy(nb), base)
-            ja, _, _, _ = every.sample(rng, cfg.genre_batch, w, True)
-            genre = genre_loss(models, torch.from_numpy(every.motion_tensor(ja)),
-                               torch.tensor(every.last_genres, dtype=torch.int64), base)
-            loss = base.lambda_cs * out["pull"] + base.lambda_nce * out["nce"] + base.lambda_var * out["var"] \
-                + cfg.genre_weight * genre
+            # B_m's beat term is in the total too; it reads only the frozen S_m, so it sends S_d no gradient
+            out = style_stage_losses(models, style_batch(pairs, every, rng, cfg.pair_batch, cfg.genre_batch, w, True),
+                                     base, cfg.genre_weight)
             opt.zero_grad()
-            loss.backward()
+            out["loss"].backward()
             torch.nn.utils.clip_grad_norm_(sd.parameters(), 5.0)
             opt.step()
-            for k, v in (("loss", loss), ("pull", out["pull"]), ("nce", out["nce"]), ("genre", genre)):
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            for k in ("loss", "pull", "nce", "genre"):
+                sums[k] = sums.get(k, 0.0) + float(out[k].detach())
             if step % cfg.log_every == 0 or step == cfg.steps:
                 n = step - (history[-1]["step"] if history else 0)
                 history.append({"step": step, **{k: round(v / n, 5) for k, v in sums.items()}})

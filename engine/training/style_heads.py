@@ -167,3 +167,9 @@ def replay(heads: StyleHeads, song: SongInputs, cfg: EngineConfig | None = None,
         if fam != BALLROOM:
             choice.reset()
     return fams, genres
+
+
+def own_share(label: str, fams: Sequence[str], genres: Sequence[str | None]) -> float:
+    """What a ``replay`` got right for a song labelled ``label``: the share of its hops in the street family (a
+    street song) or in its own ballroom genre (a ballroom song)."""
+    return float(np.mean([f == "street" for f in fams] if label == STREET_LABEL else [g == label for g in genres]))

@@ -92,10 +92,9 @@ def collect(ballroom: list[str], street: list[str], models: Any, report: Any = N
 
 
 def run_train_style(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
-    from engine.training.style_heads import STREET_LABEL, fit_style_heads, leave_one_out, replay
+    from engine.training.style_heads import STREET_LABEL, fit_style_heads, leave_one_out, own_share, replay
 
     from ..storage.model_io import load_models, save_style_heads
     from .progress import Progress
@@ -132,7 +131,6 @@ def run_train_style(args: argparse.Namespace) -> int:
         for n in names:
             fams, genres = replay(loo[n], songs[n])
             lab = songs[n].label
-            own = np.mean([f == "street" for f in fams]) if lab == STREET_LABEL else \
-                np.mean([g == lab for g in genres])
+            own = own_share(lab, fams, genres)
             print(f"{n:60s} {lab:8s} {'street' if lab == STREET_LABEL else 'own genre'} share {own:.2f}")
     return 0
