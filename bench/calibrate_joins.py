@@ -1,7 +1,7 @@
 """Calibrate how the dance joins its nodes on Dance with Melody songs nobody reports on.
 
     .venv/bin/python bench/calibrate_joins.py [--param inertia_s] [--values 0.3 0.4 0.5] [--seconds 60] [--every 2]
-                                              [--style auto]
+                                              [--style auto] [--set FIELD=VALUE ...]
 
 A join (a node that does not continue the last one) is inertialized: the old motion's pose and velocity offset
 decays into the new one's over EngineConfig.inertia_s. The decaying offset adds its own velocity: the joints
@@ -101,11 +101,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="the EngineConfig float field to try (default inertia_s)")
     ap.add_argument("--values", type=float, nargs="+", default=[0.3, 0.4, 0.5],
                     help="its values, the first the reference (default 0.3 0.4 0.5)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="another EngineConfig float field held at VALUE for every value tried (repeatable)")
     ap.add_argument("--every", type=int, default=2, help="every N-th training song (default 2)")
     ap.add_argument("--k", type=int, default=512)
     ap.add_argument("--style", default="auto", help="the style setting of every dance (default auto; street: street "
                                                     "clips only, the jump bound against real AIST++ dancers)")
     args = ap.parse_args(argv)
+    fixed: dict[str, float] = {}
+    for item in args.set:
+        field, _, value = item.partition("=")
+        if field not in floats or field == args.param:
+            ap.error(f"--set {item}: not another EngineConfig float field")
+        try:
+            fixed[field] = float(value)
+        except ValueError:
+            ap.error(f"--set {item}: {value!r} is not a number")
     loaded, split, names = calibration_set(args.every)
     lib = loaded.library
     fps, root = lib.rates.motion_fps, lib.skeleton.root
@@ -140,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         add("real", np.asarray(real[0].world, np.float64), np.zeros(0, np.int64), music_s)
         for v in args.values:
             cfg = EngineConfig(k=args.k, style=args.style, style_ref_exclude=tuple(split.held_out), mode="dance",
-                               **{args.param: v})
+                               **fixed, **{args.param: v})
             res = choreograph_audio(run, audio, cfg, name, progress=False)
             add(v, res.world, join_frames(list(res.nodes)), music_s,
                 [run.index.genre[nd.clip] if nd.clip >= 0 else None for nd in res.nodes])
@@ -151,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         a = {k: (np.concatenate(x) if k in ("steps", "genre_runs") else np.asarray(x, np.float64))
              for k, x in acc[v].items()}
         n_near, n_far = a["n_near"].sum(), a["n_far"].sum()
-        line = {"bench": "joins_calibration", "param": args.param, "value": v, "songs": len(names),
+        line = {"bench": "joins_calibration", "param": args.param, "value": v, "set": fixed, "songs": len(names),
                 "seconds": args.seconds,
                 "beat_rms_s": round(float(np.sqrt((a["sq_near"].sum() + a["sq_far"].sum()) / (n_near + n_far))), 4),
                 "beat_rms_after_join_s": round(float(np.sqrt(a["sq_near"].sum() / max(n_near, 1))), 4),
