@@ -223,3 +223,31 @@ def build_mix(parts: Sequence[Part], sr: int = RATES.sample_rate, floor: np.ndar
     ends = np.cumsum([p.audio.shape[0] for p in parts]) / sr
     bounds = np.stack([np.concatenate([[0.0], ends[:-1]]), ends], axis=1)
     return Mix(audio.astype(np.float32), tuple(p.label for p in parts), tuple(p.name for p in parts), bounds)
+
+
+def staccato(y: np.ndarray, rng: np.random.Generator, sr: int = RATES.sample_rate,
+             duty: tuple[float, float] = (0.25, 0.5), depth_db: tuple[float, float] = (20.0, 40.0)) -> np.ndarray:
+    """Music played staccato: a gate open for the first ``duty`` (drawn from the range: 25-50 %) of every beat (or
+    every half beat) of ``y`` and ``depth_db`` (20-40 dB) down between, with 5-ms ramps, the beats librosa's tracker
+    finds in it. What a song's sparse bars
+    sound like (stabs on the beat, a percussion break, a filtered intro): gaps like speech's, on a beat speech
+    lacks. Music without beats is returned as it is. (n,) mono in, (n,) float32 out."""
+    import librosa
+
+    x = np.asarray(y, np.float32)
+    tempo, beats = librosa.beat.beat_track(y=x, sr=sr, units="samples")
+    beats = np.asarray(beats, np.int64)
+    if beats.size < 4:
+        return x
+    if rng.uniform() < 0.4:  # eighths: the half beats too
+        beats = np.sort(np.concatenate([beats, (beats[:-1] + beats[1:]) // 2]))
+    duty_, floor = rng.uniform(*duty), 10.0 ** (-rng.uniform(*depth_db) / 20.0)
+    gain = np.full(x.shape[0], floor, np.float64)
+    ramp = max(int(0.005 * sr), 1)
+    for a, b in zip(beats[:-1], beats[1:], strict=True):
+        n_open = max(int((b - a) * duty_), 2 * ramp + 1)
+        env = np.ones(n_open)
+        env[:ramp] = np.linspace(floor, 1.0, ramp)
+        env[-ramp:] = np.linspace(1.0, floor, ramp)
+        gain[a: a + n_open] = np.maximum(gain[a: a + n_open], env[: max(min(n_open, x.shape[0] - a), 0)])
+    return (x * gain).astype(np.float32)

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..config import RATES, Rates
-from ..evaluation.soundscape import QUIET_KINDS, at_db, quiet_sound, rms_db, vary_speech
+from ..evaluation.soundscape import QUIET_KINDS, at_db, quiet_sound, rms_db, staccato, vary_speech
 from ..models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerHead, ListenerModel
 from ..music.features import LogMel
 from ..music.listen_features import FEATURE_NAMES, ListenFeatures, ready_s
@@ -42,6 +42,11 @@ class ListenTrainConfig:
     music_segment_s: float = 25.0  # ... this long, spread over it
     music_opening: bool = True  # the first stretch is the piece's opening: a live stream hears a song from its start,
     # and an intro (a lone synth, a filtered loop, stop-time hits) sounds like no stretch from inside the song
+    music_staccato: int = 1  # more stretches of each piece played staccato (soundscape.staccato): a song's sparse
+    # bars, stabs and percussion breaks have speech's gaps, but on a beat (bench/bench_listen.py, leave-one-out: songs
+    # within 10 % idle 49 -> 51 of 56 at latency 0; a gate of 25-50 % and 20-40 dB let keyboard clicks dance)
+    staccato_duty: tuple[float, float] = (0.4, 0.7)  # the share of each beat the gate is open (drawn per stretch)
+    staccato_depth_db: tuple[float, float] = (15.0, 30.0)  # how far it closes
     speech_variants: int = 40  # vary_speech variants of each speech recording ...
     speech_seconds: float = 16.0  # ... the re-spliced ones this long
     quiet_seconds: float = 12.0
@@ -105,6 +110,10 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
     def music_piece(y: np.ndarray, at: int, seg: int, name: str) -> _Piece:
         return _Piece(at_db(y[at: at + seg], rng.uniform(-30.0, -8.0)), MUSIC, (name,))
 
+    def staccato_piece(y: np.ndarray, at: int, seg: int, name: str) -> _Piece:
+        z = staccato(y[at: at + seg], rng, sr, cfg.staccato_duty, cfg.staccato_depth_db)
+        return _Piece(at_db(z, rng.uniform(-30.0, -8.0)), MUSIC, (name,))
+
     def speech_piece(y: np.ndarray, v: int, name: str) -> _Piece:
         return _Piece(vary_speech(y, rng, v, sr, cfg.speech_seconds), SPEECH, (f"speech:{name}",))
 
@@ -119,6 +128,9 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
             if j == 0 and cfg.music_opening:
                 at = 0
             items.append((f"{name}@{j}", partial(music_piece, y, at, seg, name)))
+        for j in range(cfg.music_staccato):
+            at = int(rng.integers(0, max(y.shape[0] - seg, 0) + 1))
+            items.append((f"{name}@staccato{j}", partial(staccato_piece, y, at, seg, name)))
     for name, y in speech.items():
         for v in range(cfg.speech_variants):
             items.append((f"{name}#{v}", partial(speech_piece, y, v, name)))

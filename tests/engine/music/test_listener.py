@@ -10,7 +10,7 @@ import pytest
 
 from engine.config import RATES
 from engine.errors import CheckpointError
-from engine.evaluation.soundscape import QUIET_KINDS, Part, at_db, build_mix, quiet_sound
+from engine.evaluation.soundscape import QUIET_KINDS, Part, at_db, build_mix, quiet_sound, staccato
 from engine.models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerModel
 from engine.music.features import LogMel
 from engine.music.listen_features import FEATURE_NAMES, ListenFeatures
@@ -183,3 +183,48 @@ def test_training_separates_the_classes(song: np.ndarray, speech: np.ndarray) ->
     assert MUSIC not in set(yo.tolist())  # leaving a group out leaves every stream built from it out
     acc = np.mean(np.argmax(m.log_proba(x), axis=1) == y)
     assert acc > 0.6
+
+
+def _click_track(seconds: float, bpm: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(audio: a held tone with a noise burst on every beat, the beats' sample indices)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * SR)) / SR
+    y = 0.1 * np.sin(2 * np.pi * 220.0 * t)
+    beats = (np.arange(0.5, seconds - 0.5, 60.0 / bpm) * SR).astype(np.int64)
+    for b in beats:
+        y[b: b + 600] += rng.normal(0.0, 0.5, 600)
+    return y.astype(np.float32), beats
+
+
+def test_staccato_gates_music_between_its_beats() -> None:
+    """soundscape.staccato: the music falls 20-40 dB while the gate is closed, and the gate opens on the music's
+    beat grid (on a beat, or on a half beat for eighths: librosa's tracker may take every other beat), so the
+    gaps are on the beat; music without beats (here silence) comes back as it was; seeded."""
+    y, beats = _click_track(12.0, 120.0)
+    z = staccato(y, np.random.default_rng(1))
+    assert z.shape == y.shape and z.dtype == np.float32
+    np.testing.assert_array_equal(z, staccato(y, np.random.default_rng(1)))
+    hop = SR // 100  # 10-ms frames
+    n = y.shape[0] // hop
+    gain = np.abs(z[: n * hop].astype(np.float64)).reshape(n, hop).max(axis=1) \
+        / np.abs(y[: n * hop].astype(np.float64)).reshape(n, hop).max(axis=1)
+    inner = slice(int(beats[2]) // hop, int(beats[-2]) // hop)
+    assert 20 * np.log10(gain[inner].max() / np.sort(gain[inner])[: (inner.stop - inner.start) // 4].mean()) > 18
+    opens = np.flatnonzero((gain[1:] >= 0.5) & (gain[:-1] < 0.5)) + 1  # frames where the gate opens
+    opens = opens[(opens > inner.start) & (opens < inner.stop)]
+    assert opens.size >= 6
+    half = np.median(np.diff(beats)) / 2 / hop  # the half-beat grid, in frames
+    phase = (opens - beats[0] / hop) % half
+    assert np.all(np.minimum(phase, half - phase) <= 4), phase  # within 40 ms of the grid
+    np.testing.assert_array_equal(staccato(np.zeros(SR * 5, np.float32), np.random.default_rng(1)),
+                                  np.zeros(SR * 5, np.float32))
+
+
+def test_staccato_streams_are_the_songs_group(song: np.ndarray, speech: np.ndarray) -> None:
+    """build_bank's music_staccato streams are music and belong to their song's group (left out with it)."""
+    cfg = ListenTrainConfig(music_segments=1, music_segment_s=8.0, music_staccato=1, speech_variants=1,
+                            speech_seconds=6.0, quiet_seconds=3.0, quiet_levels=(-55.0,))
+    bank = build_bank({"song": song}, {"voice": speech}, cfg)
+    assert "song@staccato0" in bank.frames and bank.groups["song@staccato0"][-1] == "song"
+    assert MUSIC in set(bank.labels["song@staccato0"].tolist())
+    assert "song@staccato0" not in {k for k in bank.frames if "song" not in bank.groups[k]}
