@@ -227,15 +227,15 @@ def build_mix(parts: Sequence[Part], sr: int = RATES.sample_rate, floor: np.ndar
 
 def staccato(y: np.ndarray, rng: np.random.Generator, sr: int = RATES.sample_rate,
              duty: tuple[float, float] = (0.25, 0.5), depth_db: tuple[float, float] = (20.0, 40.0)) -> np.ndarray:
-    """Music played staccato: a gate open for the first ``duty`` (drawn from the range: 25-50 %) of every beat (or
-    every half beat) of ``y`` and ``depth_db`` (20-40 dB) down between, with 5-ms ramps, the beats librosa's tracker
-    finds in it. What a song's sparse bars
-    sound like (stabs on the beat, a percussion break, a filtered intro): gaps like speech's, on a beat speech
-    lacks. Music without beats is returned as it is. (n,) mono in, (n,) float32 out."""
+    """Music played staccato: a gate open for the first ``duty`` of every beat (or, 40 % of the time, every half
+    beat) that librosa's tracker finds in ``y``, and ``depth_db`` down between, with 5-ms ramps (both drawn from
+    their ranges once per call). What a song's sparse bars sound like (stabs on the beat, a percussion break, a
+    filtered intro): gaps like speech's, on a beat speech lacks. Music without beats is returned as it is. (n,) mono
+    in, (n,) float32 out."""
     import librosa
 
     x = np.asarray(y, np.float32)
-    tempo, beats = librosa.beat.beat_track(y=x, sr=sr, units="samples")
+    _, beats = librosa.beat.beat_track(y=x, sr=sr, units="samples")
     beats = np.asarray(beats, np.int64)
     if beats.size < 4:
         return x
@@ -249,5 +249,6 @@ def staccato(y: np.ndarray, rng: np.random.Generator, sr: int = RATES.sample_rat
         env = np.ones(n_open)
         env[:ramp] = np.linspace(floor, 1.0, ramp)
         env[-ramp:] = np.linspace(1.0, floor, ramp)
-        gain[a: a + n_open] = np.maximum(gain[a: a + n_open], env[: max(min(n_open, x.shape[0] - a), 0)])
+        part = gain[a: a + n_open]  # a view: the gate's open stretch, cut at the end of y
+        part[:] = np.maximum(part, env[: part.shape[0]])
     return (x * gain).astype(np.float32)

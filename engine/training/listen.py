@@ -107,11 +107,10 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
     sr = rates.sample_rate
     items: list[tuple[str, Callable[[], _Piece]]] = []
 
-    def music_piece(y: np.ndarray, at: int, seg: int, name: str) -> _Piece:
-        return _Piece(at_db(y[at: at + seg], rng.uniform(-30.0, -8.0)), MUSIC, (name,))
-
-    def staccato_piece(y: np.ndarray, at: int, seg: int, name: str) -> _Piece:
-        z = staccato(y[at: at + seg], rng, sr, cfg.staccato_duty, cfg.staccato_depth_db)
+    def music_piece(y: np.ndarray, at: int, seg: int, name: str, gated: bool = False) -> _Piece:
+        z = y[at: at + seg]
+        if gated:
+            z = staccato(z, rng, sr, cfg.staccato_duty, cfg.staccato_depth_db)
         return _Piece(at_db(z, rng.uniform(-30.0, -8.0)), MUSIC, (name,))
 
     def speech_piece(y: np.ndarray, v: int, name: str) -> _Piece:
@@ -130,7 +129,7 @@ def build_bank(music: Mapping[str, np.ndarray], speech: Mapping[str, np.ndarray]
             items.append((f"{name}@{j}", partial(music_piece, y, at, seg, name)))
         for j in range(cfg.music_staccato):
             at = int(rng.integers(0, max(y.shape[0] - seg, 0) + 1))
-            items.append((f"{name}@staccato{j}", partial(staccato_piece, y, at, seg, name)))
+            items.append((f"{name}@staccato{j}", partial(music_piece, y, at, seg, name, True)))
     for name, y in speech.items():
         for v in range(cfg.speech_variants):
             items.append((f"{name}#{v}", partial(speech_piece, y, v, name)))

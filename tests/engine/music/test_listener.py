@@ -227,4 +227,5 @@ def test_staccato_streams_are_the_songs_group(song: np.ndarray, speech: np.ndarr
     bank = build_bank({"song": song}, {"voice": speech}, cfg)
     assert "song@staccato0" in bank.frames and bank.groups["song@staccato0"][-1] == "song"
     assert MUSIC in set(bank.labels["song@staccato0"].tolist())
-    assert "song@staccato0" not in {k for k in bank.frames if "song" not in bank.groups[k]}
+    _, y_out = bank.arrays(leave_out=["song"])
+    assert MUSIC not in set(y_out.tolist())  # leaving the song out leaves its staccato stream out too
