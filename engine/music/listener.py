@@ -27,9 +27,13 @@ class ListenConfig:
     """The HMM over the classifier's frames and the dance decision of a node."""
 
     switch_cost: float = 4.0  # nats to change between speech and quiet (the hysteresis)
-    music_on_cost: float = 1.5  # nats to change to music (chosen on every 4th mix of bench_listen, offset 0)
-    music_off_cost: float = 4.0  # nats to change from music
-    evidence_weight: float = 0.5  # the classifier's log-probabilities are scaled by this (its frames overlap)
+    # music_on_cost, music_off_cost and evidence_weight were chosen for the hidden-layer heads on a 3x3x3 grid, by
+    # leave-one-out over the 56 pieces of bench_listen --part songs (the most pieces idle in at most 10 % of 4-s
+    # windows at both latencies, then the fastest starts and stops on every 4th mix, offset 0, with every stop within
+    # 2 s and no speech danced); 55 of 56 pieces chose these, one (0.5, 0.5, 4.0)
+    music_on_cost: float = 1.0  # nats to change to music
+    music_off_cost: float = 5.0  # nats to change from music
+    evidence_weight: float = 0.3  # the classifier's log-probabilities are scaled by this (its frames overlap)
     history_s: float = 12.0  # listener frames kept for the smoother
     music_share: float = 0.5  # a second dances when at least this share of it is heard as music
     bridge_s: float = 2.0  # a break shorter than this between two heard stretches of music is still the song

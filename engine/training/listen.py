@@ -55,8 +55,9 @@ class ListenTrainConfig:
     warm_s: float = 1.0  # frames this soon after a stream starts are left out (no floor yet)
     settle_s: float = 0.2  # frames this soon after a change of sound are left out (they still hear the last one)
     l2: float = 1e-3  # weight decay of the fit
-    steps: int = 200  # LBFGS iterations
-    hidden: int = 0  # hidden units of each head (0: logistic)
+    steps: int = 100  # LBFGS iterations
+    hidden: int = 16  # hidden units of each head (0: logistic; bench_listen leave-one-out, songs within 10 % idle at
+    # latency 0 / full: 51 / 54 of 56 with logistic heads, 53 / 55 with 16 units and the HMM costs chosen for them)
     heads: tuple[tuple[str, ...], ...] = HEADS
 
 

@@ -39,8 +39,8 @@ def add_parser(sub: Any) -> None:
                         "runs/models/listener.pt; a model folder holding listener.pt uses it in place of the "
                         "default one; copy both: without the export the next start rebuilds it with torch)")
     t.add_argument("--seed", type=int, default=0, help="random seed of the streams built (default 0)")
-    t.add_argument("--hidden", type=int, default=0, metavar="H",
-                   help="hidden units per head (default 0: logistic heads)")
+    t.add_argument("--hidden", type=int, default=None, metavar="H",
+                   help="hidden units per head (default 16, a tanh layer; 0: logistic heads)")
     t.set_defaults(func=run_train_listener)
 
 
@@ -79,7 +79,7 @@ def run_train_listener(args: argparse.Namespace) -> int:
     from ..storage.model_io import save_listener
     from .progress import Progress
 
-    if args.hidden < 0:
+    if args.hidden is not None and args.hidden < 0:
         raise InputError("--hidden must be 0 or more")
     t0 = time.monotonic()
     music_files, speech_files = audio_files(args.music), audio_files(args.speech)
@@ -90,7 +90,9 @@ def run_train_listener(args: argparse.Namespace) -> int:
         bar.update(i, f.name)
         (music if i < len(music_files) else speech)[audio_name(f)] = load_audio(f, RATES.sample_rate)
     bar.close()
-    cfg = ListenTrainConfig(seed=args.seed, hidden=args.hidden)
+    cfg = ListenTrainConfig(seed=args.seed)
+    if args.hidden is not None:
+        cfg = dataclasses.replace(cfg, hidden=args.hidden)
     print(f"building streams from {len(music)} pieces of music and {len(speech)} speech recordings", flush=True)
     bar = Progress(1, "features")
 
