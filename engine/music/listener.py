@@ -108,9 +108,15 @@ class Listener:
     def feed(self, mel: np.ndarray) -> None:
         """(f, n_mels) dB frames following those fed before."""
         x = self.features.feed(mel)
-        if not x.shape[0]:
+        if x.shape[0]:
+            self.filter(self.model.log_proba(x))
+
+    def filter(self, log_proba: np.ndarray) -> None:
+        """(k, 3) the classifier's log-probabilities of the next k listener frames into the HMM (``feed`` computes
+        them; a calibration replays stored ones through the same filter)."""
+        if not log_proba.shape[0]:
             return
-        lp = self.model.log_proba(x) * self.cfg.evidence_weight
+        lp = np.asarray(log_proba, np.float64) * self.cfg.evidence_weight
         emit = np.exp(lp - lp.max(axis=1, keepdims=True))
         a, at = self._alpha, self._a
         for e in emit:

@@ -57,7 +57,7 @@ class ListenTrainConfig:
     l2: float = 1e-3  # weight decay of the fit
     steps: int = 100  # LBFGS iterations
     hidden: int = 16  # hidden units of each head (0: logistic; bench_listen leave-one-out, songs within 10 % idle at
-    # latency 0 / full: 51 / 54 of 56 with logistic heads, 53 / 55 with 16 units and the HMM costs chosen for them)
+    # latency 0 / full: 51 / 54 of 56 with logistic heads, 55 / 55 with 16 units and the HMM costs chosen for them)
     heads: tuple[tuple[str, ...], ...] = HEADS
 
 

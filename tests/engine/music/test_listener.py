@@ -81,6 +81,20 @@ def test_feeding_does_not_change_the_features(song: np.ndarray) -> None:
     np.testing.assert_allclose(np.nan_to_num(parts), np.nan_to_num(whole), rtol=0, atol=1e-9)
 
 
+def test_replayed_log_probabilities_give_the_same_hearing(model: ListenerModel, song: np.ndarray,
+                                                          speech: np.ndarray) -> None:
+    """bench/calibrate_listener.py replays stored classifier frames through ``filter``: the same spans as ``feed``."""
+    mel = LogMel(RATES).offline(np.concatenate([song[: 6 * SR], speech[: 6 * SR]]))
+    fed, replayed = Listener(model), Listener(model)
+    lp = model.log_proba(ListenFeatures(RATES).feed(mel))
+    per_s = int(round(fed.fps))
+    for t in range(12):
+        fed.feed(mel[t * RATES.mel_fps: (t + 1) * RATES.mel_fps])
+        replayed.filter(lp[t * per_s: (t + 1) * per_s])
+        assert fed.n == replayed.n and fed.span(max(t - 3.0, 0.0), t + 1.0) == replayed.span(max(t - 3.0, 0.0), t + 1.0)
+    assert {fed.span(float(t), t + 1.0).state for t in range(12)} >= {CLASSES[MUSIC], CLASSES[SPEECH]}
+
+
 def test_a_mix_of_song_room_and_speech(model: ListenerModel, song: np.ndarray, speech: np.ndarray) -> None:
     rng = np.random.default_rng(0)
     mix = build_mix([Part(at_db(song[: 14 * SR], -16.0), "music"), Part(quiet_sound("room", 8.0, rng, -60.0), "quiet"),
@@ -170,15 +184,17 @@ def test_checkpoint_round_trip_and_strict_load(model: ListenerModel) -> None:
         ListenerModel.from_checkpoint({**ck, "config": {**ck["config"], "features": ["excess"]}}, "features")
 
 
-def test_training_separates_the_classes(song: np.ndarray, speech: np.ndarray) -> None:
+@pytest.mark.parametrize("hidden", [0, 4])
+def test_training_separates_the_classes(song: np.ndarray, speech: np.ndarray, hidden: int) -> None:
     cfg = ListenTrainConfig(music_segments=1, music_segment_s=10.0, speech_variants=3, speech_seconds=8.0,
-                            quiet_seconds=5.0, quiet_levels=(-55.0,), steps=50,
+                            quiet_seconds=5.0, quiet_levels=(-55.0,), steps=50, hidden=hidden,
                             heads=(("excess", "full"), ("excess", "full", "gap1", "flux", "pulse2", "hold")))
     bank = build_bank({"song": song}, {"voice": speech}, cfg)
     x, y = bank.arrays()
     assert set(y.tolist()) == {MUSIC, SPEECH, QUIET}
     m = fit_listener(x, y, cfg)
     assert len(m.heads) == 2 and m.meta["frames"] == x.shape[0]
+    assert all(h.hidden == hidden for h in m.heads)
     xo, yo = bank.arrays(leave_out=["song"])
     assert MUSIC not in set(yo.tolist())  # leaving a group out leaves every stream built from it out
     acc = np.mean(np.argmax(m.log_proba(x), axis=1) == y)

@@ -1,0 +1,234 @@
+"""Choose the listener HMM's costs by leave-one-out: the classifier's frames replayed through the HMM on a grid.
+
+    .venv/bin/python bench/calibrate_listener.py                     # the 3x3x3 grid the shipped costs came from
+    .venv/bin/python bench/calibrate_listener.py --weights 0.3 --on 1 --off 5 --report   # one point, and the
+                                                                     # reported mixes (--offset 2) beside it
+
+The classifier's log-probabilities do not depend on the HMM, so they are computed once per piece (each by a
+listener refitted without it, as in bench_listen.py: the songs of `--part songs --all` and every 4th mix,
+``--offset``, with the half of the speech the listener did not train on; cached in ~/.cache/choreograph, about
+30 minutes to build on 2 cores with hidden-layer heads) and replayed through ``Listener.filter`` and ``span``
+with the stream's timing (a node is decided once audio up to t + latency - lead has arrived, as in
+``LiveDancer``; the features come from the offline log-mel, so the figures differ a little from bench_listen's,
+which runs the stream itself and is what reports).
+
+For every grid point (evidence_weight x music_on_cost x music_off_cost): the pieces idle in at most 10 % of 4-s
+windows after their first 8 s, at latency 0 and at full latency, and on the calibration mixes the starts, the
+stops and the speech danced. A point is admissible when every calibration mix stops dancing within 2 s and no
+second of speech dances, at both latencies. Each piece's costs are chosen without it: the admissible point with
+the most other pieces within 10 %, then the fewest seconds of starts and stops on the calibration mixes, then the
+least idle share over the other pieces. One JSON line per grid point, then the choice for every piece.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import hashlib
+import itertools
+import json
+import math
+import sys
+from typing import Any
+
+import numpy as np
+from bench_listen import SR, bank_for, load_sources, loo_model, make_mix
+from common import REPO, emit, logger
+
+sys.path.insert(0, str(REPO))
+
+from engine.config import FULL_LATENCY_S, RATES  # noqa: E402
+from engine.music.features import LogMel  # noqa: E402
+from engine.music.listen_features import ListenFeatures  # noqa: E402
+from engine.music.listener import ListenConfig, Listener  # noqa: E402
+from engine.training.listen import ListenTrainConfig  # noqa: E402
+
+log = logger("calibrate_listener")
+LEAD_S = 0.3  # the server's default lead, as bench_listen
+LATENCIES = (0.0, FULL_LATENCY_S)
+
+
+def features(audio: np.ndarray) -> np.ndarray:
+    """(n, N_FEATURES) listener features of ``audio``, fed a second of mel frames at a time."""
+    mel = LogMel(RATES).offline(audio)
+    f = ListenFeatures(RATES)
+    hop = RATES.mel_fps
+    return np.concatenate([f.feed(mel[i: i + hop]) for i in range(0, mel.shape[0], hop)])
+
+
+def _cached(name: str, key: object, build: Any) -> dict[str, np.ndarray]:
+    """``build()``'s arrays, kept in ~/.cache/choreograph under a hash of ``key``."""
+    from stream.storage.fileio import cache_dir
+
+    path = cache_dir() / f"listen-calibration-{name}-{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}.npz"
+    if not path.is_file():
+        arrays = build()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **arrays)
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
+    """{"songs": {name: (n, 3)}, "mixes": {key: ((n, 3), bounds, names)}}, every piece judged leave-one-out: the
+    songs (none when ``offset`` is given) or every 4th mix from song ``offset``, with and without the room."""
+    cfg = ListenTrainConfig()
+    music, speech = load_sources()
+    half = speech.shape[0] // 2
+    halves = [speech[:half], speech[half:]]
+    names = sorted(music)
+    banks: list[Any] = []
+
+    def bank() -> tuple[Any, Any]:
+        if not banks:
+            banks.extend([bank_for(music, {}, cfg), bank_for({}, {"half0": halves[0], "half1": halves[1]}, cfg)])
+        return banks[0], banks[1]
+
+    def songs() -> dict[str, np.ndarray]:
+        out = {}
+        for i, s in enumerate(names):
+            out[s] = loo_model(bank(), [s], i % 2, cfg).log_proba(features(music[s][: int(song_seconds * SR)]))
+            log(f"song {i + 1}/{len(names)} {s}")
+        return out
+
+    def mixes() -> dict[str, np.ndarray]:
+        out = {}
+        for i, s in enumerate(names[offset::4]):  # the mixes of bench_listen --part mixes --every 4 --offset
+            t = names[(names.index(s) + 7) % len(names)]
+            for room in (True, False):
+                mix = make_mix(music[s], music[t], halves[i % 2], i, room=room)
+                k = f"{s}|{t}|{int(room)}"
+                out[k] = loo_model(bank(), [s, t], 1 - i % 2, cfg).log_proba(features(mix.audio))
+                out[k + "/bounds"] = mix.bounds
+                out[k + "/names"] = np.array(mix.names)
+            log(f"mix {i + 1} {s} + {t}")
+        return out
+
+    key = (cfg, names, song_seconds)
+    if offset is None:
+        return {"songs": _cached("songs", key, songs), "mixes": {}}
+    z = _cached(f"mixes{offset}", (key, offset), mixes)
+    return {"songs": {}, "mixes": {k: (z[k], z[k + "/bounds"], [str(n) for n in z[k + "/names"]])
+                                   for k in z if "/" not in k}}
+
+
+def decide(lp: np.ndarray, cfg: ListenConfig, latency_s: float, seconds: float) -> np.ndarray:
+    """(nodes,) bool: whether each second dances, its decision taken when the stream takes it (LiveDancer._n_due:
+    node t once the audio up to t + latency - lead has arrived, a hop of 1 s at a time; all at the end)."""
+    lis = Listener(None, RATES, cfg)  # type: ignore[arg-type]  # replayed frames need no model
+    per_s = int(round(lis.fps))
+    n_nodes = int(math.ceil(seconds - 1e-9))
+    flags: list[bool] = []
+    fed = 0
+    for a in [*range(1, int(math.floor(seconds)) + 1), None]:
+        upto = lp.shape[0] if a is None else min(per_s * a, lp.shape[0])
+        lis.filter(lp[fed: upto])
+        fed = upto
+        due = n_nodes if a is None else min(int(math.floor(a - latency_s + LEAD_S + 1e-9)) + 1, n_nodes)
+        while len(flags) < due:
+            t = len(flags)
+            flags.append(lis.span(float(t), float(t + 1)).is_music)
+    return np.array(flags)
+
+
+def idle_share(dancing: np.ndarray) -> float:
+    """The share of 4-s windows after the first 8 s holding an idle second (bench_listen --part songs)."""
+    idle = ~dancing
+    wins = [idle[a: a + 4].any() for a in range(8, len(idle) - 3, 4)]
+    return float(np.mean(wins)) if wins else 0.0
+
+
+def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> tuple[float, float, float]:
+    """(seconds to the first idle node after the first song, to the first dancing node after the second song
+    starts, the share of speech seconds danced after their first 2 s), as bench_listen's mix_metrics."""
+    end = float(bounds[0, 1])
+    k = np.flatnonzero(~dancing[int(math.ceil(end)) - 1:])
+    stop = float(k[0] + math.ceil(end) - 1 - end) if k.size else 30.0
+    start_t = float(bounds[names.index("T"), 0])
+    k = np.flatnonzero(dancing[int(math.ceil(start_t)):])
+    start = float(k[0] + math.ceil(start_t) - start_t) if k.size else 30.0
+    a, b = bounds[names.index("speech")]
+    return stop, start, float(dancing[int(a) + 2: int(b)].mean())
+
+
+def evaluate(point: dict[str, float], data: dict[str, Any]) -> dict[str, Any]:
+    cfg = ListenConfig(**point)
+    row: dict[str, Any] = {"point": point, "shares": {}, "mixes": {}}
+    for lat in LATENCIES:
+        row["shares"][lat] = {s: idle_share(decide(lp, cfg, lat, lp.shape[0] / 10.0))
+                              for s, lp in data["songs"].items()}
+        row["mixes"][lat] = [mix_timing(decide(lp, cfg, lat, float(b[-1, 1])), b, n)
+                             for lp, b, n in data["mixes"].values()]
+    return row
+
+
+def summary(row: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for lat in LATENCIES:
+        m = row["mixes"][lat]
+        target = 2.0 if lat == 0 else 1.0
+        songs = {"songs_within_010": sum(v <= 0.10 for v in row["shares"][lat].values())} if row["shares"][lat] else {}
+        out[f"latency_{lat:g}"] = {
+            **songs, "mixes": len(m), "stops_within_2s": sum(s <= 2.0 for s, _, _ in m),
+            "starts_within_target": sum(st <= target for _, st, _ in m), "stop_max_s": max(s for s, _, _ in m),
+            "start_max_s": max(st for _, st, _ in m), "speech_danced_max": round(max(d for _, _, d in m), 3)}
+    return out
+
+
+def choose(table: list[dict[str, Any]], leave: str | None) -> int:
+    """The index of the point chosen without piece ``leave`` (see the module's docstring)."""
+    best: tuple[Any, ...] | None = None
+    pick = -1
+    for i, row in enumerate(table):
+        if any(s > 2.0 or d > 0.0 for lat in LATENCIES for s, _, d in row["mixes"][lat]):
+            continue
+        ok = sum(v <= 0.10 for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
+        secs = sum(s + st for lat in LATENCIES for s, st, _ in row["mixes"][lat])
+        idle = sum(v for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
+        key = (ok, -secs, -idle)
+        if best is None or key > best:
+            best, pick = key, i
+    if pick < 0:
+        raise SystemExit("no grid point stops every calibration mix within 2 s without dancing to speech")
+    return pick
+
+
+def floats(s: str) -> list[float]:
+    return [float(v) for v in s.split(",")]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--weights", type=floats, default=[0.2, 0.3, 0.5], help="evidence_weight values (comma list)")
+    p.add_argument("--on", type=floats, default=[0.5, 1.0, 1.5], help="music_on_cost values")
+    p.add_argument("--off", type=floats, default=[4.0, 5.0, 6.0], help="music_off_cost values")
+    p.add_argument("--offset", type=int, default=0, help="the calibration mixes: every 4th from this song (default "
+                   "0; bench_listen reports on --offset 2)")
+    p.add_argument("--report", action="store_true", help="also replay the reported mixes (--offset 2) per point")
+    p.add_argument("--song-seconds", type=float, default=120.0)
+    args = p.parse_args()
+    data = {"songs": log_probas(None, args.song_seconds)["songs"],
+            "mixes": log_probas(args.offset, args.song_seconds)["mixes"]}
+    rep = log_probas(2, args.song_seconds) if args.report else None
+    points = [dict(evidence_weight=w, music_on_cost=on, music_off_cost=off)
+              for w, on, off in itertools.product(args.weights, args.on, args.off)]
+    table = []
+    for pt in points:
+        row = evaluate(pt, data)
+        table.append(row)
+        extra = {"reported_mixes": summary(evaluate(pt, {"songs": {}, "mixes": rep["mixes"]}))} if rep else {}
+        emit(bench="calibrate_listener", part="point", **pt, **summary(row), **extra)
+    chosen = {s: choose(table, s) for s in data["songs"]}
+    g = choose(table, None)
+    counts = collections.Counter(json.dumps(table[i]["point"], sort_keys=True) for i in chosen.values())
+    emit(bench="calibrate_listener", part="choice", chosen=table[g]["point"], leave_one_out_choices=dict(counts))
+    for lat in LATENCIES:
+        shares = {s: table[i]["shares"][lat][s] for s, i in chosen.items()}
+        emit(bench="calibrate_listener", part="leave_one_out", latency=lat, songs=len(shares),
+             within_010=sum(v <= 0.10 for v in shares.values()),
+             over=sorted(((round(v, 3), s) for s, v in shares.items() if v > 0.10), reverse=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
