@@ -138,18 +138,32 @@ def mix_metrics(mix: Any, world: np.ndarray, dancing: np.ndarray) -> dict[str, A
         if f"speed_{name}" in out:
             out[f"ratio_{name}"] = round(out[f"speed_{name}"] / m, 3)
     node = dancing[::FPS]  # one flag per node
-    ends = mix.bounds[:, 1]
-    first_end = float(ends[0])
-    k = np.flatnonzero(~node[int(math.ceil(first_end)) - 1:])
-    out["stop_after_s"] = round(float(k[0] + math.ceil(first_end) - 1 - first_end), 2) if k.size else None
-    start = float(mix.bounds[mix.names.index("T"), 0])
-    k = np.flatnonzero(node[int(math.ceil(start)):])
-    out["start_after_s"] = round(float(k[0] + math.ceil(start) - start), 2) if k.size else None
+    out.update(node_timing(node, mix.bounds, list(mix.names)))
     k = np.flatnonzero(node)
     out["first_start_s"] = round(float(k[0]), 2) if k.size else None
-    a, b = mix.bounds[mix.names.index("speech")]
+    return out
+
+
+def node_timing(node: np.ndarray, bounds: np.ndarray, names: list[str]) -> dict[str, Any]:
+    """From one dancing flag per node of a mix: seconds to the first idle node after the first song ends and to the
+    first dancing node after song T starts (None: never), and the share of the speech's nodes danced after its
+    first 2 s."""
+    out: dict[str, Any] = {}
+    first_end = float(bounds[0, 1])
+    k = np.flatnonzero(~node[int(math.ceil(first_end)) - 1:])
+    out["stop_after_s"] = round(float(k[0] + math.ceil(first_end) - 1 - first_end), 2) if k.size else None
+    start = float(bounds[names.index("T"), 0])
+    k = np.flatnonzero(node[int(math.ceil(start)):])
+    out["start_after_s"] = round(float(k[0] + math.ceil(start) - start), 2) if k.size else None
+    a, b = bounds[names.index("speech")]
     out["dancing_in_speech"] = round(float(node[int(a) + 2: int(b)].mean()), 3)
     return out
+
+
+def idle_window_share(idle: np.ndarray) -> float:
+    """The share of 4-s windows after the first 8 s of a song holding an idle node (``idle``: one flag per node)."""
+    wins = [idle[a: a + 4].any() for a in range(8, len(idle) - 3, 4)]
+    return float(np.mean(wins)) if wins else 0.0
 
 
 async def record_live(loaded: Any, audio: np.ndarray, rate: float, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -251,8 +265,7 @@ def part_songs(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
             chor = loaded.choreographer(EngineConfig(k=8))
             _, nodes = dance_live(LiveDancer(chor, lat, RATES, listener=model, lead_s=LEAD_S), audio)
             idle = np.array([not n.dancing for n in nodes])
-            wins = [idle[a: a + 4].any() for a in range(8, len(idle) - 3, 4)]
-            share = float(np.mean(wins)) if wins else 0.0
+            share = idle_window_share(idle)
             heard = {h: round(float(np.mean([n.hearing == h for n in nodes[8:]])), 3) for h in ("music", "speech",
                                                                                                    "quiet")}
             emit(bench="listen", part="song", song=s, latency=lat, idle_window_share=round(share, 3),

@@ -32,7 +32,7 @@ import sys
 from typing import Any
 
 import numpy as np
-from bench_listen import SR, bank_for, load_sources, loo_model, make_mix
+from bench_listen import SR, bank_for, idle_window_share, load_sources, loo_model, make_mix, node_timing
 from common import REPO, emit, logger
 
 sys.path.insert(0, str(REPO))
@@ -131,31 +131,18 @@ def decide(lp: np.ndarray, cfg: ListenConfig, latency_s: float, seconds: float) 
     return np.array(flags)
 
 
-def idle_share(dancing: np.ndarray) -> float:
-    """The share of 4-s windows after the first 8 s holding an idle second (bench_listen --part songs)."""
-    idle = ~dancing
-    wins = [idle[a: a + 4].any() for a in range(8, len(idle) - 3, 4)]
-    return float(np.mean(wins)) if wins else 0.0
-
-
 def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> tuple[float, float, float]:
-    """(seconds to the first idle node after the first song, to the first dancing node after the second song
-    starts, the share of speech seconds danced after their first 2 s), as bench_listen's mix_metrics."""
-    end = float(bounds[0, 1])
-    k = np.flatnonzero(~dancing[int(math.ceil(end)) - 1:])
-    stop = float(k[0] + math.ceil(end) - 1 - end) if k.size else 30.0
-    start_t = float(bounds[names.index("T"), 0])
-    k = np.flatnonzero(dancing[int(math.ceil(start_t)):])
-    start = float(k[0] + math.ceil(start_t) - start_t) if k.size else 30.0
-    a, b = bounds[names.index("speech")]
-    return stop, start, float(dancing[int(a) + 2: int(b)].mean())
+    """(stop, start, speech danced) of bench_listen's node_timing, a stop or start that never came as 30 s."""
+    t = node_timing(dancing, bounds, names)
+    return (30.0 if t["stop_after_s"] is None else t["stop_after_s"],
+            30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"])
 
 
 def evaluate(point: dict[str, float], data: dict[str, Any]) -> dict[str, Any]:
     cfg = ListenConfig(**point)
     row: dict[str, Any] = {"point": point, "shares": {}, "mixes": {}}
     for lat in LATENCIES:
-        row["shares"][lat] = {s: idle_share(decide(lp, cfg, lat, lp.shape[0] / 10.0))
+        row["shares"][lat] = {s: idle_window_share(~decide(lp, cfg, lat, lp.shape[0] / 10.0))
                               for s, lp in data["songs"].items()}
         row["mixes"][lat] = [mix_timing(decide(lp, cfg, lat, float(b[-1, 1])), b, n)
                              for lp, b, n in data["mixes"].values()]

@@ -27,7 +27,7 @@ def add_parser(sub: Any) -> None:
         "clicks, silence), each after a lead-in of another sound as a live stream has them; "
         "compute the listener's causal features on them and fit one classifier head per age of "
         "the current sound. The default listener was trained with the defaults, run from the "
-        "repository root with ../shared beside it (about 5 minutes on 2 cores).",
+        "repository root with ../shared beside it (about 2 minutes on 2 cores).",
     )
     t.add_argument("--music", nargs="+", default=list(DEFAULT_MUSIC), metavar="PATH",
                    help="music files or folders (a folder: its audio files and each subfolder's audio.*; "
