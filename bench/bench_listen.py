@@ -50,13 +50,14 @@ from engine.config import FULL_LATENCY_S, RATES, EngineConfig  # noqa: E402
 from engine.evaluation.soundscape import Part, at_db, build_mix, quiet_sound  # noqa: E402
 from engine.models.listen import ListenerModel  # noqa: E402
 from engine.training.listen import FeatureBank, ListenTrainConfig, build_bank, fit_listener  # noqa: E402
+from stream.net.config import DEFAULT_LEAD_S  # noqa: E402
 
 log = logger("bench_listen")
 DATA = REPO.parent / "shared" / "data"
 SR = RATES.sample_rate
 FPS = RATES.motion_fps
 SUNG = "On_the_run"  # the shared song with sung vocals: always among the songs measured
-LEAD_S = 0.3  # the server's default lead (stream.net.config.DEFAULT_LEAD_S)
+LEAD_S = DEFAULT_LEAD_S  # the server's default lead
 
 
 def load_sources() -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -32,28 +32,18 @@ import sys
 from typing import Any
 
 import numpy as np
-from bench_listen import SR, bank_for, idle_window_share, load_sources, loo_model, make_mix, node_timing
+from bench_listen import LEAD_S, SR, bank_for, idle_window_share, load_sources, loo_model, make_mix, node_timing
 from common import REPO, emit, logger
 
 sys.path.insert(0, str(REPO))
 
+from engine.choreography.live import nodes_due, nodes_in  # noqa: E402
 from engine.config import FULL_LATENCY_S, RATES  # noqa: E402
-from engine.music.features import LogMel  # noqa: E402
-from engine.music.listen_features import ListenFeatures  # noqa: E402
 from engine.music.listener import ListenConfig, Listener  # noqa: E402
-from engine.training.listen import ListenTrainConfig  # noqa: E402
+from engine.training.listen import ListenTrainConfig, features_of  # noqa: E402
 
 log = logger("calibrate_listener")
-LEAD_S = 0.3  # the server's default lead, as bench_listen
 LATENCIES = (0.0, FULL_LATENCY_S)
-
-
-def features(audio: np.ndarray) -> np.ndarray:
-    """(n, N_FEATURES) listener features of ``audio``, fed a second of mel frames at a time."""
-    mel = LogMel(RATES).offline(audio)
-    f = ListenFeatures(RATES)
-    hop = RATES.mel_fps
-    return np.concatenate([f.feed(mel[i: i + hop]) for i in range(0, mel.shape[0], hop)])
 
 
 def _cached(name: str, key: object, build: Any) -> dict[str, np.ndarray]:
@@ -87,7 +77,7 @@ def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
     def songs() -> dict[str, np.ndarray]:
         out = {}
         for i, s in enumerate(names):
-            out[s] = loo_model(bank(), [s], i % 2, cfg).log_proba(features(music[s][: int(song_seconds * SR)]))
+            out[s] = loo_model(bank(), [s], i % 2, cfg).log_proba(features_of(music[s][: int(song_seconds * SR)]))
             log(f"song {i + 1}/{len(names)} {s}")
         return out
 
@@ -98,7 +88,7 @@ def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
             for room in (True, False):
                 mix = make_mix(music[s], music[t], halves[i % 2], i, room=room)
                 k = f"{s}|{t}|{int(room)}"
-                out[k] = loo_model(bank(), [s, t], 1 - i % 2, cfg).log_proba(features(mix.audio))
+                out[k] = loo_model(bank(), [s, t], 1 - i % 2, cfg).log_proba(features_of(mix.audio))
                 out[k + "/bounds"] = mix.bounds
                 out[k + "/names"] = np.array(mix.names)
             log(f"mix {i + 1} {s} + {t}")
@@ -113,18 +103,18 @@ def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
 
 
 def decide(lp: np.ndarray, cfg: ListenConfig, latency_s: float, seconds: float) -> np.ndarray:
-    """(nodes,) bool: whether each second dances, its decision taken when the stream takes it (LiveDancer._n_due:
-    node t once the audio up to t + latency - lead has arrived, a hop of 1 s at a time; all at the end)."""
+    """(nodes,) bool: whether each second dances, its decision taken when the stream takes it (a hop of 1 s at a
+    time, on LiveDancer's schedule, engine.choreography.live.nodes_due; the rest at the end)."""
     lis = Listener(None, RATES, cfg)  # type: ignore[arg-type]  # replayed frames need no model
     per_s = int(round(lis.fps))
-    n_nodes = int(math.ceil(seconds - 1e-9))
+    n_nodes = nodes_in(seconds, RATES)
     flags: list[bool] = []
     fed = 0
     for a in [*range(1, int(math.floor(seconds)) + 1), None]:
         upto = lp.shape[0] if a is None else min(per_s * a, lp.shape[0])
         lis.filter(lp[fed: upto])
         fed = upto
-        due = n_nodes if a is None else min(int(math.floor(a - latency_s + LEAD_S + 1e-9)) + 1, n_nodes)
+        due = n_nodes if a is None else min(nodes_due(float(a), latency_s, LEAD_S, RATES), n_nodes)
         while len(flags) < due:
             t = len(flags)
             flags.append(lis.span(float(t), float(t + 1)).is_music)

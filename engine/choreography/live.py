@@ -57,6 +57,17 @@ class HopResult:
     duration_s: float | None = None  # set on the stream's last hop
 
 
+def nodes_due(audio_s: float, latency_s: float, lead_s: float, rates: Rates = RATES) -> int:
+    """How many nodes are due once ``audio_s`` seconds of audio have arrived: node t once the audio up to
+    t + ``latency_s`` - ``lead_s`` has (the live stream's schedule; a replay of its decisions uses it too)."""
+    return int(math.floor((audio_s - latency_s + lead_s) / rates.hop_seconds + 1e-9)) + 1
+
+
+def nodes_in(duration_s: float, rates: Rates = RATES) -> int:
+    """How many nodes a stream of ``duration_s`` seconds has in all."""
+    return -(-n_output_frames(duration_s, rates.motion_fps) // rates.motion_fps)
+
+
 class LiveDancer:
     """Owns a stream's StreamingMel, MelWindows and the Choreographer. Not thread-safe: one worker runs it.
 
@@ -199,12 +210,10 @@ class LiveDancer:
         return h, self.mode == "dance" or (self.mode == "auto" and h.is_music)
 
     def _n_due(self, audio_s: float) -> int:
-        """How many nodes are due once ``audio_s`` seconds of audio have arrived."""
-        return int(math.floor((audio_s - self.latency_s + self.lead_s) / self.rates.hop_seconds + 1e-9)) + 1
+        return nodes_due(audio_s, self.latency_s, self.lead_s, self.rates)
 
     def _n_nodes(self, duration_s: float) -> int:
-        """How many nodes a stream of ``duration_s`` seconds has in all."""
-        return -(-n_output_frames(duration_s, self.rates.motion_fps) // self.rates.motion_fps)
+        return nodes_in(duration_s, self.rates)
 
     def _due(self, audio_s: float) -> tuple[NodeFrames, ...]:
         return self._upto(self._n_due(audio_s))
