@@ -295,21 +295,29 @@ def part_cost(args: argparse.Namespace, loaded: Any, music: dict[str, np.ndarray
         lis.feed(mel[i: i + RATES.mel_fps])
         lis.span(i / RATES.mel_fps, i / RATES.mel_fps + 1.0)
         feed.append(time.perf_counter() - t0)
+    # the two dancers step the same hops in turn (which goes first alternates), so a busy moment of the shared
+    # machine falls on both: the ratio is of paired hops
     hops: dict[str, list[float]] = {"with": [], "without": []}
     n = RATES.hop_samples
-    for _ in range(2):
-        for which in ("without", "with"):
-            chor = loaded.choreographer(EngineConfig(k=512, mode="dance"))
-            d = LiveDancer(chor, 0.0, RATES, listener=loaded.listener if which == "with" else None, lead_s=LEAD_S)
-            d.begin()
-            for i in range(audio.shape[0] // n):
-                t0 = time.perf_counter()
-                d.hop(Hop(i, i * n, audio[i * n: (i + 1) * n], SR))
-                hops[which].append(time.perf_counter() - t0)
-    w, wo = float(np.median(hops["with"][3:])), float(np.median(hops["without"][3:]))
+    dancers = {}
+    for which in ("without", "with"):
+        chor = loaded.choreographer(EngineConfig(k=512, mode="dance"))
+        dancers[which] = LiveDancer(chor, 0.0, RATES, listener=loaded.listener if which == "with" else None,
+                                    lead_s=LEAD_S)
+        dancers[which].begin()
+    for i in range(audio.shape[0] // n):
+        hop = Hop(i, i * n, audio[i * n: (i + 1) * n], SR)
+        for which in (("without", "with") if i % 2 else ("with", "without")):
+            t0 = time.perf_counter()
+            dancers[which].hop(hop)
+            hops[which].append(time.perf_counter() - t0)
+    w, wo = np.array(hops["with"][3:]), np.array(hops["without"][3:])
+    feed = feed[3:]  # as the hops: the first calls load the kernels
     emit(bench="listen", part="cost", listener_ms_per_hop=round(1000 * float(np.median(feed)), 3),
-         listener_p99_ms=round(1000 * float(np.percentile(feed, 99)), 3), hop_with_ms=round(1000 * w, 2),
-         hop_without_ms=round(1000 * wo, 2), hop_ratio=round(w / wo, 3), hops=len(hops["with"]))
+         listener_p99_ms=round(1000 * float(np.percentile(feed, 99)), 3),
+         hop_with_ms=round(1000 * float(np.median(w)), 2), hop_without_ms=round(1000 * float(np.median(wo)), 2),
+         hop_ratio=round(float(np.median(w)) / float(np.median(wo)), 3),
+         paired_ratio_median=round(float(np.median(w / wo)), 3), hops=int(w.shape[0]))
 
 
 def main() -> int:
@@ -326,7 +334,7 @@ def main() -> int:
                    help="mixes without the quiet room: the speech starts as the first song stops (a streamer stops the "
                         "music and talks)")
     p.add_argument("--song-seconds", type=float, default=120.0)
-    p.add_argument("--cost-seconds", type=float, default=40.0)
+    p.add_argument("--cost-seconds", type=float, default=90.0)
     args = p.parse_args()
     from stream.storage.loader import load_all
 

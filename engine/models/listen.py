@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -50,10 +51,14 @@ class ListenerHead:
         if unknown := set(self.columns) - set(FEATURE_NAMES):
             raise CheckpointError(f"listener head: unknown features {sorted(unknown)}")
 
+    @cached_property
+    def _cols(self) -> list[int]:
+        """The head's columns' indices in a FEATURE_NAMES vector."""
+        return [FEATURE_NAMES.index(c) for c in self.columns]
+
     def scores(self, x: np.ndarray) -> np.ndarray:
         """(n, N_FEATURES) -> (n, 3) logits."""
-        cols = [FEATURE_NAMES.index(c) for c in self.columns]
-        z = (np.asarray(x, np.float64)[:, cols] - self.mean) / self.std
+        z = (np.asarray(x, np.float64)[:, self._cols] - self.mean) / self.std
         if self.w1 is not None and self.b1 is not None:
             z = np.tanh(z @ self.w1.T + self.b1)
         return z @ self.weight.T + self.bias
@@ -74,13 +79,18 @@ class ListenerModel:
         if not self.heads:
             raise CheckpointError("listener model: no heads")
 
+    @cached_property
+    def _cols(self) -> list[list[int]]:
+        """Each head's columns' indices in this model's feature vectors."""
+        return [[self.features.index(c) for c in h.columns] for h in self.heads]
+
     def log_proba(self, x: np.ndarray) -> np.ndarray:
         """(n, N_FEATURES) features -> (n, 3) log p(class | features) (music, speech, quiet)."""
         x = np.asarray(x, np.float64).reshape(-1, len(self.features))
         s = np.zeros((x.shape[0], len(CLASSES)))
         fin = np.isfinite(x)
-        for h in self.heads:
-            ok = fin[:, [self.features.index(c) for c in h.columns]].all(axis=1)
+        for h, cols in zip(self.heads, self._cols, strict=True):
+            ok = fin[:, cols].all(axis=1)
             if ok.any():
                 s[ok] = h.scores(np.where(fin[ok], x[ok], 0.0))
         s = s - s.max(axis=-1, keepdims=True)

@@ -93,11 +93,13 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
 
 def compile_beats() -> float:
     """The causal beat tracker's kernels (engine.music.beatcore: most of the compile time, about 11 s on one free
-    core) on synthetic clicks, through the calls the per-hop path makes. Returns seconds."""
+    core) and the listener's feature kernel (engine.music.listencore, about 9 s) on synthetic clicks, through the
+    calls the per-hop path makes. Returns seconds."""
     import numpy as np
 
     from engine.config import RATES
     from engine.music.beattrack import BeatTracker, window_cue
+    from engine.music.listen_features import ListenFeatures
     from engine.music.streaming import node_music_beats
 
     t0 = time.monotonic()
@@ -111,6 +113,7 @@ def compile_beats() -> float:
         cue = window_cue(tracker, t, r, None if t < 3 else tracker.n_frames)
         node_music_beats(cue, t, r, None)
         _ = tracker.offbeat_chain, tracker.last_change, tracker.phase_evidence, tracker.bpm, tracker.clarity
+    ListenFeatures(r).feed(mel)
     return time.monotonic() - t0
 
 
@@ -137,7 +140,7 @@ def compile_first() -> float:
                             stdin=subprocess.DEVNULL)  # its stdout is ours: it says when it is done
     try:
         compile_beats()
-        _said("the beat tracker")
+        _said("the beat tracker and the listener")
     finally:
         if warp.wait() != 0:
             log.warning("compiling the warper's kernels failed (exit %s): the warm-up compiles them", warp.returncode)
