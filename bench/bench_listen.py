@@ -101,12 +101,26 @@ def bank_for(music: dict[str, np.ndarray], speech: dict[str, np.ndarray], cfg: L
 
 def loo_model(banks: tuple[FeatureBank, FeatureBank], leave: list[str], half: int, cfg: ListenTrainConfig
               ) -> ListenerModel:
-    """The listener fitted on the music bank without ``leave`` and on half ``half`` (0, 1) of the speech."""
+    """The listener fitted on the music bank without ``leave`` and on half ``half`` (0, 1) of the speech (kept in
+    the user cache folder by what it was fitted on: bench_listen and calibrate_listener fit the same ones)."""
+    import pickle
+
+    from stream.storage.fileio import cache_dir
+
     xm, ym = banks[0].arrays(leave)
     other = {g for gs in banks[1].groups.values() for g in gs if g.startswith("speech:") and g != f"speech:half{half}"}
     xs, ys = banks[1].arrays(sorted(other))  # the training half's speech, its babble and the room sounds
-    return fit_listener(np.concatenate([xm, xs]), np.concatenate([ym, ys]), cfg,
-                        meta={"left_out": leave, "speech_half": half})
+    x, y = np.concatenate([xm, xs]), np.concatenate([ym, ys])
+    h = hashlib.sha256(repr((cfg, sorted(leave), half, x.shape)).encode() + x[::97].tobytes() + y.tobytes())
+    path = cache_dir() / f"listen-loo-{h.hexdigest()[:16]}.pkl"
+    if path.is_file():
+        with path.open("rb") as f:
+            return pickle.load(f)  # noqa: S301 - our own cache file
+    model = fit_listener(x, y, cfg, meta={"left_out": leave, "speech_half": half})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("wb") as f:
+        pickle.dump(model, f)
+    return model
 
 
 def make_mix(s: np.ndarray, t: np.ndarray, speech: np.ndarray, seed: int, room: bool = True) -> Any:
@@ -147,8 +161,9 @@ def mix_metrics(mix: Any, world: np.ndarray, dancing: np.ndarray) -> dict[str, A
 
 def node_timing(node: np.ndarray, bounds: np.ndarray, names: list[str]) -> dict[str, Any]:
     """From one dancing flag per node of a mix: seconds to the first idle node after the first song ends and to the
-    first dancing node after song T starts (None: never), and the share of the speech's nodes danced after its
-    first 2 s."""
+    first dancing node after song T starts (None: never), the share of the speech's nodes danced after its
+    first 2 s, and the nodes danced from 2 s after the first song ends until song T starts (false starts: the
+    speech after a quiet room, a room's sounds; the stop's 2 s are the stop's)."""
     out: dict[str, Any] = {}
     first_end = float(bounds[0, 1])
     k = np.flatnonzero(~node[int(math.ceil(first_end)) - 1:])
@@ -158,6 +173,7 @@ def node_timing(node: np.ndarray, bounds: np.ndarray, names: list[str]) -> dict[
     out["start_after_s"] = round(float(k[0] + math.ceil(start) - start), 2) if k.size else None
     a, b = bounds[names.index("speech")]
     out["dancing_in_speech"] = round(float(node[int(a) + 2: int(b)].mean()), 3)
+    out["danced_between"] = int(node[int(math.ceil(first_end)) + 2: int(start)].sum())
     return out
 
 
@@ -242,7 +258,8 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
              start_within_target=float(np.mean([x is not None and x <= target for x in starts])),
              stop_median_s=_median(stops), stop_max_s=_max(stops),
              stop_within_2s=float(np.mean([x is not None and x <= 2.0 for x in stops])),
-             start_target_s=target)
+             mixes_danced_between=sum(r["danced_between"] > 0 for r in rs),
+             danced_between_s=sum(r["danced_between"] for r in rs), start_target_s=target)
 
 
 def _median(xs: list[float | None]) -> float | None:

@@ -12,22 +12,26 @@ with the stream's timing (a node is decided once audio up to t + latency - lead 
 ``LiveDancer``; the features come from the offline log-mel, so the figures differ a little from bench_listen's,
 which runs the stream itself and is what reports).
 
-For every grid point (evidence_weight x music_on_cost x music_off_cost): the pieces idle in at most 10 % of 4-s
-windows after their first 8 s, at latency 0 and at full latency, and on the calibration mixes the starts, the
-stops and the speech danced. A point is admissible when every calibration mix stops dancing within 2 s and no
-second of speech dances, at both latencies. Each piece's costs are chosen without it: the admissible point with
-the most other pieces within 10 %, then the fewest seconds of starts and stops on the calibration mixes, then the
-least idle share over the other pieces. One JSON line per grid point, then the choice for every piece.
+For every grid point (evidence_weight x music_on_cost x music_off_cost, and any other ListenConfig field given
+with ``--set FIELD=V1,V2``): the pieces idle in at most 10 % of 4-s windows after their first 8 s, at latency 0
+and at full latency, and on the calibration mixes the starts, the stops and what danced between the songs. A
+point is admissible when every calibration mix stops dancing within 2 s and no second dances between the songs
+after the stop's 2 s (the speech; in the mixes with a room, the room and the speech that starts after it, where a
+danced second is a false start), at both latencies. Each piece's costs are chosen without it: the admissible
+point with the most other pieces within 10 %, then the fewest seconds of starts and stops on the calibration
+mixes, then the least idle share over the other pieces. One JSON line per grid point, then the choice for every piece.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import hashlib
 import itertools
 import json
 import math
+import multiprocessing
 import sys
 from typing import Any
 
@@ -85,10 +89,11 @@ def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
         out = {}
         for i, s in enumerate(names[offset::4]):  # the mixes of bench_listen --part mixes --every 4 --offset
             t = names[(names.index(s) + 7) % len(names)]
+            model = loo_model(bank(), [s, t], 1 - i % 2, cfg)  # one fit for both mixes (the fit is deterministic)
             for room in (True, False):
                 mix = make_mix(music[s], music[t], halves[i % 2], i, room=room)
                 k = f"{s}|{t}|{int(room)}"
-                out[k] = loo_model(bank(), [s, t], 1 - i % 2, cfg).log_proba(features_of(mix.audio))
+                out[k] = model.log_proba(features_of(mix.audio))
                 out[k + "/bounds"] = mix.bounds
                 out[k + "/names"] = np.array(mix.names)
             log(f"mix {i + 1} {s} + {t}")
@@ -121,11 +126,12 @@ def decide(lp: np.ndarray, cfg: ListenConfig, latency_s: float, seconds: float) 
     return np.array(flags)
 
 
-def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> tuple[float, float, float]:
-    """(stop, start, speech danced) of bench_listen's node_timing, a stop or start that never came as 30 s."""
+def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> tuple[float, float, float, int]:
+    """(stop, start, speech danced, nodes danced between the songs) of bench_listen's node_timing, a stop or start
+    that never came as 30 s."""
     t = node_timing(dancing, bounds, names)
     return (30.0 if t["stop_after_s"] is None else t["stop_after_s"],
-            30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"])
+            30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"], t["danced_between"])
 
 
 def evaluate(point: dict[str, float], data: dict[str, Any]) -> dict[str, Any]:
@@ -146,9 +152,10 @@ def summary(row: dict[str, Any]) -> dict[str, Any]:
         target = 2.0 if lat == 0 else 1.0
         songs = {"songs_within_010": sum(v <= 0.10 for v in row["shares"][lat].values())} if row["shares"][lat] else {}
         out[f"latency_{lat:g}"] = {
-            **songs, "mixes": len(m), "stops_within_2s": sum(s <= 2.0 for s, _, _ in m),
-            "starts_within_target": sum(st <= target for _, st, _ in m), "stop_max_s": max(s for s, _, _ in m),
-            "start_max_s": max(st for _, st, _ in m), "speech_danced_max": round(max(d for _, _, d in m), 3)}
+            **songs, "mixes": len(m), "stops_within_2s": sum(s <= 2.0 for s, _, _, _ in m),
+            "starts_within_target": sum(st <= target for _, st, _, _ in m), "stop_max_s": max(s for s, _, _, _ in m),
+            "start_max_s": max(st for _, st, _, _ in m), "speech_danced_max": round(max(d for _, _, d, _ in m), 3),
+            "mixes_danced_between": sum(b > 0 for _, _, _, b in m), "danced_between_s": sum(b for _, _, _, b in m)}
     return out
 
 
@@ -157,16 +164,16 @@ def choose(table: list[dict[str, Any]], leave: str | None) -> int:
     best: tuple[Any, ...] | None = None
     pick = -1
     for i, row in enumerate(table):
-        if any(s > 2.0 or d > 0.0 for lat in LATENCIES for s, _, d in row["mixes"][lat]):
+        if any(s > 2.0 or d > 0.0 or b > 0 for lat in LATENCIES for s, _, d, b in row["mixes"][lat]):
             continue
         ok = sum(v <= 0.10 for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
-        secs = sum(s + st for lat in LATENCIES for s, st, _ in row["mixes"][lat])
+        secs = sum(s + st for lat in LATENCIES for s, st, _, _ in row["mixes"][lat])
         idle = sum(v for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
         key = (ok, -secs, -idle)
         if best is None or key > best:
             best, pick = key, i
     if pick < 0:
-        raise SystemExit("no grid point stops every calibration mix within 2 s without dancing to speech")
+        raise SystemExit("no grid point stops every calibration mix within 2 s without dancing between the songs")
     return pick
 
 
@@ -174,27 +181,43 @@ def floats(s: str) -> list[float]:
     return [float(v) for v in s.split(",")]
 
 
+def field_values(s: str) -> tuple[str, list[float]]:
+    """``FIELD=V1,V2`` -> (FIELD, [V1, V2]) for a numeric field of ListenConfig."""
+    import dataclasses
+
+    name, _, vals = s.partition("=")
+    if name not in {f.name for f in dataclasses.fields(ListenConfig)} or not vals:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected FIELD=V1,V2 with FIELD a field of ListenConfig")
+    return name, floats(vals)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", type=floats, default=[0.2, 0.3, 0.5], help="evidence_weight values (comma list)")
     p.add_argument("--on", type=floats, default=[0.5, 1.0, 1.5], help="music_on_cost values")
     p.add_argument("--off", type=floats, default=[4.0, 5.0, 6.0], help="music_off_cost values")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=V1,V2", type=field_values,
+                   help="another ListenConfig field on the grid, with its values (repeatable; e.g. bridge_s=2,3,4)")
     p.add_argument("--offset", type=int, default=0, help="the calibration mixes: every 4th from this song (default "
                    "0; bench_listen reports on --offset 2)")
     p.add_argument("--report", action="store_true", help="also replay the reported mixes (--offset 2) per point")
     p.add_argument("--song-seconds", type=float, default=120.0)
+    p.add_argument("--jobs", type=int, default=2, help="grid points replayed at once (processes; default 2)")
     args = p.parse_args()
     data = {"songs": log_probas(None, args.song_seconds)["songs"],
             "mixes": log_probas(args.offset, args.song_seconds)["mixes"]}
     rep = log_probas(2, args.song_seconds) if args.report else None
-    points = [dict(evidence_weight=w, music_on_cost=on, music_off_cost=off)
-              for w, on, off in itertools.product(args.weights, args.on, args.off)]
+    axes = {"evidence_weight": args.weights, "music_on_cost": args.on, "music_off_cost": args.off, **dict(args.set)}
+    points = [dict(zip(axes, vals, strict=True)) for vals in itertools.product(*axes.values())]
     table = []
-    for pt in points:
-        row = evaluate(pt, data)
-        table.append(row)
-        extra = {"reported_mixes": summary(evaluate(pt, {"songs": {}, "mixes": rep["mixes"]}))} if rep else {}
-        emit(bench="calibrate_listener", part="point", **pt, **summary(row), **extra)
+    with multiprocessing.get_context("fork").Pool(args.jobs) as pool:  # the replays share the arrays by fork
+        rows = pool.imap(functools.partial(evaluate, data=data), points)
+        reps = pool.imap(functools.partial(evaluate, data={"songs": {}, "mixes": rep["mixes"]}), points) if rep \
+            else itertools.repeat(None)
+        for pt, row, rrow in zip(points, rows, reps, strict=False):  # reps may be an endless repeat
+            table.append(row)
+            extra = {"reported_mixes": summary(rrow)} if rrow is not None else {}
+            emit(bench="calibrate_listener", part="point", **pt, **summary(row), **extra)
     chosen = {s: choose(table, s) for s in data["songs"]}
     g = choose(table, None)
     counts = collections.Counter(json.dumps(table[i]["point"], sort_keys=True) for i in chosen.values())

@@ -1,9 +1,11 @@
-"""The listener's feature vector as one numba kernel: every formula of ``listen_features``' table, per frame.
+"""The listener's numba kernels: its feature vector (every formula of ``listen_features``' table) and its smoother.
 
 ``ListenFeatures`` keeps the buffers (per-frame quantities, mel power, spectral peaks) and the state (noise floor,
 restarts); ``vector`` reads them at one listener-frame boundary. It was numpy (about 60 small array calls per
 frame, 4-5 ms of every 1-s hop); here it is one call. Its sums run in order, where numpy's pairwise sums group
 them differently, so a feature may differ from the numpy formula in its last bits (tests/engine/music compare them).
+``smooth`` is the HMM's backward pass (``listener.Listener``), the same arithmetic in the same order as the plain
+Python loop it replaced.
 """
 
 from __future__ import annotations
@@ -193,3 +195,30 @@ def vector(q: np.ndarray, pw: np.ndarray, pk: np.ndarray, hk: np.ndarray, floor:
         out[o + _RECUR] = s / tot if tot else 0.0
         if _win(wins, _RENEW, age, n):
             out[o + _RENEW] = new / tot if tot else 0.0
+
+
+@njit(cache=True)
+def smooth(at: np.ndarray, emits: np.ndarray, fwd: np.ndarray, out: np.ndarray) -> None:
+    """The listener HMM's smoothed posteriors into ``out`` (k, S): a backward pass from the last frame over the
+    forward messages ``fwd`` (k, S) and the scaled likelihoods ``emits`` (k, S), transitions ``at`` (S, S)."""
+    k, ns = fwd.shape
+    b = np.ones(ns)
+    g = np.empty(ns)
+    c = np.empty(ns)
+    for i in range(k - 1, -1, -1):
+        z = 0.0
+        for j in range(ns):
+            g[j] = fwd[i, j] * b[j]
+            z += g[j]
+        for j in range(ns):
+            out[i, j] = g[j] / z
+            c[j] = emits[i, j] * b[j]
+        z = 0.0
+        for r in range(ns):
+            s = 0.0
+            for j in range(ns):
+                s += at[r, j] * c[j]
+            b[r] = s
+            z += s
+        for r in range(ns):
+            b[r] /= z

@@ -20,6 +20,7 @@ from ..config import RATES, Rates
 from ..errors import ConfigError
 from ..models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerModel
 from .listen_features import ListenFeatureConfig, ListenFeatures
+from .listencore import smooth
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,15 @@ class ListenConfig:
     # windows at both latencies, then the fastest starts and stops on every 4th mix, offset 0, with every stop within
     # 2 s and no speech danced); 55 of 56 pieces chose these, one (0.5, 0.5, 4.0)
     music_on_cost: float = 1.0  # nats to change to music
-    music_off_cost: float = 5.0  # nats to change from music
+    music_off_cost: float = 5.0  # nats to change from music (once it settled)
+    # music after quiet is first heard in an onset state that leaves as cheaply as it came (music_on_cost) and
+    # settles into music proper after about music_settle_s seconds (0: no onset state, music is sticky from its
+    # first frame): a new sound after quiet gives ambiguous evidence for its first half second (its features'
+    # windows restart), and a sticky music state entered on it danced a second of the speech that followed. 1 s
+    # was chosen with the costs above, on the same grid with music_settle_s 0, 1, 2 and the added rule that no
+    # calibration mix dances a second between its songs (bench/baselines/calibrate_listener_onset.jsonl): 55 of 56
+    # pieces chose (0.3, 1.0, 5.0, 1.0), one (0.3, 1.0, 4.0, 1.0)
+    music_settle_s: float = 1.0
     evidence_weight: float = 0.3  # the classifier's log-probabilities are scaled by this (its frames overlap)
     history_s: float = 12.0  # listener frames kept for the smoother
     music_share: float = 0.5  # a second dances when at least this share of it is heard as music
@@ -40,9 +49,9 @@ class ListenConfig:
     align_s: float = 0.5  # a heard second is judged on the frames this much later (the features look back)
 
     def __post_init__(self) -> None:
-        if min(self.switch_cost, self.music_on_cost, self.music_off_cost) < 0 or not 0 < self.evidence_weight \
-                or not 0 < self.music_share <= 1:
-            raise ConfigError("listener: costs >= 0, evidence_weight > 0, music_share in (0, 1]")
+        if min(self.switch_cost, self.music_on_cost, self.music_off_cost, self.music_settle_s) < 0 \
+                or not 0 < self.evidence_weight or not 0 < self.music_share <= 1:
+            raise ConfigError("listener: costs >= 0, music_settle_s >= 0, evidence_weight > 0, music_share in (0, 1]")
         if self.history_s < self.bridge_s + 6 or self.bridge_s < 0 or not 0 <= self.align_s <= 2:
             raise ConfigError("listener: history_s must cover bridge_s and the look-ahead; bridge_s >= 0, "
                               "align_s in [0, 2]")
@@ -65,12 +74,29 @@ SILENT = Hearing(CLASSES[QUIET], 1.0, 0.0)
 DEFAULT_FEATURES = ListenFeatureConfig()
 
 
-def transitions(cfg: ListenConfig) -> np.ndarray:
-    """(3, 3) row-stochastic transition matrix of the listener's HMM from the costs of ``cfg``."""
-    cost = np.full((len(CLASSES), len(CLASSES)), cfg.switch_cost)
+ONSET = len(CLASSES)
+"""The HMM's fourth state (with ``music_settle_s`` > 0): music just heard after quiet, not yet settled; it is heard
+as music."""
+
+
+def transitions(cfg: ListenConfig, fps: float = 10.0) -> np.ndarray:
+    """(S, S) row-stochastic transition matrix of the listener's HMM from the costs of ``cfg``: S = 3 (music,
+    speech, quiet), or 4 with the music onset state (``music_settle_s`` > 0; ``fps`` listener frames per second)."""
+    n = len(CLASSES)
+    cost = np.full((n, n), cfg.switch_cost)
     cost[:, MUSIC] = cfg.music_on_cost
     cost[MUSIC, :] = cfg.music_off_cost
     np.fill_diagonal(cost, 0.0)
+    if cfg.music_settle_s > 0:
+        # music after quiet is entered through the onset state, which leaves as cheaply as it came; it settles
+        # with probability 1 - exp(-1 / (fps * music_settle_s)) per frame (before the rows are normalised). Music
+        # after speech is entered as before: the features' windows did not restart, so its evidence is not a new
+        # sound's first half second
+        cost = np.pad(cost, ((0, 1), (0, 1)), constant_values=np.inf)
+        cost[QUIET, ONSET], cost[QUIET, MUSIC] = cost[QUIET, MUSIC], np.inf
+        cost[ONSET, :n] = cfg.music_on_cost
+        cost[ONSET, ONSET] = 0.0
+        cost[ONSET, MUSIC] = -math.log(-math.expm1(-1.0 / (fps * cfg.music_settle_s)))
     a = np.exp(-cost)
     return a / a.sum(axis=1, keepdims=True)
 
@@ -87,15 +113,17 @@ class Listener:
         self.features = ListenFeatures(rates, feature_cfg)
         self.hop = feature_cfg.frame_hop
         self.fps = rates.mel_fps / self.hop  # listener frames per second
-        self._a = transitions(cfg)
+        self._a = transitions(cfg, self.fps)
+        self._cls = [MUSIC, SPEECH, QUIET, MUSIC][: self._a.shape[0]]  # each HMM state's class
         self._keep = int(round(cfg.history_s * self.fps))
         self.reset()
 
     def reset(self) -> None:
         self.features.reset()
-        self._alpha = np.full(len(CLASSES), 1.0 / len(CLASSES))  # filtered posterior
-        self._emit: deque[np.ndarray] = deque(maxlen=self._keep)  # scaled likelihoods per frame
-        self._alphas: deque[np.ndarray] = deque(maxlen=self._keep)  # filtered posteriors per frame
+        s = len(self._cls)
+        self._alpha = np.full(s, 1.0 / s)  # filtered posterior over the HMM's states
+        self._emit: deque[np.ndarray] = deque(maxlen=self._keep)  # scaled likelihoods per frame (per state)
+        self._alphas: deque[np.ndarray] = deque(maxlen=self._keep)  # filtered posteriors per frame (per state)
         self.n = 0  # listener frames so far
         self._state = QUIET
         self._post: tuple[int, np.ndarray] | None = None  # (n, smoothed posteriors of the kept frames)
@@ -117,7 +145,7 @@ class Listener:
         if not log_proba.shape[0]:
             return
         lp = np.asarray(log_proba, np.float64) * self.cfg.evidence_weight
-        emit = np.exp(lp - lp.max(axis=1, keepdims=True))
+        emit = np.exp(lp - lp.max(axis=1, keepdims=True))[:, self._cls]
         a, at = self._alpha, self._a
         for e in emit:
             a = (a @ at) * e
@@ -125,40 +153,37 @@ class Listener:
             self._emit.append(e)
             self._alphas.append(a)
             self.n += 1
-            best = int(np.argmax(a))
-            if best != self._state and a[best] > 0.5:
+            p = self._classes(a)
+            best = int(np.argmax(p))
+            if best != self._state and p[best] > 0.5:
                 self._state = best
         self._alpha = a
+
+    def _classes(self, a: np.ndarray) -> np.ndarray:
+        """(..., S) posteriors over the HMM's states -> (..., 3) over the classes (the onset state is music)."""
+        if a.shape[-1] == len(CLASSES):
+            return a
+        out = a[..., : len(CLASSES)].copy()
+        out[..., MUSIC] += a[..., ONSET]
+        return out
 
     @property
     def hearing(self) -> Hearing:
         """The causal state now (held until another state has the majority of the posterior)."""
         if self.n == 0:
             return SILENT
-        p = self._alpha
+        p = self._classes(self._alpha)
         return Hearing(CLASSES[self._state], float(p[self._state]), float(p[MUSIC]))
 
     def _smoothed(self) -> np.ndarray:
-        """(kept, 3) posteriors of the kept listener frames given everything heard (a backward pass from the last
-        frame over the stored forward messages; computed once per frame count)."""
+        """(kept, 3) class posteriors of the kept listener frames given everything heard (a backward pass from the
+        last frame over the stored forward messages; computed once per frame count)."""
         if self._post is not None and self._post[0] == self.n:
             return self._post[1]
-        # three states: plain floats beat numpy's per-call cost here
-        at = self._a.tolist()
-        emits, fwd = np.array(self._emit).tolist(), np.array(self._alphas).tolist()
-        post = np.empty((len(fwd), len(CLASSES)))
-        b0 = b1 = b2 = 1.0
-        for i in range(len(fwd) - 1, -1, -1):
-            f, e = fwd[i], emits[i]
-            g0, g1, g2 = f[0] * b0, f[1] * b1, f[2] * b2
-            z = g0 + g1 + g2
-            post[i, 0], post[i, 1], post[i, 2] = g0 / z, g1 / z, g2 / z
-            c0, c1, c2 = e[0] * b0, e[1] * b1, e[2] * b2
-            b0 = at[0][0] * c0 + at[0][1] * c1 + at[0][2] * c2
-            b1 = at[1][0] * c0 + at[1][1] * c1 + at[1][2] * c2
-            b2 = at[2][0] * c0 + at[2][1] * c1 + at[2][2] * c2
-            z = b0 + b1 + b2
-            b0, b1, b2 = b0 / z, b1 / z, b2 / z
+        fwd = np.array(self._alphas)
+        post = np.empty_like(fwd)
+        smooth(self._a, np.array(self._emit), fwd, post)
+        post = self._classes(post)
         self._post = (self.n, post)
         return post
 
@@ -186,7 +211,7 @@ class Listener:
             p += post[lo - base: hi - base].sum(axis=0)
         rest = k1 - k0 - max(hi - lo, 0)
         if rest > 0:
-            p += rest * self._alpha
+            p += rest * self._classes(self._alpha)
             music = np.concatenate([music, np.full(rest, self._state == MUSIC)])
         share = float(np.mean(music)) if music.size else 0.0
         if share >= self.cfg.music_share:

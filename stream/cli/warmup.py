@@ -93,13 +93,14 @@ def compile_kernels(library: str | Path | None = None, models: str | Path | None
 
 def compile_beats() -> float:
     """The causal beat tracker's kernels (engine.music.beatcore: most of the compile time, about 11 s on one free
-    core) and the listener's feature kernel (engine.music.listencore, about 9 s) on synthetic clicks, through the
+    core) and the listener's kernels (engine.music.listencore, about 10 s) on synthetic clicks, through the
     calls the per-hop path makes. Returns seconds."""
     import numpy as np
 
     from engine.config import RATES
     from engine.music.beattrack import BeatTracker, window_cue
     from engine.music.listen_features import ListenFeatures
+    from engine.music.listencore import smooth
     from engine.music.streaming import node_music_beats
 
     t0 = time.monotonic()
@@ -114,6 +115,8 @@ def compile_beats() -> float:
         node_music_beats(cue, t, r, None)
         _ = tracker.offbeat_chain, tracker.last_change, tracker.phase_evidence, tracker.bpm, tracker.clarity
     ListenFeatures(r).feed(mel)
+    post = np.empty((2, 4))
+    smooth(np.full((4, 4), 0.25), np.ones((2, 4)), np.full((2, 4), 0.25), post)  # the listener's HMM smoother
     return time.monotonic() - t0
 
 

@@ -3,6 +3,7 @@ decision and no crash; a short break stays the song; its checkpoint loads strict
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from engine.evaluation.soundscape import QUIET_KINDS, Part, at_db, build_mix, qu
 from engine.models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerModel
 from engine.music.features import LogMel
 from engine.music.listen_features import FEATURE_NAMES, ListenFeatures
-from engine.music.listener import Listener
+from engine.music.listener import ONSET, ListenConfig, Listener, transitions
 from engine.training.listen import ListenTrainConfig, build_bank, fit_listener
 
 SR = RATES.sample_rate
@@ -148,6 +149,59 @@ def test_a_short_break_is_still_the_song(model: ListenerModel, song: np.ndarray)
                         at_db(song[12 * SR: 22 * SR], -16.0)])
     heard = seconds_heard(model, y)
     assert heard[12] == heard[13] == CLASSES[MUSIC], heard
+
+
+def test_the_onset_state_enters_music_as_before_and_leaves_it_cheaply() -> None:
+    a3 = transitions(ListenConfig(music_settle_s=0.0))
+    a4 = transitions(ListenConfig(music_settle_s=1.0), fps=10.0)
+    assert a3.shape == (3, 3) and a4.shape == (4, 4)
+    np.testing.assert_allclose(a4.sum(axis=1), 1.0)
+    cfg = ListenConfig()
+    # from quiet, music is entered through the onset state only, at the music_on_cost; from speech as before
+    assert a4[QUIET, MUSIC] == 0 and a4[SPEECH, ONSET] == 0 and a4[MUSIC, ONSET] == 0
+    np.testing.assert_allclose(np.log(a4[QUIET, QUIET] / a4[QUIET, ONSET]), cfg.music_on_cost)
+    np.testing.assert_allclose(np.log(a4[SPEECH, SPEECH] / a4[SPEECH, MUSIC]), cfg.music_on_cost)
+    # the onset state leaves for speech or quiet at that cost too, settled music only at the music_off_cost
+    np.testing.assert_allclose(np.log(a4[ONSET, ONSET] / a4[ONSET, SPEECH]), cfg.music_on_cost)
+    np.testing.assert_allclose(np.log(a4[MUSIC, MUSIC] / a4[MUSIC, SPEECH]), cfg.music_off_cost)
+    # and settles with probability 1 - exp(-1 / (fps * music_settle_s)) per frame, before the normalisation
+    np.testing.assert_allclose(a4[ONSET, MUSIC] / a4[ONSET, ONSET], -np.expm1(-0.1))
+    np.testing.assert_allclose(a3, transitions(dataclasses.replace(cfg, music_settle_s=0.0)))
+
+
+@pytest.mark.parametrize("settle", [0.0, 1.0])
+def test_the_onset_state_is_heard_as_music(model: ListenerModel, song: np.ndarray, settle: float) -> None:
+    cfg = ListenConfig(music_settle_s=settle)
+    mel = LogMel(RATES).offline(np.concatenate([np.zeros(2 * SR, np.float32), at_db(song[: 6 * SR], -16.0)]))
+    lis = Listener(model, RATES, cfg)
+    lis.feed(mel)
+    h = lis.hearing
+    assert h.state == CLASSES[MUSIC] and 0.5 < h.confidence <= 1.0 and h.music == pytest.approx(h.confidence)
+    assert lis.span(4.0, 6.0).is_music
+
+
+def test_speech_after_a_quiet_room_rarely_dances_at_latency_0(model: ListenerModel, shared_data: Path) -> None:
+    """A streamer starts talking after a quiet moment: the first half second of a new sound reads as music about as
+    often as speech, and a music state as sticky as a song needs held on to it for a second. Asked as the stream
+    at latency 0 asks (a second is decided before its audio is heard), 9 of these 24 starts danced a second
+    without the onset state (``music_settle_s`` 0) and 2 with it (both over a mains hum)."""
+    from stream.storage.audio_io import load_audio
+
+    files = sorted((shared_data / "speech").glob("*.ogg"))
+    if not files:
+        pytest.skip("no speech in ../shared/data/speech")
+    speech = load_audio(files[0], SR)
+    danced = []
+    for seed in range(24):
+        rng = np.random.default_rng(seed)
+        start = int(rng.integers(0, speech.shape[0] - 12 * SR))
+        db = float(rng.uniform(-34, -14))
+        kind = str(rng.choice(["room", "hum", "hvac", "pink", "silence"]))
+        talk = at_db(speech[start: start + 10 * SR], db) + quiet_sound("room", 10.0, rng, -60.0)
+        heard = seconds_heard(model, np.concatenate([quiet_sound(kind, 8.0, rng, -60.0), talk]), ahead_s=-1.0)
+        if CLASSES[MUSIC] in heard:
+            danced.append(seed)
+    assert len(danced) <= 2, danced
 
 
 def test_bad_input_gives_a_decision(model: ListenerModel) -> None:
