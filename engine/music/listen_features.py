@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import RATES, Rates
-from .listencore import CONTENT, vector
+from .listencore import CONTENT, mean_db, vector
 
 FEATURE_NAMES = (
     # level against the running noise floor (never restarted: they carry the quiet itself)
@@ -254,7 +254,7 @@ class ListenFeatures:
         if len(lv) >= run + drop:
             now, ref = lv[-drop:], lv[-run - drop: -drop]
             if max(now) - min(now) < cfg.steady_db and ref[-1] > max(now) + cfg.steady_db \
-                    and max(now) < _mean_db(np.array(ref)) - cfg.drop_db:
+                    and max(now) < mean_db(np.array(ref)) - cfg.drop_db:
                 self._seg = max(self._seg, self._n - drop * f)
         del lv[: -(run + drop)]
 
@@ -269,9 +269,3 @@ class ListenFeatures:
 
 
 _add = np.add.reduce  # a sum without np.mean's and np.sum's call overhead (the same numbers)
-
-
-def _mean_db(e: np.ndarray) -> float:
-    """dB of the mean power of levels ``e`` (dB)."""
-    top = float(np.maximum.reduce(e))
-    return top + 10.0 * math.log10(float(_add(np.power(10.0, (e - top) / 10.0))) / e.shape[0])

@@ -30,7 +30,8 @@ def _win(wins: np.ndarray, f: int, age: int, n: int) -> int:
 
 
 @njit(cache=True)
-def _mean_db(x: np.ndarray) -> float:
+def mean_db(x: np.ndarray) -> float:
+    """dB of the mean power of levels ``x`` (dB)."""
     top = x.max()
     s = 0.0
     for v in x:
@@ -134,7 +135,7 @@ def vector(q: np.ndarray, pw: np.ndarray, pk: np.ndarray, hk: np.ndarray, floor:
     w = _win(wins, _MIDGAP, age, n)
     if w:
         x = q[n - w: n, 5].copy()
-        out[o + _MIDGAP] = _below(x, _mean_db(x) - 6.0)
+        out[o + _MIDGAP] = _below(x, mean_db(x) - 6.0)
     for f in (_FLUX05, _FLUX):
         w = _win(wins, f, age, n)
         if w:
@@ -149,7 +150,7 @@ def vector(q: np.ndarray, pw: np.ndarray, pk: np.ndarray, hk: np.ndarray, floor:
     w = _win(wins, _LOWGAP, age, n)
     if w:
         x = q[n - w: n, 6].copy()
-        out[o + _LOWGAP] = _below(x, _mean_db(x) - 10.0)
+        out[o + _LOWGAP] = _below(x, mean_db(x) - 10.0)
     w = _win(wins, _SPECSTAB, age, n)
     if w:
         h = w // 2
@@ -159,8 +160,8 @@ def vector(q: np.ndarray, pw: np.ndarray, pk: np.ndarray, hk: np.ndarray, floor:
         out[o + _SPECSTAB] = np.abs(d).sum() / d.shape[0]
     w = _win(wins, _LOW, age, n)
     if w:
-        out[o + _LOW] = _mean_db(q[n - w: n, 3].copy())
-        out[o + _HIGH] = _mean_db(q[n - w: n, 4].copy())
+        out[o + _LOW] = mean_db(q[n - w: n, 3].copy())
+        out[o + _HIGH] = mean_db(q[n - w: n, 4].copy())
         out[o + _CENSD] = _std(q[n - w: n, 2].copy())
         out[o + _HFSD] = _std(q[n - w: n, 4].copy())
     for f in (_HOLD05, _HOLD):
