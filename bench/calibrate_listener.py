@@ -43,6 +43,7 @@ sys.path.insert(0, str(REPO))
 
 from engine.choreography.live import nodes_due, nodes_in  # noqa: E402
 from engine.config import FULL_LATENCY_S, RATES  # noqa: E402
+from engine.music.listen_features import FEATURE_NAMES, ListenFeatureConfig  # noqa: E402
 from engine.music.listener import ListenConfig, Listener  # noqa: E402
 from engine.training.listen import ListenTrainConfig, features_of  # noqa: E402
 
@@ -99,7 +100,7 @@ def log_probas(offset: int | None, song_seconds: float) -> dict[str, Any]:
             log(f"mix {i + 1} {s} + {t}")
         return out
 
-    key = (cfg, names, song_seconds)
+    key = (cfg, ListenFeatureConfig(), FEATURE_NAMES, names, song_seconds)  # what the cached arrays depend on
     if offset is None:
         return {"songs": _cached("songs", key, songs), "mixes": {}}
     z = _cached(f"mixes{offset}", (key, offset), mixes)

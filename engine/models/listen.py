@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from ..errors import CheckpointError
-from ..music.listen_features import FEATURE_NAMES
+from ..music.listen_features import FEATURE_NAMES, ListenFeatureConfig
 from .checkpoint import checked_config
 
 LISTENER_FORMAT = "choreograph-listener"
-LISTENER_VERSION = 2
+LISTENER_VERSION = 3  # 3: the config records the features' settings (engine.music.listen_features)
 CLASSES = ("music", "speech", "quiet")
 """What the listener hears, in the order of the model's outputs."""
 MUSIC, SPEECH, QUIET = range(3)
@@ -103,7 +103,8 @@ class ListenerModel:
         t = {f"{i}.{k}": torch.from_numpy(np.ascontiguousarray(getattr(h, k), np.float32))
              for i, h in enumerate(self.heads) for k in _keys(h.hidden)}
         return {"format": LISTENER_FORMAT, "version": LISTENER_VERSION,
-                "config": {"features": list(self.features), "classes": list(CLASSES),
+                "config": {"features": list(self.features), "feature_config": feature_config(),
+                           "classes": list(CLASSES),
                            "heads": [{"columns": list(h.columns), "hidden": h.hidden} for h in self.heads]},
                 "tensors": t, "meta": dict(self.meta or {})}
 
@@ -116,6 +117,12 @@ class ListenerModel:
         if feats != FEATURE_NAMES or tuple(cfg.get("classes", ())) != CLASSES:
             raise CheckpointError(f"{where}: trained on features {list(feats)}, this build computes "
                                   f"{list(FEATURE_NAMES)}; retrain it (choreograph train-listener)")
+        got = cfg.get("feature_config")
+        if _plain(got) != feature_config():
+            was: dict[str, Any] = got if isinstance(got, dict) else {}
+            diff = {k: (was.get(k), v) for k, v in feature_config().items() if _plain(was.get(k)) != v}
+            raise CheckpointError(f"{where}: its features were computed with other settings (trained, now: {diff}); "
+                                  "retrain it (choreograph train-listener)")
         heads_cfg = cfg.get("heads")
         if not isinstance(heads_cfg, list) or not heads_cfg:
             raise CheckpointError(f"{where}: no heads")
@@ -141,3 +148,17 @@ class ListenerModel:
 
 def _keys(hidden: int) -> tuple[str, ...]:
     return ("mean", "std", "weight", "bias") + (("w1", "b1") if hidden else ())
+
+
+def feature_config() -> dict[str, Any]:
+    """This build's listen-feature settings as a checkpoint records them (tuples as lists, as JSON has them)."""
+    return {k: _plain(v) for k, v in asdict(ListenFeatureConfig()).items()}
+
+
+def _plain(v: Any) -> Any:
+    """Tuples as lists, all the way down (a torch checkpoint and a JSON export give the same value)."""
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v

@@ -62,6 +62,9 @@ class ListenFeatureConfig:
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
     jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
+    jump_ramp: int = 2  # ... or up to this many frames between them, each steady_db above the stretch's quietest
+    # (a voice's first syllable swells in over 0.1-0.3 s: 2 of 24 speech starts over a hum rose 6.7 dB, then 10,
+    # and no window restarted); the windows then restart where the rise began
     drop_run: int = 5  # so do this many steady listener frames ...
     drop_db: float = 15.0  # ... this many dB below the steady_run frames before them (a sound that stopped)
     low_hz: float = 150.0
@@ -247,16 +250,18 @@ class ListenFeatures:
         lv = self._levels
         lv.append(10.0 * math.log10(float(self._q[a:b, 7].mean())))
         run, drop = cfg.steady_run, cfg.drop_run
-        if len(lv) > run:
-            ref = lv[-run - 1: -1]
-            if max(ref) - min(ref) < cfg.steady_db and lv[-1] > max(ref) + cfg.jump_db:
-                self._seg = self._n - f
+        for k in range(min(cfg.jump_ramp + 1, len(lv) - run), 0, -1):  # k - 1 frames of rise, the longest first
+            ref = lv[-run - k: len(lv) - k]
+            lo, hi = min(ref), max(ref)
+            if hi - lo < cfg.steady_db and lv[-1] > hi + cfg.jump_db and min(lv[len(lv) - k:]) >= lo + cfg.steady_db:
+                self._seg = max(self._seg, self._n - k * f)
+                break
         if len(lv) >= run + drop:
             now, ref = lv[-drop:], lv[-run - drop: -drop]
             if max(now) - min(now) < cfg.steady_db and ref[-1] > max(now) + cfg.steady_db \
                     and max(now) < mean_db(np.array(ref)) - cfg.drop_db:
                 self._seg = max(self._seg, self._n - drop * f)
-        del lv[: -(run + drop)]
+        del lv[: -(run + max(drop, cfg.jump_ramp + 1))]
 
     def _vector(self, n: int) -> np.ndarray:
         """The feature vector at buffered mel frame ``n`` (a listener frame boundary)."""

@@ -19,7 +19,7 @@ import numpy as np
 from ..config import RATES, Rates
 from ..errors import ConfigError
 from ..models.listen import CLASSES, MUSIC, QUIET, SPEECH, ListenerModel
-from .listen_features import ListenFeatureConfig, ListenFeatures
+from .listen_features import ListenFeatures
 from .listencore import smooth
 
 
@@ -71,7 +71,6 @@ class Hearing:
 
 
 SILENT = Hearing(CLASSES[QUIET], 1.0, 0.0)
-DEFAULT_FEATURES = ListenFeatureConfig()
 
 
 ONSET = len(CLASSES)
@@ -107,11 +106,10 @@ class Listener:
     Listener frame k covers the mel frames up to (k + 1) * frame_hop, music time (k + 1) * frame_hop / mel_fps;
     its features look back up to 4 s over the current sound, so a change of sound shows in the frames after it."""
 
-    def __init__(self, model: ListenerModel, rates: Rates = RATES, cfg: ListenConfig = ListenConfig(),
-                 feature_cfg: ListenFeatureConfig = DEFAULT_FEATURES) -> None:
+    def __init__(self, model: ListenerModel, rates: Rates = RATES, cfg: ListenConfig = ListenConfig()) -> None:
         self.model, self.rates, self.cfg = model, rates, cfg
-        self.features = ListenFeatures(rates, feature_cfg)
-        self.hop = feature_cfg.frame_hop
+        self.features = ListenFeatures(rates)  # the settings the model was trained on (checked at its load)
+        self.hop = self.features.cfg.frame_hop
         self.fps = rates.mel_fps / self.hop  # listener frames per second
         self._a = transitions(cfg, self.fps)
         self._cls = [MUSIC, SPEECH, QUIET, MUSIC][: self._a.shape[0]]  # each HMM state's class
