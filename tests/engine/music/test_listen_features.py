@@ -16,15 +16,15 @@ def _mel(rise: list[float], rng: np.random.Generator) -> np.ndarray:
     """3 s of a steady hum (log-mel within 1 dB), then listener frames ``rise`` dB above it, then a sound 25 dB
     above it that varies as a voice does; (n, n_mels) dB."""
     base = -70.0 + rng.uniform(-0.5, 0.5, (30 * HOP, 1))
-    ramp = np.repeat(np.asarray(rise, float), HOP)[:, None] - 70.0
+    ramp = np.repeat(np.asarray(rise, float), HOP).reshape(-1, 1) - 70.0
     voice = -45.0 + rng.uniform(-8.0, 8.0, (40 * HOP, 1))
-    return np.vstack([base, ramp, voice]) + rng.uniform(-0.2, 0.2, (1, RATES.n_mels)) if rise else \
-        np.vstack([base, voice]) + rng.uniform(-0.2, 0.2, (1, RATES.n_mels))
+    return np.vstack([base, ramp, voice]) + rng.uniform(-0.2, 0.2, (1, RATES.n_mels))
 
 
-def _evar(mel: np.ndarray, cfg: ListenFeatureConfig = ListenFeatureConfig()) -> np.ndarray:
+def _evar(mel: np.ndarray, cfg: ListenFeatureConfig | None = None) -> np.ndarray:
     """The listener frames' evar (its window restarts with the sound; NaN for its first 0.5 s)."""
-    return ListenFeatures(RATES, cfg).feed(mel.astype(np.float32))[:, FEATURE_NAMES.index("evar")]
+    x = ListenFeatures(RATES, cfg or ListenFeatureConfig()).feed(mel.astype(np.float32))
+    return x[:, FEATURE_NAMES.index("evar")]
 
 
 def test_a_sound_that_swells_in_restarts_the_windows_where_it_began() -> None:
