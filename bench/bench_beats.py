@@ -204,12 +204,12 @@ class use_tracker:  # noqa: N801 (a context manager)
 
         self.saved = (st.BeatTracker, st.BeatTrackConfig)
         if self.mod is not None:
-            st.BeatTracker, st.BeatTrackConfig = self.mod.BeatTracker, self.mod.BeatTrackConfig
+            st.BeatTracker, st.BeatTrackConfig = self.mod.BeatTracker, self.mod.BeatTrackConfig  # type: ignore[misc]
 
     def __exit__(self, *exc: object) -> None:
         import engine.music.streaming as st
 
-        st.BeatTracker, st.BeatTrackConfig = self.saved
+        st.BeatTracker, st.BeatTrackConfig = self.saved  # type: ignore[misc]
 
 
 def trap(seconds: float, bpm: float, hat_gain: float = 2.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import librosa
 import numpy as np
@@ -47,12 +48,14 @@ def bench_steps(args: argparse.Namespace) -> None:
     key, _, value = args.baseline.partition("=")
     if key not in {f.name for f in dataclasses.fields(EngineConfig)}:
         raise SystemExit(f"bench_engine: --baseline {args.baseline!r}: EngineConfig has no field {key!r}")
-    base = loaded.choreographer(EngineConfig(k=args.k, **{key: float(value)}))  # the same run's baseline
+    over: dict[str, Any] = {key: float(value)}
+    base = loaded.choreographer(dataclasses.replace(EngineConfig(k=args.k), **over))  # the same run's baseline
     for c in (chor, base):
         for t in range(3):  # warm-up (JIT, first inference)
             c.step(wins.window(t))
         c.reset()
-    times, base_times = [], []
+    times: list[float] = []
+    base_times: list[float] = []
     for t in range(args.steps):  # interleaved, so that a busy moment of the machine falls on both
         for c, out in ((chor, times), (base, base_times)):
             t0 = time.perf_counter()

@@ -56,6 +56,7 @@ async def serve(fps: int) -> None:
     from websockets.asyncio.server import serve as ws_serve
 
     from engine.wire import Hello, Pose
+    from stream.net.config import SubscriberConfig
     from stream.net.fanout import FanoutStats, Group, attend
 
     try:
@@ -74,7 +75,7 @@ async def serve(fps: int) -> None:
 
     async def handler(ws: Any) -> None:
         await ws.send(hello)
-        await attend(ws, group, stats, 32, 2.0, 2 ** 15, noop)
+        await attend(ws, group, stats, SubscriberConfig(queue_frames=32, stall_s=2.0, write_limit=2 ** 15), noop)
 
     rng = np.random.default_rng(0)
     async with ws_serve(handler, "127.0.0.1", 0, compression=None, backlog=1024, max_size=4096) as server:
@@ -83,10 +84,9 @@ async def serve(fps: int) -> None:
         while True:
             i += 1
             await asyncio.sleep(max(0.0, t0 + i / fps - time.monotonic()))
-            group.publish(Pose(seq=group.seq, t=i / fps, sent=time.time(), frame=i, stream=1,
+            group.publish(Pose(seq=i - 1, t=i / fps, sent=time.time(), frame=i, stream=1,
                                positions=rng.standard_normal((21, 3)).astype(np.float32),
                                rotations=rng.standard_normal((19, 4)).astype(np.float32)))
-            group.seq += 1
             if i % (fps * 5) == 0:
                 print(json.dumps({"sent": stats.frames_sent, "dropped": stats.frames_dropped}), flush=True)
 

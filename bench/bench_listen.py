@@ -95,7 +95,8 @@ def bank_for(music: dict[str, np.ndarray], speech: dict[str, np.ndarray], cfg: L
     path.parent.mkdir(parents=True, exist_ok=True)  # a fresh machine has no cache folder yet
     arrays = {f"x{i}": bank.frames[n] for i, n in enumerate(names)}
     arrays.update({f"y{i}": bank.labels[n] for i, n in enumerate(names)})
-    np.savez(path, names=np.array(names), groups=np.array(["\x1f".join(bank.groups[n]) for n in names]), **arrays)
+    np.savez(path, names=np.array(names), groups=np.array(["\x1f".join(bank.groups[n]) for n in names]),
+             **arrays)  # type: ignore[arg-type]  # (mypy reads **arrays as possibly allow_pickle)
     return bank
 
 
@@ -268,7 +269,8 @@ def _median(xs: list[float | None]) -> float | None:
 
 
 def _max(xs: list[float | None]) -> float | None:
-    return None if any(x is None for x in xs) else float(max(xs))  # type: ignore[type-var]
+    v = [x for x in xs if x is not None]
+    return float(max(v)) if v and len(v) == len(xs) else None
 
 
 def part_songs(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, FeatureBank],

@@ -33,6 +33,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from typing import Any, cast
 
 import numpy as np
 
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--style", default="auto", help="the style setting of every dance (default auto; street: street "
                                                     "clips only, the jump bound against real AIST++ dancers)")
     args = ap.parse_args(argv)
-    fixed: dict[str, float] = {}
+    fixed: dict[str, Any] = {}  # EngineConfig fields (floats)
     for item in args.set:
         field, _, value = item.partition("=")
         if field not in floats or field == args.param:
@@ -150,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         music_s = np.asarray(beats, np.float64)
         add("real", np.asarray(real[0].world, np.float64), np.zeros(0, np.int64), music_s)
         for v in args.values:
-            cfg = EngineConfig(k=args.k, style=args.style, style_ref_exclude=tuple(split.held_out), mode="dance",
-                               **fixed, **{args.param: v})
+            cfg = dataclasses.replace(EngineConfig(k=args.k, style=args.style, style_ref_exclude=tuple(split.held_out),
+                                                   mode="dance"), **fixed, **cast(dict[str, Any], {args.param: v}))
             res = choreograph_audio(run, audio, cfg, name, progress=False)
             add(v, res.world, join_frames(list(res.nodes)), music_s,
                 [run.index.genre[nd.clip] if nd.clip >= 0 else None for nd in res.nodes])

@@ -19,7 +19,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 from common import REPO, logger  # bench/common.py (bench/ is the script's folder)
@@ -40,14 +42,16 @@ STRIP, STRIP_M = 56, 0.12  # the lowest-joint strip under a row: its height (px)
 
 
 def _typed(default: object, value: str) -> object:
-    return value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value)
+    if isinstance(default, bool):
+        return value.lower() in ("1", "true", "yes")
+    return cast(Callable[[str], object], type(default))(value)
 
 
-def overrides(pairs: list[str]) -> tuple[dict[str, object], bool]:
+def overrides(pairs: list[str]) -> tuple[dict[str, Any], bool]:
     """(key=value strings as EngineConfig field values, typed like the defaults; whether the clip index keeps its
     ground lift: the pseudo-field ground, default true)."""
     fields = {f.name for f in dataclasses.fields(EngineConfig)}
-    out: dict[str, object] = {}
+    out: dict[str, Any] = {}
     ground = True
     for p in pairs:
         key, _, value = p.partition("=")
@@ -82,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     size, rows = 200, []
     for label, *pairs in args.row:
         over, ground = overrides(pairs)
-        cfg = EngineConfig(style="auto", style_ref_exclude=tuple(split.held_out), mode="dance", **over)
+        cfg = dataclasses.replace(EngineConfig(style="auto", style_ref_exclude=tuple(split.held_out), mode="dance"),
+                                  **over)
         run = loaded
         if not ground:
             ix = loaded.index

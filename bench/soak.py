@@ -117,7 +117,7 @@ class GraphProbe:
             self.window_max = max(self.window_max, held)
             return node
 
-        chor.step = step  # type: ignore[method-assign]
+        chor.step = step  # type: ignore[method-assign,assignment]
         idle = chor.idle_step
 
         def idle_step() -> Node:  # a second the listener heard no music in: a node too, from the idle
