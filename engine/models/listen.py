@@ -112,7 +112,12 @@ class ListenerModel:
     def from_checkpoint(ck: dict[str, Any], where: str = "listener checkpoint") -> ListenerModel:
         """CheckpointError unless it is a listener checkpoint of this version for these features (strict); its
         tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
-        cfg = checked_config(ck, LISTENER_FORMAT, LISTENER_VERSION, "listener", where)
+        try:
+            cfg = checked_config(ck, LISTENER_FORMAT, LISTENER_VERSION, "listener", where)
+        except CheckpointError as exc:
+            if isinstance(ck, dict) and ck.get("format") == LISTENER_FORMAT:  # a listener of another version
+                raise CheckpointError(f"{exc}; retrain it (choreograph train-listener)") from exc
+            raise
         feats = tuple(cfg.get("features", ()))
         if feats != FEATURE_NAMES or tuple(cfg.get("classes", ())) != CLASSES:
             raise CheckpointError(f"{where}: trained on features {list(feats)}, this build computes "

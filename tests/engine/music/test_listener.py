@@ -232,7 +232,7 @@ def test_checkpoint_round_trip_and_strict_load(model: ListenerModel) -> None:
     ck = model.to_checkpoint()
     again = ListenerModel.from_checkpoint(ck, "round trip")
     np.testing.assert_allclose(again.log_proba(x), model.log_proba(x), atol=1e-5)
-    with pytest.raises(CheckpointError, match="version"):
+    with pytest.raises(CheckpointError, match="version.*retrain"):
         ListenerModel.from_checkpoint({**ck, "version": ck["version"] - 1}, "old")
     with pytest.raises(CheckpointError):
         ListenerModel.from_checkpoint({**ck, "tensors": {**ck["tensors"], "extra": ck["tensors"]["0.bias"]}}, "x")
