@@ -62,9 +62,11 @@ class ListenFeatureConfig:
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
     jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
-    jump_ramp: int = 2  # ... or up to this many frames between them, each steady_db above the stretch's quietest
-    # (a voice's first syllable swells in over 0.1-0.3 s: 2 of 24 speech starts over a hum rose 6.7 dB, then 10,
-    # and no window restarted); the windows then restart where the rise began
+    jump_ramp: int = 0  # ... or up to this many frames between them, each steady_db above the stretch's quietest
+    # (the windows then restart where the rise began). 0: off. A voice's first syllable can swell in over 0.1-0.3 s:
+    # 2 of 24 speech starts over a hum rose 6.7 dB, then 10, restarted no window and danced a second at latency 0;
+    # at 2 (listener retrained, costs chosen again) none did, but 54 of 56 songs, not 55, idled in at most 10 % of
+    # their windows at latency 0 (README "Music, speech and quiet")
     drop_run: int = 5  # so do this many steady listener frames ...
     drop_db: float = 15.0  # ... this many dB below the steady_run frames before them (a sound that stopped)
     low_hz: float = 150.0

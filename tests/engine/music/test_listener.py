@@ -185,8 +185,8 @@ def test_speech_after_a_quiet_room_rarely_dances_at_latency_0(model: ListenerMod
     often as speech, and a music state as sticky as a song needs held on to it for a second. Asked as the stream
     at latency 0 asks (a second is decided before its audio is heard), 9 of these 24 starts danced a second
     without the onset state (``music_settle_s`` 0) and 2 with it, both over a mains hum, where the voice rose over
-    two frames and the content windows did not restart; none since they restart where a sound swells in
-    (``ListenFeatureConfig.jump_ramp``)."""
+    two frames and the content windows did not restart (with ``ListenFeatureConfig.jump_ramp`` 2 and a listener
+    trained on it, none: not shipped, it cost a song's idle windows)."""
     from stream.storage.audio_io import load_audio
 
     files = sorted((shared_data / "speech").glob("*.ogg"))
@@ -203,7 +203,7 @@ def test_speech_after_a_quiet_room_rarely_dances_at_latency_0(model: ListenerMod
         heard = seconds_heard(model, np.concatenate([quiet_sound(kind, 8.0, rng, -60.0), talk]), ahead_s=-1.0)
         if CLASSES[MUSIC] in heard:
             danced.append(seed)
-    assert not danced, danced
+    assert len(danced) <= 2, danced
 
 
 def test_bad_input_gives_a_decision(model: ListenerModel) -> None:
@@ -238,7 +238,7 @@ def test_checkpoint_round_trip_and_strict_load(model: ListenerModel) -> None:
         ListenerModel.from_checkpoint({**ck, "tensors": {**ck["tensors"], "extra": ck["tensors"]["0.bias"]}}, "x")
     with pytest.raises(CheckpointError):
         ListenerModel.from_checkpoint({**ck, "config": {**ck["config"], "features": ["excess"]}}, "features")
-    other = {**ck["config"]["feature_config"], "jump_ramp": 0}  # features computed with other settings
+    other = {**ck["config"]["feature_config"], "jump_ramp": 2}  # features computed with other settings
     with pytest.raises(CheckpointError, match="jump_ramp"):
         ListenerModel.from_checkpoint({**ck, "config": {**ck["config"], "feature_config": other}}, "settings")
 
