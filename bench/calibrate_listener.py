@@ -33,7 +33,7 @@ import json
 import math
 import multiprocessing
 import sys
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from bench_listen import LEAD_S, SR, bank_for, idle_window_share, load_sources, loo_model, make_mix, node_timing
@@ -127,12 +127,20 @@ def decide(lp: np.ndarray, cfg: ListenConfig, latency_s: float, seconds: float) 
     return np.array(flags)
 
 
-def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> tuple[float, float, float, int]:
-    """(stop, start, speech danced, nodes danced between the songs) of bench_listen's node_timing, a stop or start
-    that never came as 30 s."""
+class MixTiming(NamedTuple):
+    """One mix's replay: bench_listen's node_timing, a stop or start that never came as 30 s."""
+
+    stop: float  # seconds to the first idle node after the first song ends
+    start: float  # seconds to the first dancing node after song T starts
+    speech: float  # share of the speech's nodes danced after its first 2 s
+    between: int  # nodes danced from 2 s after the first song ends until T starts
+
+
+def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> MixTiming:
     t = node_timing(dancing, bounds, names)
-    return (30.0 if t["stop_after_s"] is None else t["stop_after_s"],
-            30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"], t["danced_between"])
+    return MixTiming(30.0 if t["stop_after_s"] is None else t["stop_after_s"],
+                     30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"],
+                     t["danced_between"])
 
 
 def evaluate(point: dict[str, float], data: dict[str, Any]) -> dict[str, Any]:
@@ -153,10 +161,10 @@ def summary(row: dict[str, Any]) -> dict[str, Any]:
         target = 2.0 if lat == 0 else 1.0
         songs = {"songs_within_010": sum(v <= 0.10 for v in row["shares"][lat].values())} if row["shares"][lat] else {}
         out[f"latency_{lat:g}"] = {
-            **songs, "mixes": len(m), "stops_within_2s": sum(s <= 2.0 for s, _, _, _ in m),
-            "starts_within_target": sum(st <= target for _, st, _, _ in m), "stop_max_s": max(s for s, _, _, _ in m),
-            "start_max_s": max(st for _, st, _, _ in m), "speech_danced_max": round(max(d for _, _, d, _ in m), 3),
-            "mixes_danced_between": sum(b > 0 for _, _, _, b in m), "danced_between_s": sum(b for _, _, _, b in m)}
+            **songs, "mixes": len(m), "stops_within_2s": sum(x.stop <= 2.0 for x in m),
+            "starts_within_target": sum(x.start <= target for x in m), "stop_max_s": max(x.stop for x in m),
+            "start_max_s": max(x.start for x in m), "speech_danced_max": round(max(x.speech for x in m), 3),
+            "mixes_danced_between": sum(x.between > 0 for x in m), "danced_between_s": sum(x.between for x in m)}
     return out
 
 
@@ -165,10 +173,10 @@ def choose(table: list[dict[str, Any]], leave: str | None) -> int:
     best: tuple[Any, ...] | None = None
     pick = -1
     for i, row in enumerate(table):
-        if any(s > 2.0 or d > 0.0 or b > 0 for lat in LATENCIES for s, _, d, b in row["mixes"][lat]):
+        if any(x.stop > 2.0 or x.speech > 0.0 or x.between > 0 for lat in LATENCIES for x in row["mixes"][lat]):
             continue
         ok = sum(v <= 0.10 for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
-        secs = sum(s + st for lat in LATENCIES for s, st, _, _ in row["mixes"][lat])
+        secs = sum(x.stop + x.start for lat in LATENCIES for x in row["mixes"][lat])
         idle = sum(v for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
         key = (ok, -secs, -idle)
         if best is None or key > best:

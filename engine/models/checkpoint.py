@@ -10,13 +10,15 @@ from ..errors import CheckpointError
 from ..motion.skeleton import Skeleton
 
 
-def checked_config(ck: Any, fmt: str, version: int, kind: str, where: str) -> dict[str, Any]:
+def checked_config(ck: Any, fmt: str, version: int, kind: str, where: str, remedy: str = "") -> dict[str, Any]:
     """The ``config`` of checkpoint dict ``ck`` once its ``format`` is ``fmt`` and its ``version`` this build's;
-    CheckpointError naming ``where`` otherwise (``kind``: what the checkpoint is, in words)."""
+    CheckpointError naming ``where`` otherwise (``kind``: what the checkpoint is, in words; ``remedy``: what to do
+    about another version, e.g. the command that makes a new one)."""
     if not isinstance(ck, dict) or ck.get("format") != fmt:
         raise CheckpointError(f"{where}: not a {kind} checkpoint")
     if ck.get("version") != version:
-        raise CheckpointError(f"{where}: {kind} format version {ck.get('version')}, this build reads {version}")
+        raise CheckpointError(f"{where}: {kind} format version {ck.get('version')}, this build reads {version}"
+                              + (f"; {remedy}" if remedy else ""))
     cfg = ck.get("config") or {}
     if not isinstance(cfg, dict):
         raise CheckpointError(f"{where}: its config is not a mapping")

@@ -17,6 +17,7 @@ LISTENER_VERSION = 3  # 3: the config records the features' settings (engine.mus
 CLASSES = ("music", "speech", "quiet")
 """What the listener hears, in the order of the model's outputs."""
 MUSIC, SPEECH, QUIET = range(3)
+RETRAIN = "retrain it (choreograph train-listener)"
 
 
 @dataclass(frozen=True)
@@ -112,22 +113,17 @@ class ListenerModel:
     def from_checkpoint(ck: dict[str, Any], where: str = "listener checkpoint") -> ListenerModel:
         """CheckpointError unless it is a listener checkpoint of this version for these features (strict); its
         tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
-        try:
-            cfg = checked_config(ck, LISTENER_FORMAT, LISTENER_VERSION, "listener", where)
-        except CheckpointError as exc:
-            if isinstance(ck, dict) and ck.get("format") == LISTENER_FORMAT:  # a listener of another version
-                raise CheckpointError(f"{exc}; retrain it (choreograph train-listener)") from exc
-            raise
+        cfg = checked_config(ck, LISTENER_FORMAT, LISTENER_VERSION, "listener", where, RETRAIN)
         feats = tuple(cfg.get("features", ()))
         if feats != FEATURE_NAMES or tuple(cfg.get("classes", ())) != CLASSES:
             raise CheckpointError(f"{where}: trained on features {list(feats)}, this build computes "
-                                  f"{list(FEATURE_NAMES)}; retrain it (choreograph train-listener)")
+                                  f"{list(FEATURE_NAMES)}; {RETRAIN}")
         got = cfg.get("feature_config")
         if _plain(got) != feature_config():
             was: dict[str, Any] = got if isinstance(got, dict) else {}
             diff = {k: (was.get(k), v) for k, v in feature_config().items() if _plain(was.get(k)) != v}
             raise CheckpointError(f"{where}: its features were computed with other settings (trained, now: {diff}); "
-                                  "retrain it (choreograph train-listener)")
+                                  f"{RETRAIN}")
         heads_cfg = cfg.get("heads")
         if not isinstance(heads_cfg, list) or not heads_cfg:
             raise CheckpointError(f"{where}: no heads")

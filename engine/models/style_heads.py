@@ -18,6 +18,7 @@ if TYPE_CHECKING:
 
 HEADS_FORMAT = "choreograph-style-heads"
 HEADS_VERSION = 1
+REFIT = "refit it (choreograph train-style)"
 BALLROOM_GENRES = ("waltz", "rumba", "cha-cha", "tango")
 """The genre head's classes (the ballroom family's genres, engine.choreography.styles.FAMILIES)."""
 
@@ -100,11 +101,11 @@ class StyleHeads:
     def from_checkpoint(ck: dict[str, Any], where: str = "style heads checkpoint") -> StyleHeads:
         """CheckpointError unless it is a style-heads checkpoint of this version for these features (strict); its
         tensors may be torch tensors or numpy arrays (an inference export, stream.storage.inference_io)."""
-        cfg = checked_config(ck, HEADS_FORMAT, HEADS_VERSION, "style-heads", where)
+        cfg = checked_config(ck, HEADS_FORMAT, HEADS_VERSION, "style-heads", where, REFIT)
         feats = tuple(cfg.get("features", ()))
         if feats != FEATURE_NAMES:
             raise CheckpointError(f"{where}: fit on features {list(feats)}, this build computes {list(FEATURE_NAMES)};"
-                                  " refit it (choreograph train-style)")
+                                  f" {REFIT}")
         t = ck.get("tensors") or {}
         if set(t) != set(_KEYS):
             raise CheckpointError(f"{where}: tensors {sorted(t)}, expected {sorted(_KEYS)}")

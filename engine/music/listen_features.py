@@ -62,13 +62,10 @@ class ListenFeatureConfig:
     steady_run: int = 10  # after this many listener frames whose levels lie within ...
     steady_db: float = 6.0  # ... this many dB of each other, a frame ...
     jump_db: float = 10.0  # ... this many dB above them starts a new sound: the content windows restart there;
-    jump_ramp: int = 0  # ... or up to this many frames between them, each steady_db above the stretch's quietest
-    # (the windows then restart where the rise began). 0: off. A voice's first syllable can swell in over 0.1-0.3 s:
-    # 2 of 24 speech starts over a hum rose 6.7 dB, then 10, restarted no window and danced a second at latency 0;
-    # at 2 (listener retrained, costs chosen again) none did, but 54 of 56 songs, not 55, idled in at most 10 % of
-    # their windows at latency 0 (README "Music, speech and quiet")
     drop_run: int = 5  # so do this many steady listener frames ...
     drop_db: float = 15.0  # ... this many dB below the steady_run frames before them (a sound that stopped)
+    # a sound that rises over frames which leave the steady stretch restarts nothing (letting it, tried in 9c1f72b,
+    # cost a song's idle windows at latency 0; README "Music, speech and quiet")
     low_hz: float = 150.0
     high_hz: float = 4000.0
     mid_hz: tuple[float, float] = (300.0, 4000.0)
@@ -252,18 +249,16 @@ class ListenFeatures:
         lv = self._levels
         lv.append(10.0 * math.log10(float(self._q[a:b, 7].mean())))
         run, drop = cfg.steady_run, cfg.drop_run
-        for k in range(min(cfg.jump_ramp + 1, len(lv) - run), 0, -1):  # k - 1 frames of rise, the longest first
-            ref = lv[-run - k: len(lv) - k]
-            lo, hi = min(ref), max(ref)
-            if hi - lo < cfg.steady_db and lv[-1] > hi + cfg.jump_db and min(lv[len(lv) - k:]) >= lo + cfg.steady_db:
-                self._seg = max(self._seg, self._n - k * f)
-                break
+        if len(lv) > run:
+            ref = lv[-run - 1: -1]
+            if max(ref) - min(ref) < cfg.steady_db and lv[-1] > max(ref) + cfg.jump_db:
+                self._seg = self._n - f
         if len(lv) >= run + drop:
             now, ref = lv[-drop:], lv[-run - drop: -drop]
             if max(now) - min(now) < cfg.steady_db and ref[-1] > max(now) + cfg.steady_db \
                     and max(now) < mean_db(np.array(ref)) - cfg.drop_db:
                 self._seg = max(self._seg, self._n - drop * f)
-        del lv[: -(run + max(drop, cfg.jump_ramp + 1))]
+        del lv[: -(run + drop)]
 
     def _vector(self, n: int) -> np.ndarray:
         """The feature vector at buffered mel frame ``n`` (a listener frame boundary)."""

@@ -185,8 +185,8 @@ def test_speech_after_a_quiet_room_rarely_dances_at_latency_0(model: ListenerMod
     often as speech, and a music state as sticky as a song needs held on to it for a second. Asked as the stream
     at latency 0 asks (a second is decided before its audio is heard), 9 of these 24 starts danced a second
     without the onset state (``music_settle_s`` 0) and 2 with it, both over a mains hum, where the voice rose over
-    two frames and the content windows did not restart (with ``ListenFeatureConfig.jump_ramp`` 2 and a listener
-    trained on it, none: not shipped, it cost a song's idle windows)."""
+    two frames and the content windows did not restart (letting such a rise restart them, with a listener trained
+    on it, gave none, but cost a song's idle windows: README "Music, speech and quiet")."""
     from stream.storage.audio_io import load_audio
 
     files = sorted((shared_data / "speech").glob("*.ogg"))
@@ -238,8 +238,8 @@ def test_checkpoint_round_trip_and_strict_load(model: ListenerModel) -> None:
         ListenerModel.from_checkpoint({**ck, "tensors": {**ck["tensors"], "extra": ck["tensors"]["0.bias"]}}, "x")
     with pytest.raises(CheckpointError):
         ListenerModel.from_checkpoint({**ck, "config": {**ck["config"], "features": ["excess"]}}, "features")
-    other = {**ck["config"]["feature_config"], "jump_ramp": 2}  # features computed with other settings
-    with pytest.raises(CheckpointError, match="jump_ramp"):
+    other = {**ck["config"]["feature_config"], "steady_run": 12}  # features computed with other settings
+    with pytest.raises(CheckpointError, match="steady_run"):
         ListenerModel.from_checkpoint({**ck, "config": {**ck["config"], "feature_config": other}}, "settings")
 
 
