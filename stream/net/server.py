@@ -91,6 +91,7 @@ class ChoreoServer:
         self._server: Server | None = None
         self._port: int | None = None
         self._room_tasks: set[asyncio.Task[Any]] = set()
+        self._retirers: dict[str, asyncio.Task[None]] = {}  # per on-demand room: its close after the idle deadline
         self._adding: dict[str, asyncio.Future[Room]] = {}
         self.ready = asyncio.Event()
         self.stopped = asyncio.Event()
@@ -274,9 +275,13 @@ class ChoreoServer:
             refused = self.admission.publisher(connection, request.headers, query, self.state, ready)
             if refused is not None:
                 return refused
-            if room is None and self.cfg.rooms_on_demand and (name in self._adding or
-                                                              len(self.rooms) < self.cfg.max_rooms):
-                return None  # the handler creates it
+            if room is None and self.cfg.rooms_on_demand:
+                try:
+                    check_room_name(name)
+                except ConfigError as exc:  # refused before the upgrade: a 1013 "try again" would never work
+                    return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
+                if name in self._adding or len(self.rooms) < self.cfg.max_rooms:
+                    return None  # the handler creates it
             if room is None:
                 return text_response(HTTPStatus.NOT_FOUND, f"no room {name}\n")
             if room.gate is None:
@@ -301,9 +306,12 @@ class ChoreoServer:
                 if room is None:
                     return
             if room.gate is not None:
+                retire = self._retirers.pop(name, None)
+                if retire is not None:  # a publisher came back before the deadline: the room stays
+                    retire.cancel()
                 await room.gate.handle(ws)
-                if room.on_demand and not room.closed and room.gate.publisher is None:
-                    self._track(self._retire_when_idle(room))
+                if room.on_demand and not room.closed and room.gate.publisher is None and name not in self._retirers:
+                    self._retirers[name] = self._track(self._retire_when_idle(room))
         elif head == "poses" and room is not None:
             await self._subscribe(ws, room, query_fps(url.query) or 20)
 
@@ -316,12 +324,22 @@ class ChoreoServer:
 
     async def _retire_when_idle(self, room: Room) -> None:
         """Close an on-demand room once its stream has played out and no publisher came back for
-        ``room_idle_s`` (a publisher starts a room, and stopping publishing stops it)."""
+        ``room_idle_s`` (a publisher starts a room, and stopping publishing stops it). One per room at a time
+        (``_retirers``): a publisher that connects cancels it, and the next one to leave starts the deadline again."""
+        try:
+            await self._retire_after_idle(room)
+        finally:
+            if self._retirers.get(room.name) is asyncio.current_task():
+                del self._retirers[room.name]
+
+    async def _retire_after_idle(self, room: Room) -> None:
         await room.pipeline.wait_idle()
         await asyncio.sleep(self.cfg.room_idle_s)  # a deadline for a returning publisher, not a poll
         if (not room.closed and self.rooms.get(room.name) is room and room.gate is not None
                 and room.gate.publisher is None and room.pipeline.state == "waiting"):
             log.info("room %s: no publisher for %g s, closing it", room.name, self.cfg.room_idle_s)
+            if self._retirers.get(room.name) is asyncio.current_task():
+                del self._retirers[room.name]  # past the deadline: a publisher connecting now no longer cancels it
             await self.remove_room(room.name)
 
     async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:

@@ -139,3 +139,44 @@ async def test_a_room_made_on_demand_closes_when_its_publisher_has_gone(server_l
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
         assert [m.state for m in msgs if isinstance(m, Status)][-1] == "ended"  # it played out first
         assert len([m for m in msgs if isinstance(m, Pose)]) == 40
+
+
+async def test_a_publisher_that_comes_back_cancels_its_rooms_close(server_loaded, server_song, timeout):
+    """Each publisher that leaves starts the room's idle deadline; one that connects before it cancels it, so the
+    room closes ``room_idle_s`` after the *last* publisher left, not the first."""
+    async with running(server_loaded, Clock(RATE), rooms_on_demand=True, room_idle_s=3600.0, warm_up=False) as server:
+        deadlines: asyncio.Queue[asyncio.Task[None]] = asyncio.Queue()
+        retire = server._retire_when_idle
+
+        async def spy(room):  # every deadline the server starts, as its task
+            task = asyncio.current_task()
+            assert task is not None
+            deadlines.put_nowait(task)
+            await retire(room)
+
+        server._retire_when_idle = spy  # type: ignore[method-assign]
+        url = server.url("/ingest/pop-up")
+        first = WebSocketSink(url)
+        await first.begin("a", 24_000, 1)
+        await first.feed(server_song[:24_000])
+        await first.end()
+        left = await asyncio.wait_for(deadlines.get(), timeout)
+        again = WebSocketSink(url)
+        await again.begin("b", 24_000, 1)
+        await asyncio.wait_for(asyncio.gather(left, return_exceptions=True), timeout)
+        assert left.cancelled() and "pop-up" in server.rooms
+        await again.feed(server_song[:24_000])
+        await again.end()
+        second = await asyncio.wait_for(deadlines.get(), timeout)
+        assert second is not left and not second.done() and deadlines.empty()
+        assert server.rooms["pop-up"].on_demand
+
+
+async def test_a_bad_room_name_on_ingest_is_refused_before_the_upgrade(server_loaded, timeout):
+    async with running(server_loaded, Clock(RATE), rooms_on_demand=True, warm_up=False) as server:
+        for bad in ("a.b", "x" * 65):
+            with pytest.raises(InvalidStatus) as refused:
+                async with connect(server.url(f"/ingest/{bad}")):
+                    pass
+            assert refused.value.response.status_code == 400, bad
+            assert b"bad room name" in refused.value.response.body and bad not in server.rooms
