@@ -354,10 +354,11 @@ async def serve_poses_url(stdout: asyncio.StreamReader, timeout: float) -> tuple
     return lines, next(line.split()[1] for line in lines if line.strip().startswith("poses"))
 
 
-async def http_post(port: int, path: str, token: str | None = None) -> tuple[int, str]:
-    """POST ``path`` (no body) to 127.0.0.1:``port``: (status code, body)."""
+async def http_post(port: int, path: str, token: str | None = None, origin: str | None = None) -> tuple[int, str]:
+    """POST ``path`` (no body) to 127.0.0.1:``port``, as a browser page at ``origin`` would: (status code, body)."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    auth += f"Origin: {origin}\r\n" if origin else ""
     writer.write(f"POST {path} HTTP/1.1\r\nHost: localhost\r\n{auth}Content-Length: 0\r\n\r\n".encode())
     await writer.drain()
     raw = await reader.read()

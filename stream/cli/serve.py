@@ -115,11 +115,15 @@ def add_parser(sub: Any) -> None:
                                    "ws://HOST:PORT/poses?fps=20|30|60. Without a source option it replays the "
                                    "bundled song in a loop.")
     src = s.add_mutually_exclusive_group()
-    src.add_argument("--replay", metavar="FILE", help="replay an audio file as if it were live")
+    src.add_argument("--replay", metavar="FILE",
+                     help="replay an audio file as if it were live; the server stops when it ends (--loop: never), "
+                          "unless other rooms (--room, --rooms-on-demand) go on")
     src.add_argument("--mic", nargs="?", const="", metavar="DEVICE",
                      help="listen to an input device (index or name; default: the system's default input)")
     src.add_argument("--ingest", action="store_true", help="take audio from a publisher on ws://HOST:PORT/ingest")
-    s.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay speed (default 1: real time)")
+    s.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="replay speed (default 1: real time); every room shares it, so not with a mic, ingest or "
+                        "on-demand room")
     s.add_argument("--loop", action="store_true", help="replay the file over and over as one stream")
     s.add_argument("--latency", type=latency_arg, default=d.latency_s, metavar="S",
                    help=f"seconds between hearing the music and sending its pose: {d.latency_s:g} (default, live: the "
@@ -166,6 +170,10 @@ def run_serve(args: argparse.Namespace) -> int:
         raise ConfigError("--speed must be positive")
     if args.speed != 1.0 and args.replay is None and (args.mic is not None or args.ingest):
         raise ConfigError("--speed applies to --replay only")
+    live = [name for name, kind, _ in args.room if kind != "replay"] + (["on demand"] if args.rooms_on_demand else [])
+    if args.speed != 1.0 and live:  # the rooms share one music clock: a live room's would run ahead of its audio
+        raise ConfigError(f"--speed {args.speed:g} would run the live rooms' clocks ({', '.join(live)}) faster than "
+                          "their audio arrives: use --speed with replayed rooms only")
     from ..net.starting import run_event_loop
 
     return run_event_loop(_serve(args, t0))
@@ -335,6 +343,9 @@ async def _start_and_serve(args: argparse.Namespace, cfg: Any, t0: float, early:
             finish = asyncio.create_task(pipeline.wait_done(pipeline.streams_started))
             await asyncio.wait([finish, waiters[0]], return_when=asyncio.FIRST_COMPLETED)
             finish.cancel()
+            if not stop.is_set() and (args.room or args.rooms_on_demand):  # the others' shows go on
+                print("  replay   ended; the other rooms go on. Ctrl-C stops.", flush=True)
+                await waiters[0]
     finally:
         for w in waiters:
             w.cancel()

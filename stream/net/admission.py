@@ -15,7 +15,7 @@ from engine.wire import POSE_FPS
 
 from .config import SubscriberConfig
 from .fanout import query_fps
-from .security import OriginPolicy, refusal, token_ok, unauthorized
+from .security import OriginPolicy, refusal
 from .starting import LISTEN_BACKLOG
 from .web import text_response
 
@@ -92,12 +92,15 @@ class Admission:
         return refused
 
     def authorize(self, headers: Headers, query: str, what: str) -> Response | None:
-        """An HTTP request that needs the publisher token (``what`` it would do, for the log): HTTP 401,
-        counted, without it; None with it (or when no token is set)."""
-        if token_ok(self.publisher_token, headers, query):
-            return None
-        self._count("unauthorized", what)
-        return unauthorized()
+        """An HTTP request that changes a room (``what`` it would do, for the log), judged as a publisher is: HTTP
+        403 for a browser page the Origin policy does not let publish (a page the operator has open must not
+        change the show: without ``--allow-origin`` no page may), 401 without the publisher token, each counted;
+        None: it may (no Origin header and the token, or no token set)."""
+        refused = refusal(self.origins, self.publisher_token, headers, query, True)
+        if refused is not None:
+            self._count(refused[0], what)
+            return refused[1]
+        return None
 
     def _client(self, headers: Headers, query: str, publishing: bool, state: str, ready: bool) -> Response | None:
         refused = refusal(self.origins, self.publisher_token if publishing else self.cfg.subscriber_token,

@@ -41,13 +41,19 @@ def ws_frame(data: bytes) -> bytes:
     return Frame(Opcode.BINARY, data).serialize(mask=False)
 
 
+STATUS_KEEP = 8
+"""Statuses a slow subscriber's queue holds at most (a stream sends a few: started, silent, playing, ended)."""
+
+
 class Subscriber:
     """One /poses connection.
 
     A frame goes straight into the connection's write buffer while it is idle and below the write
-    limit; otherwise into a bounded queue where the newest frame pushes out the oldest (counted as
-    dropped), drained by this subscriber's own sender task. A subscriber that makes no progress for
-    ``stall_s`` while frames wait is closed with 1008; it never delays the others.
+    limit; otherwise into a bounded queue where the newest frame pushes out the oldest frame (counted as
+    dropped), drained by this subscriber's own sender task. A status (started, silent, playing, ended, ...)
+    waits in the same queue, in order, but frames never push it out: a slow subscriber loses poses, not the
+    news that the stream ended (at most STATUS_KEEP statuses wait; past that the oldest goes). A subscriber
+    that makes no progress for ``stall_s`` while messages wait is closed with 1008; it never delays the others.
     """
 
     def __init__(self, ws: ServerConnection, fps: int, stats: FanoutStats, queue_frames: int = 32,
@@ -55,7 +61,9 @@ class Subscriber:
         self.ws = ws
         self.fps = fps
         self.stats = stats
-        self.queue: deque[bytes] = deque(maxlen=max(1, queue_frames))
+        self.queue: deque[tuple[bytes, bool]] = deque()  # (message, is_frame), in the order offered
+        self.queue_frames = max(1, queue_frames)
+        self._queued_frames = 0
         self.stall_s = stall_s
         self.write_limit = write_limit
         self.dropped = 0
@@ -91,14 +99,27 @@ class Subscriber:
             return True
         if not self.queue:
             self._queued_at = now
-        if len(self.queue) == self.queue.maxlen:
+        if is_frame and self._queued_frames >= self.queue_frames:
+            self._drop_oldest(True)
             self.dropped += 1
             self.stats.frames_dropped += 1
-        self.queue.append(data)
+        elif not is_frame and len(self.queue) - self._queued_frames >= STATUS_KEEP:
+            self._drop_oldest(False)
+        self.queue.append((data, is_frame))
+        self._queued_frames += is_frame
         self._wake.set()
         if now - max(self._progress_at, self._queued_at) > self.stall_s:
             self.close(CloseCode.POLICY_VIOLATION, "stalled: not reading")
         return False
+
+    def _drop_oldest(self, frame: bool) -> None:
+        """Take the oldest queued frame (``frame``) or status out of the queue (statuses are rare, frames the
+        most of it: the search stops at once in practice)."""
+        for i, (_, is_frame) in enumerate(self.queue):
+            if is_frame == frame:
+                del self.queue[i]
+                self._queued_frames -= frame
+                return
 
     def _count(self, is_frame: bool) -> None:
         if is_frame:
@@ -113,14 +134,15 @@ class Subscriber:
                 await self._wake.wait()
                 self._wake.clear()
                 while self.queue and not self.closing:
-                    data = self.queue.popleft()
+                    data, is_frame = self.queue.popleft()
+                    self._queued_frames -= is_frame
                     self._sending = True
                     try:
                         await self.ws.send(data)
                     finally:
                         self._sending = False
                     self._progress_at = time.monotonic()
-                    self._count(True)
+                    self._count(is_frame)
         except ConnectionClosed:
             pass
 
@@ -130,6 +152,7 @@ class Subscriber:
             return
         self.closing = True
         self.queue.clear()
+        self._queued_frames = 0
         if code == CloseCode.POLICY_VIOLATION:
             self.stats.closed_stalled += 1
             log.warning("closing stalled subscriber %s (%d frames dropped)", self.ws.remote_address, self.dropped)

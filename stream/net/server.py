@@ -223,7 +223,8 @@ class ChoreoServer:
             room = self.rooms.get(name or "")
             if room is None or room.audio_file is None:
                 return text_response(HTTPStatus.NOT_FOUND, "no audio: this room is not replaying a file\n")
-            return audio_response(room.audio_file, request.headers.get("Range"))
+            # the file is read in a worker thread: a large file must not stall the frames of every room
+            return asyncio.to_thread(audio_response, room.audio_file, request.headers.get("Range"))
         if url.path == "/healthz":
             return text_response(HTTPStatus.OK, json.dumps(self.health()), "application/json")
         if url.path == "/metrics":

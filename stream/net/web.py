@@ -109,26 +109,45 @@ class StaticFiles:
         return response(HTTPStatus.OK, data, ctype, cache=cache)
 
 
+AUDIO_CHUNK = 4 << 20
+"""The most an open-ended byte range (``bytes=N-``, what a media element asks for) is answered with; the page asks
+for the rest as it plays (RFC 9110 lets a 206 hold less than an open range asked for)."""
+
+
 def audio_response(path: Path, range_header: str | None) -> Response:
-    """The replayed file, whole or the byte range asked for (206), so the page can seek in it."""
+    """The replayed file, whole or the byte range asked for (206), so the page can seek in it. Reads only the
+    bytes it sends (blocking: the server runs it in a worker thread)."""
     try:
-        data = path.read_bytes()
+        n = path.stat().st_size
     except OSError as exc:
         log.warning("cannot serve %s: %s", path, exc)
         return response(HTTPStatus.NOT_FOUND, b"audio file unreadable\n", "text/plain; charset=utf-8")
     ctype = CONTENT_TYPES.get(path.suffix.lower(), "application/octet-stream")
-    n = len(data)
     accept = [("Accept-Ranges", "bytes")]
     m = _RANGE.match(range_header.strip()) if range_header else None
     if m is None or not (m.group(1) or m.group(2)):
-        return response(HTTPStatus.OK, data, ctype, accept, cache="no-cache")
-    if m.group(1):
+        start, end, partial = 0, n - 1, False
+    elif m.group(1):
         start = int(m.group(1))
-        end = min(int(m.group(2)), n - 1) if m.group(2) else n - 1
+        end = min(int(m.group(2)), n - 1) if m.group(2) else min(n - 1, start + AUDIO_CHUNK - 1)
+        partial = True
     else:  # the last N bytes
-        start, end = max(0, n - int(m.group(2))), n - 1
-    if start >= n or start > end:
+        start, end, partial = max(0, n - int(m.group(2))), n - 1, True
+    if partial and (start >= n or start > end):
         return response(HTTPStatus.REQUESTED_RANGE_NOT_SATISFIABLE, b"", ctype,
                         accept + [("Content-Range", f"bytes */{n}")])
-    return response(HTTPStatus.PARTIAL_CONTENT, data[start:end + 1], ctype,
+    try:
+        with path.open("rb") as f:
+            f.seek(start)
+            data = f.read(max(0, end + 1 - start))
+    except OSError as exc:
+        log.warning("cannot serve %s: %s", path, exc)
+        return response(HTTPStatus.NOT_FOUND, b"audio file unreadable\n", "text/plain; charset=utf-8")
+    if not partial:
+        return response(HTTPStatus.OK, data, ctype, accept, cache="no-cache")
+    if not data:  # the file shrank since its stat
+        return response(HTTPStatus.REQUESTED_RANGE_NOT_SATISFIABLE, b"", ctype,
+                        accept + [("Content-Range", "bytes */0")])
+    end = start + len(data) - 1
+    return response(HTTPStatus.PARTIAL_CONTENT, data, ctype,
                     accept + [("Content-Range", f"bytes {start}-{end}/{n}")], cache="no-cache")

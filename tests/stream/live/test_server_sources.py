@@ -131,5 +131,25 @@ async def test_subscriber_queue_keeps_the_latest_frames_and_counts_the_rest():
     sub = Subscriber(_BusyConnection(), 20, stats, queue_frames=3, stall_s=1e9)  # type: ignore[arg-type]
     for i in range(10):
         sub.offer(bytes([i]))
-    assert list(sub.queue) == [b"\x07", b"\x08", b"\x09"]  # latest frames win
+    assert [m for m, _ in sub.queue] == [b"\x07", b"\x08", b"\x09"]  # latest frames win
     assert sub.dropped == 7 and stats.frames_dropped == 7 and stats.frames_sent == 0
+
+
+async def test_a_slow_subscriber_loses_frames_but_keeps_every_status_in_order():
+    from stream.net.fanout import STATUS_KEEP, FanoutStats, Subscriber
+
+    stats = FanoutStats()
+    sub = Subscriber(_BusyConnection(), 20, stats, queue_frames=3, stall_s=1e9)  # type: ignore[arg-type]
+    sub.offer(b"started", is_frame=False)
+    for i in range(10):
+        sub.offer(bytes([i]))
+    sub.offer(b"ended", is_frame=False)
+    sub.offer(b"\x0a")
+    assert list(sub.queue) == [(b"started", False), (b"\x08", True), (b"\x09", True), (b"ended", False),
+                               (b"\x0a", True)]
+    assert sub.dropped == 8 and stats.frames_dropped == 8
+    for i in range(2 * STATUS_KEEP):  # a flood of statuses stays bounded too: the oldest go
+        sub.offer(bytes([100 + i]), is_frame=False)
+    statuses = [m for m, f in sub.queue if not f]
+    assert len(statuses) == STATUS_KEEP and statuses[-1] == bytes([100 + 2 * STATUS_KEEP - 1])
+    assert [m for m, f in sub.queue if f] == [b"\x08", b"\x09", b"\x0a"] and sub.dropped == 8

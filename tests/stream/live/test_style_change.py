@@ -119,6 +119,29 @@ async def test_style_endpoint_refusals(server_loaded, timeout):
         assert code == 400 and "this library has: auto" in body
         assert (await http_post(server.port, "/rooms/default/style", token))[0] == 400
         assert server.refused["unauthorized"] == 2
+        # a web page the operator has open may not change the show, token or not (no --allow-origin: no page may)
+        for key, value in (("style", "street"), ("mode", "idle")):
+            code, _ = await http_post(server.port, f"/rooms/default/{key}?{key}={value}", token, "https://evil.example")
+            assert code == 403, key
+        assert server.refused["origin"] == 2
+        code, _, body = await http_get(server.port, "/rooms/default/style")
+        assert json.loads(body)["style"] == "auto"
+        code, _, body = await http_get(server.port, "/rooms/default/mode")
+        assert json.loads(body)["mode"] == "auto"
+    finally:
+        await server.stop()
+
+
+async def test_a_page_the_origin_policy_lists_may_change_a_room(server_loaded, timeout):
+    page = "https://show.example"
+    server = ChoreoServer(server_loaded, EngineConfig(), ServerConfig(port=0, allowed_origins=(page,)), Clock())
+    await server.start()
+    try:
+        assert (await http_post(server.port, "/rooms/default/mode?mode=idle", origin=page))[0] == 200
+        other = "https://other.example"
+        assert (await http_post(server.port, "/rooms/default/mode?mode=dance", origin=other))[0] == 403
+        code, _, body = await http_get(server.port, "/rooms/default/mode")
+        assert json.loads(body)["mode"] == "idle"
     finally:
         await server.stop()
 

@@ -83,9 +83,11 @@ def test_publishers_need_their_token_and_only_they_may_send_big_messages(caplog)
     assert conn.protocol.max_message_size == cfg.max_subscriber_message
     assert a.publisher(conn, Headers({"Authorization": f"Bearer {PUB_TOKEN}"}), "", "waiting", True) is None
     assert conn.protocol.max_message_size == cfg.max_ingest_message == 2 ** 20
-    assert code(a.authorize(Headers(GOOD), "style=x", "a style change for room default")) == 401  # no Origin check
-    assert a.authorize(Headers(Origin=EVIL), f"token={PUB_TOKEN}", "a style change") is None
-    assert a.refused == {"unauthorized": 3, "origin": 1, "busy": 0}
+    assert code(a.authorize(Headers(GOOD), "style=x", "a style change for room default")) == 401
+    # a room's setting is changed as a publisher publishes: a page the policy does not list may not, token or not
+    assert code(a.authorize(Headers(Origin=EVIL), f"token={PUB_TOKEN}", "a style change")) == 403
+    assert a.authorize(Headers(), f"token={PUB_TOKEN}", "a style change") is None  # not a browser page
+    assert a.refused == {"unauthorized": 3, "origin": 2, "busy": 0}
     text = caplog.text
     assert "refused a publisher: origin" in text and "refused a style change for room default: unauthorized" in text
     assert PUB_TOKEN not in text and TOKEN not in text

@@ -18,7 +18,7 @@ from stream.live.clock import Clock
 from stream.live.sources import ReplaySource
 from stream.net.config import ServerConfig
 from stream.net.server import ChoreoServer
-from stream.net.web import StaticFiles, safe_relative
+from stream.net.web import AUDIO_CHUNK, StaticFiles, audio_response, safe_relative
 
 RATE = 20.0
 
@@ -142,3 +142,21 @@ def test_static_files_refuse_traversal_and_say_how_to_build(tmp_path: Path):
     assert files.response("/link.txt") is None  # a link out of the folder is not followed
     ok = files.response("/index.html")
     assert ok is not None and ok.body == b"i"
+
+
+def test_the_audio_file_is_served_by_ranges_reading_only_what_is_sent(tmp_path: Path):
+    path = tmp_path / "song.wav"
+    data = np.random.default_rng(0).integers(0, 256, AUDIO_CHUNK + 1000, dtype=np.uint8).tobytes()
+    path.write_bytes(data)
+    whole = audio_response(path, None)
+    assert whole.status_code == 200 and whole.body == data
+    part = audio_response(path, "bytes=4-11")
+    assert part.status_code == 206 and part.body == data[4:12]
+    assert part.headers["Content-Range"] == f"bytes 4-11/{len(data)}"
+    open_ended = audio_response(path, "bytes=10-")  # what a media element asks for: answered a chunk at a time
+    assert open_ended.status_code == 206 and open_ended.body == data[10: 10 + AUDIO_CHUNK]
+    assert open_ended.headers["Content-Range"] == f"bytes 10-{10 + AUDIO_CHUNK - 1}/{len(data)}"
+    tail = audio_response(path, "bytes=-100")
+    assert tail.status_code == 206 and tail.body == data[-100:]
+    assert audio_response(path, f"bytes={len(data)}-").status_code == 416
+    assert audio_response(tmp_path / "gone.wav", None).status_code == 404

@@ -129,3 +129,27 @@ async def test_serve_command_prints_where_to_connect_and_exits_cleanly_on_sigint
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
+
+
+async def test_a_replay_that_ends_leaves_the_other_rooms_serving(server_loaded, server_song, tmp_path, timeout):
+    """`serve --replay FILE --room b=ingest`: the file's end ends the default room's stream, not the server."""
+    song = tmp_path / "song.wav"
+    sf.write(song, server_song[: 3 * 24_000], 24_000, subtype="FLOAT")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "stream.cli", "serve", "--replay", str(song), "--room", "b=ingest", "--port", "0",
+        "--models", str(server_loaded.models_path), "--k", "64", cwd=REPO, env=env,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    assert proc.stdout is not None
+    try:
+        await serve_poses_url(proc.stdout, 6 * timeout)
+        while b"replay   ended" not in (line := await asyncio.wait_for(proc.stdout.readline(), 6 * timeout)):
+            assert line, "serve exited before saying the other rooms go on"
+        assert proc.returncode is None
+        proc.send_signal(signal.SIGINT)
+        rc = await asyncio.wait_for(proc.wait(), 2 * timeout)
+        assert rc == 0 and "stopped" in (await proc.stdout.read()).decode()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()

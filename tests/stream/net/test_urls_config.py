@@ -70,3 +70,16 @@ def test_command_line_defaults_are_the_dataclasses_defaults():
         d2.host, d2.port, d2.max_subscribers, d2.stall_s, d2.linger_s, d2.open_timeout_s)
     assert p.parse_args(["relay", "--max-viewers", "7"]).max_subscribers == 7  # the flag keeps its name
     assert ServerConfig(host="0.0.0.0", token=TOKEN).token == TOKEN
+
+
+def test_serve_refuses_a_replay_speed_that_would_run_a_live_rooms_clock(capsys):
+    """Every room shares the music clock: --speed with a mic, ingest or on-demand room is refused before anything
+    binds or loads, naming them; with replayed rooms only it is allowed through to the checks after it."""
+    from stream.cli.main import main
+
+    for extra in (["--room", "b=ingest"], ["--room", "b=mic"], ["--rooms-on-demand"]):
+        assert main(["serve", "--replay", "song.wav", "--speed", "4", *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--speed 4 would run the live rooms' clocks" in err, extra
+    assert main(["serve", "--replay", "song.wav", "--speed", "0"]) == 2
+    assert "--speed must be positive" in capsys.readouterr().err
