@@ -394,6 +394,7 @@ class Choreographer:
             raise RuntimeError("this engine's clip index has no idle motion")
         t, n, prev = self.t, self.rates.motion_fps, self._prev
         self.segments.clear()
+        self.recent.tick()  # the variety memory is in seconds: it fades through the idle too
         if prev is not None and prev.seg is not None:
             self._forget_style()
             self.family = None

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import RATES, Rates
 from .choreographer import Node
 
 
@@ -54,6 +55,13 @@ class DanceResult:
                 row["clip_start_s"] = int(clip_starts[nd.clip])
             rows.append(row)
         return rows
+
+
+def frame_node(i: int, fps: int, rates: Rates = RATES) -> int:
+    """The node (second) that output frame ``i`` at ``fps`` comes from: the one place frames map to nodes
+    (frame i plays music time i / fps; its 20-fps source frame is floor(i * 20 / fps))."""
+    n = rates.motion_fps
+    return (i * n // fps) // n
 
 
 def n_output_frames(duration_s: float, fps: int) -> int:

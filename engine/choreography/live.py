@@ -19,8 +19,9 @@ from ..motion.bones import Rig
 from ..motion.canonical import RigProjector
 from ..music.listener import Hearing, ListenConfig, Listener
 from ..music.streaming import MelWindows, MusicTracker, StreamingMel, node_music_beats, window_with_prediction
+from ..wire import POSE_FPS
 from .choreographer import HELD, IDLE, Choreographer, Node
-from .dance import n_output_frames
+from .dance import frame_node, n_output_frames
 from .hops import Hop
 
 
@@ -64,8 +65,11 @@ def nodes_due(audio_s: float, latency_s: float, lead_s: float, rates: Rates = RA
 
 
 def nodes_in(duration_s: float, rates: Rates = RATES) -> int:
-    """How many nodes a stream of ``duration_s`` seconds has in all."""
-    return -(-n_output_frames(duration_s, rates.motion_fps) // rates.motion_fps)
+    """How many nodes a stream of ``duration_s`` seconds has in all: enough for its last frame at every pose rate
+    (each rounds the duration on its own: 6.01 s has 120 frames at 20 fps, all in nodes 0-5, but 361 at 60, the
+    last of them in node 6)."""
+    rates_fps = (rates.motion_fps, *POSE_FPS)
+    return max(frame_node(n_output_frames(duration_s, fps) - 1, fps, rates) + 1 for fps in rates_fps)
 
 
 class LiveDancer:

@@ -9,15 +9,8 @@ import numpy as np
 
 from ..config import RATES, Rates
 from ..motion.bones import nlerp
-from .dance import n_output_frames
+from .dance import frame_node, n_output_frames
 from .live import NodeFrames
-
-
-def frame_node(i: int, fps: int, rates: Rates = RATES) -> int:
-    """The node (second) that output frame ``i`` at ``fps`` comes from: the one place frames map to nodes
-    (frame i plays music time i / fps; its 20-fps source frame is floor(i * 20 / fps))."""
-    n = rates.motion_fps
-    return (i * n // fps) // n
 
 
 def node_first_frame(t: int, fps: int) -> int:

@@ -42,8 +42,13 @@ class RecentUse:
 
     def add(self, perf: int) -> None:
         """One more node danced from performance ``perf``."""
-        self.counts *= self.decay
+        self.tick()
         self.counts[perf] += 1.0
+
+    def tick(self) -> None:
+        """One more second gone without a dance node (an idle second): the memory fades as time passes, so the
+        next song does not start with the last one's shares."""
+        self.counts *= self.decay
 
     def share(self, perf: np.ndarray) -> np.ndarray:
         """(n,) the recent share of performances ``perf`` (n,)."""

@@ -143,8 +143,9 @@ def write_dance(res: DanceResult, loaded: Loaded, out: Path) -> None:
             "up": "y",
             "joint_names": list(lib.skeleton.joint_names),
             "parents": list(lib.skeleton.parents),
-            "positions": np.round(res.world, 5).tolist(),
-            "root": np.round(res.root, 5).tolist(),
+            # rounded as float64: a float32 rounded to 5 decimals still prints as 17 digits (twice the file)
+            "positions": np.round(res.world.astype(np.float64), 5).tolist(),
+            "root": np.round(res.root.astype(np.float64), 5).tolist(),
             "nodes": table,
             "credits": sorted(set(lib.credits)),
         }

@@ -210,3 +210,17 @@ def test_tm_alone_is_the_paper_s_target(tiny_index, random_models) -> None:
     fused = dance(tiny_index, random_models, 8.0, audio=y)
     assert not np.array_equal(fused.world, tm.world)
     assert np.array_equal(fused.music_beats, tm.music_beats)  # the beats do not depend on the target
+
+
+def test_a_stream_has_a_node_for_its_last_frame_at_every_pose_rate():
+    """Each pose rate rounds the duration on its own (6.01 s: 120 frames at 20 fps, 361 at 60, the last in
+    second 6): the stream makes a node for every frame at every rate, and not one more than the longest needs."""
+    from engine.choreography.dance import frame_node
+    from engine.choreography.live import nodes_in
+    from engine.wire import POSE_FPS
+
+    for ms in range(1, 20_000, 3):
+        d = ms / 1000.0
+        last = [frame_node(n_output_frames(d, fps) - 1, fps) for fps in (FPS, *POSE_FPS)]
+        assert nodes_in(d) == max(last) + 1, d
+    assert nodes_in(6.01) == 7 and nodes_in(6.0) == 6 and nodes_in(0.001) == 1

@@ -149,6 +149,20 @@ def test_idle_nodes_are_calm_continuous_and_join_the_dance_without_pops(tiny_ind
     assert np.isfinite(world).all()
 
 
+def test_the_variety_memory_fades_through_the_idle(tiny_index, random_models) -> None:
+    """``repeat_tau_s`` is a time: twelve idle seconds after a dance leave its performances' counts twelve
+    seconds faded, as twelve danced seconds of other performances would."""
+    chor = Choreographer(tiny_index, random_models, EngineConfig(k=16))
+    win = np.random.default_rng(0).normal(-40.0, 10.0, (RATES.window_mel, RATES.n_mels)).astype(np.float32)
+    for _ in range(4):
+        chor.step(win)
+    danced = chor.recent.counts.copy()
+    assert danced.sum() > 0
+    for _ in range(12):
+        chor.idle_step()
+    assert np.allclose(chor.recent.counts, danced * chor.recent.decay ** 12)
+
+
 def test_the_idle_goes_round_its_stretches(tiny_index, random_models) -> None:
     chor = Choreographer(tiny_index, random_models, EngineConfig(k=16))
     assert chor.idle is not None

@@ -47,5 +47,9 @@ def test_recent_share_grows_with_use_and_fades() -> None:
     for _ in range(40):
         use.add(1)
     assert float(use.share(np.array([0]))[0]) < 0.2 * long
+    before = use.counts.copy()
+    for _ in range(20):  # idle seconds: no node danced, the memory fades by one time constant
+        use.tick()
+    assert np.allclose(use.counts, before * np.exp(-1.0))
     use.reset()
     assert use.share(np.array([0, 1, 2])).tolist() == [0.0, 0.0, 0.0]

@@ -142,6 +142,10 @@ def test_json_output_matches_npz(outputs: dict[str, Path]) -> None:
     np.testing.assert_allclose(np.array(doc["root"]), z["root"], atol=1e-5)
     assert doc["joint_names"] == list(z["joint_names"])
     assert doc["credits"]
+    text = outputs[".json"].read_text()
+    positions = text[text.index('"positions"'): text.index('"root"')]
+    assert max(len(n) for n in positions.replace("[", " ").replace("]", " ").replace(",", " ").split()[1:]) <= 9, (
+        "positions are written to 5 decimals, not as float32 noise")
 
 
 def test_bvh_reparsed_independently_gives_the_positions(outputs: dict[str, Path]) -> None:
