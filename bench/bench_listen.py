@@ -163,10 +163,14 @@ def mix_metrics(mix: Any, world: np.ndarray, dancing: np.ndarray) -> dict[str, A
 def node_timing(node: np.ndarray, bounds: np.ndarray, names: list[str]) -> dict[str, Any]:
     """From one dancing flag per node of a mix: seconds to the first idle node after the first song ends and to the
     first dancing node after song T starts (None: never), the share of the speech's nodes danced after its
-    first 2 s, and the nodes danced from 2 s after the first song ends until song T starts (false starts: the
-    speech after a quiet room, a room's sounds; the stop's 2 s are the stop's)."""
+    first 2 s, the nodes danced from 2 s after the first song ends until song T starts (false starts: the
+    speech after a quiet room, a room's sounds; the stop's 2 s are the stop's), and the idle nodes among the
+    first song's last 4 (``idle_before_stop``: a stop that comes before the music's end, which the stop time,
+    counted from the end, does not show)."""
     out: dict[str, Any] = {}
     first_end = float(bounds[0, 1])
+    last = int(math.floor(first_end))
+    out["idle_before_stop"] = int((~node[max(0, last - 4): last]).sum())
     k = np.flatnonzero(~node[int(math.ceil(first_end)) - 1:])
     out["stop_after_s"] = round(float(k[0] + math.ceil(first_end) - 1 - first_end), 2) if k.size else None
     start = float(bounds[names.index("T"), 0])
@@ -260,7 +264,9 @@ def part_mixes(args: argparse.Namespace, loaded: Any, banks: tuple[FeatureBank, 
              stop_median_s=_median(stops), stop_max_s=_max(stops),
              stop_within_2s=float(np.mean([x is not None and x <= 2.0 for x in stops])),
              mixes_danced_between=sum(r["danced_between"] > 0 for r in rs),
-             danced_between_s=sum(r["danced_between"] for r in rs), start_target_s=target)
+             danced_between_s=sum(r["danced_between"] for r in rs),
+             mixes_idle_before_stop=sum(r["idle_before_stop"] > 0 for r in rs),
+             idle_before_stop_s=sum(r["idle_before_stop"] for r in rs), start_target_s=target)
 
 
 def _median(xs: list[float | None]) -> float | None:

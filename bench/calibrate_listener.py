@@ -19,7 +19,8 @@ point is admissible when every calibration mix stops dancing within 2 s and no s
 after the stop's 2 s (the speech; in the mixes with a room, the room and the speech that starts after it, where a
 danced second is a false start), at both latencies. Each piece's costs are chosen without it: the admissible
 point with the most other pieces within 10 %, then the fewest seconds of starts and stops on the calibration
-mixes, then the least idle share over the other pieces. One JSON line per grid point, then the choice for every piece.
+mixes (a second idled in the first song's last 4, a stop before the music's end, counts as one), then the least
+idle share over the other pieces. One JSON line per grid point, then the choice for every piece.
 """
 
 from __future__ import annotations
@@ -134,13 +135,14 @@ class MixTiming(NamedTuple):
     start: float  # seconds to the first dancing node after song T starts
     speech: float  # share of the speech's nodes danced after its first 2 s
     between: int  # nodes danced from 2 s after the first song ends until T starts
+    early: int = 0  # idle nodes among the first song's last 4: a stop before the music's end
 
 
 def mix_timing(dancing: np.ndarray, bounds: np.ndarray, names: list[str]) -> MixTiming:
     t = node_timing(dancing, bounds, names)
     return MixTiming(30.0 if t["stop_after_s"] is None else t["stop_after_s"],
                      30.0 if t["start_after_s"] is None else t["start_after_s"], t["dancing_in_speech"],
-                     t["danced_between"])
+                     t["danced_between"], t["idle_before_stop"])
 
 
 def evaluate(point: dict[str, float], data: dict[str, Any]) -> dict[str, Any]:
@@ -164,7 +166,8 @@ def summary(row: dict[str, Any]) -> dict[str, Any]:
             **songs, "mixes": len(m), "stops_within_2s": sum(x.stop <= 2.0 for x in m),
             "starts_within_target": sum(x.start <= target for x in m), "stop_max_s": max(x.stop for x in m),
             "start_max_s": max(x.start for x in m), "speech_danced_max": round(max(x.speech for x in m), 3),
-            "mixes_danced_between": sum(x.between > 0 for x in m), "danced_between_s": sum(x.between for x in m)}
+            "mixes_danced_between": sum(x.between > 0 for x in m), "danced_between_s": sum(x.between for x in m),
+            "mixes_idle_before_stop": sum(x.early > 0 for x in m), "idle_before_stop_s": sum(x.early for x in m)}
     return out
 
 
@@ -176,7 +179,8 @@ def choose(table: list[dict[str, Any]], leave: str | None) -> int:
         if any(x.stop > 2.0 or x.speech > 0.0 or x.between > 0 for lat in LATENCIES for x in row["mixes"][lat]):
             continue
         ok = sum(v <= 0.10 for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
-        secs = sum(x.stop + x.start for lat in LATENCIES for x in row["mixes"][lat])
+        # a second idled before the music's end counts as a second of a late stop would
+        secs = sum(x.stop + x.start + x.early for lat in LATENCIES for x in row["mixes"][lat])
         idle = sum(v for lat in LATENCIES for s, v in row["shares"][lat].items() if s != leave)
         key = (ok, -secs, -idle)
         if best is None or key > best:
