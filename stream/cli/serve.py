@@ -92,7 +92,7 @@ def add_edge_args(p: Any, access: Any, d: type[ServerConfig | RelayConfig], max_
                              f"${SUBSCRIBER_TOKEN_ENV}, none: anyone may watch)")
     access.add_argument("--allow-origin", action="append", metavar="ORIGIN",
                         help="browser pages (e.g. https://show.example) that may connect; repeatable (default: "
-                             "any page may watch, no page may publish)")
+                             "any page may watch, no page may publish or change a room's style or mode)")
     access.add_argument(max_flag, dest="max_subscribers", type=int, default=d.max_subscribers, metavar="N",
                         help=f"subscribers (over all rooms) before new ones get HTTP 503 "
                              f"(default {d.max_subscribers})")
