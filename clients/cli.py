@@ -61,8 +61,9 @@ def add_parser(sub: Any) -> None:
     v.add_argument("--to", type=host_port, default=("127.0.0.1", VMC_PORT), metavar="HOST:PORT",
                    help=f"where the VMC receiver listens (default 127.0.0.1:{VMC_PORT})")
     v.add_argument("--port", type=_port, metavar="N", help="the receiver's UDP port (overrides the port in --to)")
-    v.add_argument("--fps", type=int, default=60, choices=(20, 30, 60),
-                   help="the send rate: bundles per second, one per frame of the stream at this rate (default 60)")
+    v.add_argument("--fps", type=int, default=None, choices=(20, 30, 60),
+                   help="the send rate: bundles per second, one per frame of the stream at this rate (default: the "
+                        "address's fps=, else 60)")
     v.add_argument("--bones", type=_bone_set, default=None, metavar="SET",
                    help=f"the bones to send: {' or '.join(BONE_SETS)} (hips and above: no legs, for seated "
                         "avatars), or a comma list of VRM or Unity names, e.g. hips,spine,chest,neck,head "
@@ -79,8 +80,16 @@ def add_parser(sub: Any) -> None:
     r.add_argument("-o", "--output", required=True, metavar="OUT",
                    help="file to write: .bvh, .npz, .vrma (VRM Animation) or .glb (the mannequin dancing)")
     r.add_argument("--seconds", type=float, metavar="N", help="seconds of music to record (default: the stream)")
-    r.add_argument("--fps", type=int, default=20, choices=(20, 30, 60), help="frames per second (default 20)")
+    r.add_argument("--fps", type=int, default=None, choices=(20, 30, 60),
+                   help="frames per second (default: the address's fps=, else 20)")
     r.set_defaults(func=run_record)
+
+
+def _fps(urls: list[str], fps: int | None, default: int) -> int | None:
+    """``--fps``; without it the addresses' own ``fps=`` (None: let the subscription read it), else ``default``."""
+    if fps is not None or any("fps=" in u for u in urls):
+        return fps
+    return default
 
 
 def _on_signals(stop: asyncio.Event) -> list[signal.Signals]:
@@ -111,13 +120,13 @@ async def _vmc(args: argparse.Namespace) -> int:
     host, port = args.to
     if args.port is not None:
         port = args.port
-    sub = subscribe(args.url, args.fps)
+    sub = subscribe(args.url, _fps(args.url, args.fps, 60))
     stop = asyncio.Event()
     sigs = _on_signals(stop)
     stopper = asyncio.create_task(stop.wait())
     stopper.add_done_callback(lambda _: sub.close())
     which = next((f"bones: {k}" for k, v in BONE_SETS.items() if v == args.bones), f"{len(args.bones or ())} bones")
-    print(f"choreograph vmc: {', '.join(sub.urls)} -> udp://{host}:{port} at {args.fps} fps, {which} (Ctrl-C stops)",
+    print(f"choreograph vmc: {', '.join(sub.urls)} -> udp://{host}:{port} at {sub.fps} fps, {which} (Ctrl-C stops)",
           flush=True)
     try:
         sent = await run_bridge(sub, host, port, args.bones)
@@ -141,7 +150,7 @@ def run_record(args: argparse.Namespace) -> int:
 async def _record(args: argparse.Namespace) -> int:
     from .record import record, save
 
-    sub = subscribe(args.url, args.fps)
+    sub = subscribe(args.url, _fps(args.url, args.fps, 20))
     stop = asyncio.Event()
     sigs = _on_signals(stop)
     print(f"choreograph record: {', '.join(sub.urls)} -> {args.output}"

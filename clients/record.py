@@ -50,12 +50,19 @@ class Recording:
         return Skeleton(h.skeleton or "recorded", h.joint_names, h.parents)
 
 
+def same_rig(a: Hello, b: Hello) -> bool:
+    """Two hellos announce frames of one shape (a reconnect's new hello, or a failover server's): the same rate,
+    joints and bones."""
+    return (a.fps == b.fps and tuple(a.joint_names) == tuple(b.joint_names) and tuple(a.parents) == tuple(b.parents)
+            and tuple(a.bone_names) == tuple(b.bone_names))
+
+
 def assemble(frames: list[Frame]) -> Recording:
     """The frames of the first stream among ``frames``, in order, gaps filled."""
     if not frames:
         raise InputError("nothing was recorded (no frame arrived)")
     first = frames[0]
-    same = [f for f in frames if f.stream == first.stream and f.hello is first.hello]
+    same = [f for f in frames if f.stream == first.stream and same_rig(f.hello, first.hello)]
     idx = np.array([f.frame for f in same])
     keep = np.concatenate([[True], np.diff(idx) > 0])  # in order, no repeats
     same = [f for f, k in zip(same, keep, strict=True) if k]
@@ -80,7 +87,8 @@ def assemble(frames: list[Frame]) -> Recording:
 
 async def record(sub: Subscription, seconds: float | None = None, stop: asyncio.Event | None = None) -> Recording:
     """Frames from ``sub`` until ``seconds`` of music were recorded, the stream ends (a status ``ended`` or
-    ``lost``, or another stream begins), or ``stop`` is set."""
+    ``lost``, or another stream begins), or ``stop`` is set. A reconnect to the same stream is a gap (filled in),
+    not its end."""
     frames: list[Frame] = []
     limit = None if seconds is None else max(1, int(round(seconds * sub.fps)))
     stopper = asyncio.ensure_future(stop.wait()) if stop is not None else None
@@ -89,7 +97,7 @@ async def record(sub: Subscription, seconds: float | None = None, stop: asyncio.
     sub.stop_on_end = True
     try:
         async for f in sub:
-            if frames and (f.stream != frames[0].stream or f.hello is not frames[0].hello):
+            if frames and (f.stream != frames[0].stream or not same_rig(f.hello, frames[0].hello)):
                 break
             frames.append(f)
             if limit is not None and f.frame - frames[0].frame + 1 >= limit:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import random
+import re
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
@@ -12,10 +13,10 @@ from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
 import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 
 from engine.errors import ConfigError
-from engine.wire import POSE_FPS, Hello, Pose, Status, WireError, from_wire
+from engine.wire import POSE_FPS, Hello, Pose, Status, VersionError, WireError, from_wire
 
 log = logging.getLogger(__name__)
 
@@ -51,18 +52,47 @@ class Frame:
         return self.positions[self.hello.parents.index(-1)]
 
 
-def pose_url(url: str, fps: int) -> str:
-    """ws://HOST:PORT/poses?fps=N from a server address (http(s) is taken as ws(s); the path defaults to /poses)."""
-    if fps not in POSE_FPS:
-        raise ConfigError(f"fps must be one of {', '.join(map(str, POSE_FPS))}, got {fps}")
+DEFAULT_FPS = 20
+FATAL_STATUS = {401: "give the server's --subscriber-token as ?token=T", 403: "this origin or address is refused"}
+"""HTTP answers to a subscription that retrying cannot change, with what to do instead."""
+_PATH_OK = re.compile(r"^[A-Za-z0-9._~/%-]*$")
+
+
+def pose_url(url: str, fps: int | None = None) -> str:
+    """ws://HOST:PORT/poses?fps=N from a server address (http(s) is taken as ws(s); the path defaults to /poses).
+
+    The frame rate is ``fps``, or the address's own ``fps=`` (e.g. the address the server prints), else 20;
+    ConfigError when both are given and differ, for a rate the server does not send, a port out of range or a
+    path with characters a room name cannot have."""
     parts = urlsplit(url if "://" in url else f"ws://{url}")
     scheme = {"http": "ws", "https": "wss"}.get(parts.scheme, parts.scheme)
     if scheme not in ("ws", "wss"):
         raise ConfigError(f"not a WebSocket address: {url}")
+    try:
+        parts.port  # noqa: B018 - raises for a port out of range
+    except ValueError as exc:
+        raise ConfigError(f"{url}: {exc}") from exc
+    if not parts.hostname:
+        raise ConfigError(f"{url}: no host")
     path = parts.path if parts.path not in ("", "/") else "/poses"
+    if not _PATH_OK.match(path):
+        raise ConfigError(f"{url}: the path {path!r} has characters no room name has (letters, digits, '-', '_')")
     query = parse_qs(parts.query)
-    query.setdefault("fps", [str(fps)])
+    asked = query.get("fps", [None])[-1]
+    if asked is not None and not asked.isdigit():
+        raise ConfigError(f"{url}: fps={asked} is not a number")
+    if asked is not None and fps is not None and int(asked) != fps:
+        raise ConfigError(f"{url} asks for fps={asked} and the command for {fps}: give one")
+    rate = fps if fps is not None else int(asked) if asked is not None else DEFAULT_FPS
+    if rate not in POSE_FPS:
+        raise ConfigError(f"fps must be one of {', '.join(map(str, POSE_FPS))}, got {rate}")
+    query["fps"] = [str(rate)]
     return urlunsplit((scheme, parts.netloc, path, urlencode(query, doseq=True), ""))
+
+
+def url_fps(url: str) -> int:
+    """The frame rate a ``pose_url`` asks for."""
+    return int(parse_qs(urlsplit(url).query)["fps"][-1])
 
 
 class Subscription:
@@ -71,17 +101,22 @@ class Subscription:
     ``hello`` and ``status`` hold the latest of each; ``missed`` counts frames lost to seq gaps (a slow
     client, or a reconnect to the same server); ``connections`` counts the connections made.
     ``stop_on_end``: the iteration ends after the stream's ``ended`` (or ``lost``) status.
-    ``retries``: failed connection attempts in a row before giving up (None: never give up).
+    ``retries``: failed connection attempts in a row before giving up (None: never give up); an answer no retry
+    can change (HTTP 401 or 403, another protocol version) gives up at once. ``fps``: see ``pose_url`` (every
+    address must ask for the same rate).
     """
 
-    def __init__(self, urls: str | Sequence[str], fps: int = 20, *, stop_on_end: bool = False,
+    def __init__(self, urls: str | Sequence[str], fps: int | None = None, *, stop_on_end: bool = False,
                  backoff_s: tuple[float, float] = (0.25, 8.0), retries: int | None = None,
                  open_timeout_s: float = 10.0, on_status: Callable[[Status], None] | None = None) -> None:
         raw = [urls] if isinstance(urls, str) else list(urls)
         if not raw:
             raise ConfigError("no server address given")
         self.urls = [pose_url(u, fps) for u in raw]
-        self.fps = fps
+        rates = {url_fps(u) for u in self.urls}
+        if len(rates) > 1:
+            raise ConfigError(f"the addresses ask for different frame rates ({', '.join(map(str, sorted(rates)))})")
+        self.fps = rates.pop()
         self.stop_on_end = stop_on_end
         self.backoff_s = backoff_s
         self.retries = retries
@@ -154,9 +189,12 @@ class Subscription:
             except (ConnectionClosed, OSError, InvalidHandshake, InvalidURI, TimeoutError, WireError) as exc:
                 self.connected.clear()
                 failures += 1
+                fatal = _cannot_heal(exc)
+                if fatal is not None and len(self.urls) == 1:
+                    raise ConfigError(f"cannot subscribe to {url}: {exc} ({fatal})") from exc
                 if self.retries is not None and failures > self.retries:
                     raise ConfigError(f"cannot subscribe to {', '.join(self.urls)}: {exc}") from exc
-                delay = min(self.backoff_s[1], self.backoff_s[0] * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
+                delay = min(self.backoff_s[1], self.backoff_s[0] * 2 ** (failures - 1) * random.uniform(0.8, 1.2))
                 log.warning("%s: %s; retrying in %.1f s", url, exc, delay)
                 try:
                     await asyncio.wait_for(self._closed.wait(), delay)
@@ -176,6 +214,15 @@ class Subscription:
                      missed=gap, hello=hello, url=url)
 
 
-def subscribe(urls: str | Sequence[str], fps: int = 20, **options: object) -> Subscription:
+def _cannot_heal(exc: Exception) -> str | None:
+    """What to do instead of retrying, for an error no retry can change (None: retry)."""
+    if isinstance(exc, VersionError):
+        return "the client and the server are of different releases: update the older one"
+    if isinstance(exc, InvalidStatus):
+        return FATAL_STATUS.get(exc.response.status_code)
+    return None
+
+
+def subscribe(urls: str | Sequence[str], fps: int | None = None, **options: object) -> Subscription:
     """``async for frame in subscribe("ws://127.0.0.1:8765/poses"): ...`` (see Subscription for options)."""
     return Subscription(urls, fps, **options)  # type: ignore[arg-type]

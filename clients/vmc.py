@@ -102,13 +102,16 @@ def parse_bone_set(text: str) -> frozenset[str] | None:
     key = text.strip()
     if key.lower() in BONE_SETS:
         return BONE_SETS[key.lower()]
-    by_lower = {n.lower(): n for n in VRM_BONES} | {unity_bone_name(n).lower(): n for n in VRM_BONES}
+    # exact names first (a VRM name, then a Unity one: VRM's leftThumbProximal is Unity's LeftThumbIntermediate),
+    # then any case
+    exact = {unity_bone_name(n): n for n in VRM_BONES} | {n: n for n in VRM_BONES}
+    by_lower = {unity_bone_name(n).lower(): n for n in VRM_BONES} | {n.lower(): n for n in VRM_BONES}
     names = [n.strip() for n in key.split(",") if n.strip()]
-    unknown = [n for n in names if n.lower() not in by_lower]
+    unknown = [n for n in names if n not in exact and n.lower() not in by_lower]
     if not names or unknown:
         raise ConfigError(f"--bones: {', '.join(unknown) or repr(text)} is not a set ({', '.join(BONE_SETS)}) "
                           "or a list of VRM humanoid bone names (e.g. hips,spine,head)")
-    return frozenset(by_lower[n.lower()] for n in names)
+    return frozenset(exact.get(n) or by_lower[n.lower()] for n in names)
 
 
 def to_unity_position(p: np.ndarray) -> np.ndarray:

@@ -42,6 +42,10 @@ class WireError(InputError):
     """A message that is not valid msgpack, not ours, of another protocol version, or malformed."""
 
 
+class VersionError(WireError):
+    """A message of another protocol version: the two sides need the same release (retrying cannot help)."""
+
+
 def pack_array(a: np.ndarray) -> dict[str, Any]:
     """An array as {shape, data}: raw little-endian float32 bytes in C order."""
     a = np.ascontiguousarray(a, dtype="<f4")
@@ -413,8 +417,8 @@ class Codec:
             raise WireError(f"unknown message type {reprlib.repr(kind)}")
         v = d.get("v")
         if type(v) is not int or v != PROTOCOL_VERSION:
-            raise WireError(f"{kind} message of protocol version {reprlib.repr(v)}; "
-                            f"this side speaks {PROTOCOL_VERSION}")
+            raise VersionError(f"{kind} message of protocol version {reprlib.repr(v)}; "
+                               f"this side speaks {PROTOCOL_VERSION}")
         try:
             msg: Message = cls.from_dict(d)
         except (KeyError, TypeError, ValueError, OverflowError, IndexError) as exc:  # a last line of defence

@@ -35,7 +35,7 @@ from .prometheus import server_text
 from .room import Avatar, Room
 from .security import install_redaction
 from .starting import EarlyListener
-from .urls import AUDIO_PATH, DEFAULT_ROOM, address, check_room_name, room_path
+from .urls import DEFAULT_ROOM, address, audio_path, check_room_name, room_path
 from .web import StaticFiles, audio_response, text_response
 
 log = logging.getLogger(__name__)
@@ -380,18 +380,23 @@ class ChoreoServer:
 
     def health(self) -> dict[str, Any]:
         """The default room's state at the top level (as before rooms), totals over rooms, and each room."""
-        d = self.default.health()
-        rooms = {n: (d if r is self.default else r.health()) for n, r in self.rooms.items()}
+        d = {**self.default.health(), "audio": self._audio_health(self.default)}
+        rooms = {n: (d if r is self.default else {**r.health(), "audio": self._audio_health(r)})
+                 for n, r in self.rooms.items()}
         state = self.state if self.state in ("starting", "stopping") else d["state"]
         totals = {k: sum(r[k] for r in rooms.values())
                   for k in ("subscribers", "frames_sent", "frames_dropped", "subscribers_closed_stalled")}
-        audio, source = self.default.audio_file, self.default.source
         return {**d, **totals, "state": state, "ready_s": None if self.ready_s is None else round(self.ready_s, 3),
-                "audio": None if audio is None else {
-                    "path": AUDIO_PATH, "name": audio.name, "speed": self.clock.rate,
-                    "loop": source is not None and source.loop},
                 "refused": dict(self.refused), "rooms": rooms, **{k: f() for k, f in self.health_extras.items()},
                 "uptime_s": round(time.monotonic() - self.started_at, 3)}
+
+    def _audio_health(self, room: Room) -> dict[str, Any] | None:
+        """The file a room replays, for a page that plays it in sync: its path here, name, speed and looping."""
+        audio, source = room.audio_file, room.source
+        if audio is None:
+            return None
+        return {"path": audio_path(room.name), "name": audio.name, "speed": self.clock.rate,
+                "loop": source is not None and source.loop}
 
     def metrics_text(self) -> str:
         by_fps = {str(f): sum(len(r.groups[f].subs) for r in self.rooms.values()) for f in POSE_FPS}

@@ -21,6 +21,7 @@ from clients.record import assemble, record, save
 from clients.subscribe import Frame, Subscription, pose_url, subscribe
 from clients.vmc import VmcEncoder, osc_bundle, osc_message, run_bridge, to_unity_position, to_unity_rotation
 from engine.choreography.choreographer import EngineConfig
+from engine.errors import ConfigError
 from engine.motion.bones import BONE_NAMES, forward_kinematics, solve_rotations
 from engine.wire import Hello, from_wire
 from stream.live.clock import Clock
@@ -54,9 +55,32 @@ def song(server_song) -> np.ndarray:
 def test_pose_url_fills_in_path_and_fps():
     assert pose_url("127.0.0.1:8765", 30) == "ws://127.0.0.1:8765/poses?fps=30"
     assert pose_url("http://h:1/", 60) == "ws://h:1/poses?fps=60"
-    assert pose_url("ws://h:1/poses?fps=20", 60) == "ws://h:1/poses?fps=20"
-    with pytest.raises(Exception, match="fps must be"):
+    assert pose_url("ws://h:1/poses?fps=60") == "ws://h:1/poses?fps=60"  # the address the server prints
+    assert pose_url("ws://h:1/poses?fps=30", 30) == "ws://h:1/poses?fps=30"
+    assert pose_url("ws://h:1/poses/stage-b") == "ws://h:1/poses/stage-b?fps=20"
+    with pytest.raises(ConfigError, match="asks for fps=20 and the command for 60"):  # not silently one of them
+        pose_url("ws://h:1/poses?fps=20", 60)
+    with pytest.raises(ConfigError, match="fps must be"):
         pose_url("ws://h:1", 25)
+    with pytest.raises(ConfigError, match="out of range"):
+        pose_url("ws://127.0.0.1:99999/poses")
+    with pytest.raises(ConfigError, match="characters no room name has"):
+        pose_url("ws://h:1/poses/a b")
+    with pytest.raises(ConfigError, match="different frame rates"):
+        subscribe(["ws://a:1/poses?fps=20", "ws://b:1/poses?fps=60"])
+
+
+async def test_an_answer_no_retry_can_change_is_not_retried(server_loaded, timeout):
+    """A wrong token (401) or another protocol version ends the subscription at once with what to do; a missing
+    room (404) is retried, since a publisher may create it."""
+    import secrets
+
+    token = secrets.token_urlsafe(24)
+    async with running(server_loaded, Clock(RATE), subscriber_token=token) as server:
+        sub = subscribe(server.url("/poses"), backoff_s=(0.01, 0.02))
+        with pytest.raises(ConfigError, match="subscriber-token"):
+            await asyncio.wait_for(anext(aiter(sub)), timeout)
+        assert sub.connections == 0
 
 
 @pytest.mark.slow
@@ -286,6 +310,42 @@ def test_recorder_fills_missed_frames():
     assert rec.n_frames == 6 and rec.missed == 2 and list(rec.received) == [True, True, False, False, True, True]
     assert np.allclose(rec.positions[:, 0, 0], np.arange(6))
     assert isinstance(Subscription("ws://x:1", 20), Subscription)
+
+
+async def test_a_reconnect_to_the_same_stream_is_a_gap_in_the_recording_not_its_end():
+    """Every connection decodes its own hello: the recording goes on across a reconnect (the frames between filled
+    in) and ends at another stream or another rig."""
+
+    def hello(joints: tuple[str, ...] = ("a", "b")) -> Hello:
+        return Hello(fps=20, joint_names=joints, parents=(-1, 0), rest_offsets=np.zeros((2, 3), np.float32),
+                     latency_s=0.0, state="streaming")
+
+    def frame(i: int, h: Hello, stream: int = 1) -> Frame:
+        return Frame(seq=i, t=i / 20, frame=i, stream=stream, sent=0.0, received=0.0,
+                     positions=np.full((2, 3), float(i), np.float32), rotations=np.zeros((0, 4), np.float32),
+                     beat=False, music_beat=False, missed=0, hello=h, url="")
+
+    class Replayed:  # what record() uses of a Subscription
+        fps, stop_on_end = 20, False
+
+        def __init__(self, frames: list[Frame]) -> None:
+            self.frames = frames
+
+        def close(self) -> None:
+            pass
+
+        async def __aiter__(self):
+            for f in self.frames:
+                yield f
+
+    first, again = hello(), hello()  # the hello of the first connection, and of the reconnect
+    rec = await record(Replayed([frame(i, first) for i in range(10)] + [frame(i, again) for i in range(14, 30)]),
+                       seconds=1.0)  # type: ignore[arg-type]
+    assert rec.n_frames == 20 and rec.missed == 4 and not rec.received[10:14].any()
+    other_stream = [frame(i, first) for i in range(5)] + [frame(i, first, stream=2) for i in range(5, 9)]
+    assert (await record(Replayed(other_stream))).n_frames == 5  # type: ignore[arg-type]
+    other_rig = [frame(i, first) for i in range(5)] + [frame(i, hello(("a", "c"))) for i in range(5, 9)]
+    assert (await record(Replayed(other_rig))).n_frames == 5  # type: ignore[arg-type]
 
 
 def test_vmc_target_addresses():

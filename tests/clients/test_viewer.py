@@ -356,3 +356,16 @@ async def test_a_vrma_from_choreograph_dance_plays_on_the_avatar(server_loaded, 
     assert np.all(np.isfinite(hips0)) and np.all(np.isfinite(hips1))
     assert all(got is not None and np.allclose(want, got, atol=1e-5) for want, got in followed)
     assert not errors(console), console
+
+
+async def test_a_bad_room_name_is_said_and_not_replaced_by_the_default_room(server_loaded, server_song, tmp_path,
+                                                                            timeout):
+    console: list[str] = []
+    async with replaying(server_loaded, server_song, tmp_path) as server, browser_page(console) as page:
+        await page.goto(server.url("/") + "?fps=30&room=stage%202")
+        await page.wait_for_function("window.__choreo && window.__choreo.errors.length > 0",
+                                     timeout=3 * timeout * 1000)
+        message = await page.evaluate("window.__choreo.message")
+        connections = await page.evaluate("window.__choreo.connections")
+    assert message.startswith('bad room name "stage 2"') and connections == 0
+    assert not errors(console), console

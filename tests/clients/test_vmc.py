@@ -172,6 +172,11 @@ def test_bone_sets():
                                                                          "leftThumbMetacarpal"}
     assert unity_bone_name("leftThumbMetacarpal") == "LeftThumbProximal"
     assert unity_bone_name("rightThumbProximal") == "RightThumbIntermediate" and len(VRM_BONES) == 55
+    # a name that is VRM in one case and Unity in another is the exact one: VRM's leftThumbProximal is not Unity's
+    # LeftThumbProximal (VRM's leftThumbMetacarpal)
+    assert parse_bone_set("leftThumbProximal") == {"leftThumbProximal"}
+    assert parse_bone_set("LeftThumbProximal") == {"leftThumbMetacarpal"}
+    assert parse_bone_set("LeftThumbIntermediate") == {"leftThumbProximal"}
     for bad in ("", "hips,tail", "everything"):
         with pytest.raises(ConfigError, match="--bones"):
             parse_bone_set(bad)

@@ -10,7 +10,9 @@ import { loadModel } from "./avatar.js";
 // to try in turn (each a base address, or a full .../poses[/ROOM]?fps=N URL); default: the page's own server.
 const params = new URLSearchParams(location.search);
 const fps = [20, 30, 60].includes(Number(params.get("fps"))) ? Number(params.get("fps")) : 60;
-const room = /^[A-Za-z0-9_-]{1,64}$/.test(params.get("room") || "") ? params.get("room") : "";
+const asked = params.get("room");
+const room = /^[A-Za-z0-9_-]{1,64}$/.test(asked || "") ? asked : "";
+const badRoom = asked !== null && asked !== "" && !room;  // said, not shown: the default room is not that room
 const here = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}`;
 const servers = (params.get("servers") || params.get("server") || here).split(",").map((s) => s.trim())
   .filter(Boolean);
@@ -185,7 +187,9 @@ audioButton.onclick = async () => {
   }
   try {
     const h = await (await fetch(`${httpBase}/healthz`)).json();
-    if (h.audio) audioInfo = h.audio;
+    const own = h.rooms && h.rooms[room || "default"];  // this room's file, speed and looping
+    if (own && own.audio) audioInfo = own.audio;
+    else if (h.audio) audioInfo = h.audio;
   } catch (err) { /* keep the defaults */ }
   audio.src = `${httpBase}${S.hello.audio}`;
   audio.playbackRate = Math.min(4, Math.max(0.25, audioInfo.speed || 1));
@@ -357,6 +361,7 @@ let lastSeq = null;
 function onMessage(m) {
   if (m.type === "hello") {
     S.hello = m;
+    S.status = "";  // a new connection (a reconnect, another server): its hello says the state until a status does
     lastSeq = null;
     S.hearing = null;  // until the first pose says what the room hears
     S.dancing = false;
@@ -383,18 +388,25 @@ function onMessage(m) {
     if (m.state === "started") refreshStyle();
     if (m.state === "started" && S.hello && !S.hello.audio) {  // a replay that began after we connected
       fetch(`${httpBase}/healthz`).then((r) => r.json()).then((h) => {
-        if (h.audio && S.hello) { S.hello.audio = h.audio.path; audioButton.disabled = false; }
+        const own = (h.rooms && h.rooms[room || "default"]) || h;
+        if (own.audio && S.hello) { S.hello.audio = own.audio.path; audioButton.disabled = false; }
       }).catch(() => {});
     }
     S.status = m.state === "ended" || m.state === "lost" ? `${m.state}` : m.state === "started" ? "streaming" : m.state;
   }
 }
-new PoseStream(poseUrls, {
-  onMessage,
-  onState: (s) => { S.connection = s; },
-  onUrl: (url) => { S.url = url; S.connections += 1; httpBase = httpOf(url); },
-  onError: (err) => { S.errors.push(String(err.message || err)); message(String(err.message || err)); },
-});
+if (badRoom) {
+  S.errors.push(`bad room name ${asked}`);
+  S.connection = "not connected";
+  message(`bad room name "${asked}": use 1-64 letters, digits, - or _ (?room=NAME)`);
+} else {
+  new PoseStream(poseUrls, {
+    onMessage,
+    onState: (s) => { S.connection = s; },
+    onUrl: (url) => { S.url = url; S.connections += 1; httpBase = httpOf(url); },
+    onError: (err) => { S.errors.push(String(err.message || err)); message(String(err.message || err)); },
+  });
+}
 
 // ---------------------------------------------------------------- render loop
 let lastTick = performance.now();

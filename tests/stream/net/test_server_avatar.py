@@ -74,6 +74,7 @@ async def test_hello_has_the_bones_and_frames_have_rotations_and_music_beats(ser
     assert hello.bone_rest.shape == (len(BONE_NAMES), 3) and hello.audio == ""  # no file replayed yet
     assert isinstance(late, Hello) and late.audio == "/audio"
     assert health["audio"] == {"path": "/audio", "name": "song.wav", "speed": RATE, "loop": False}
+    assert health["rooms"]["default"]["audio"] == health["audio"]  # each room says its own file (the viewer's sync)
     # the canonical rig: its feet stand on y = 0, where the stream's feet are
     assert np.allclose(hello.bone_rest, server.rig.rest_heads, atol=1e-6) and hello.floor_y == server.rig.floor_y == 0.0
     p20 = [m for m in msgs[20] if isinstance(m, Pose)]
