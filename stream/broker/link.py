@@ -16,7 +16,7 @@ from nats.errors import Error as NatsError
 from nats.errors import NoRespondersError, NoServersError
 from nats.js import JetStreamContext
 from nats.js.api import KeyValueConfig, StorageType
-from nats.js.errors import KeyNotFoundError
+from nats.js.errors import KeyNotFoundError, NoStreamResponseError
 from nats.js.kv import KeyValue
 
 from engine.errors import ConfigError
@@ -171,6 +171,7 @@ class BrokerLink:
         for name, room in dict(self.server.rooms).items():
             self.attach(name, room)
         self.server.room_listeners.append(self._on_room)
+        getattr(self.server, "setting_listeners", []).append(self._on_setting)
         loop = asyncio.get_running_loop()
         await self._put_pending()  # the KV records first: a relay that sees this instance's inline hello and
         # reads the KV store for a reconnecting viewer must find this instance's record, not the last one's
@@ -209,6 +210,14 @@ class BrokerLink:
             self._last_hello.pop((name, group.fps), None)
             self._kv_pending[hello_key(self._name(name), group.fps)] = None
         self._kv_wake.set()
+
+    def _on_setting(self, room: Any) -> None:
+        """A room's style or mode changed (its hello says them): the relays get its hellos now, not at the next
+        refresh."""
+        for name, t in self._rooms.items():
+            if t.room is room:
+                self._hello_due.add(name)
+                self._hello_wake.set()
 
     def _tap(self, name: str, room: RoomLike, fps: int) -> Tap:
         subject = frames_subject(self.addr.namespace, self._name(name), fps, self.instance)
@@ -312,7 +321,9 @@ class BrokerLink:
                 else:
                     await self.kv.put(key, rec)
                     self.stats.kv_puts += 1
-            except NoRespondersError:  # a broker without the bucket (a new node, lost storage): make it again
+            # a broker without the bucket (a new node, lost storage): make it again (nats-py 2.17 says
+            # NoStreamResponseError for a put to a missing stream, older ones NoRespondersError)
+            except (NoRespondersError, NoStreamResponseError):
                 self.stats.kv_errors += 1
                 await self._recreate_bucket()
             except (NatsError, TimeoutError, KeyNotFoundError) as exc:  # broker away: the next refresh puts it again
@@ -347,6 +358,9 @@ class BrokerLink:
             self.detach(name)
         if self._on_room in self.server.room_listeners:
             self.server.room_listeners.remove(self._on_room)
+        settings = getattr(self.server, "setting_listeners", [])
+        if self._on_setting in settings:
+            settings.remove(self._on_setting)
         self.closed = True
         self._wake.set()
         self._kv_wake.set()

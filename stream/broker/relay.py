@@ -24,7 +24,7 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
 
 from engine.errors import ConfigError
-from engine.wire import WireError
+from engine.wire import Hello, WireError, from_wire
 
 from ..net.admission import Admission, fps_refusal
 from ..net.config import RelayConfig
@@ -35,9 +35,12 @@ from ..net.urls import address, check_room_name, room_path
 from ..net.web import StaticFiles, text_response
 from ..timings import percentiles_ms
 from .link import JS_TIMEOUT_S, connect_broker, hello_store
-from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, message_kind, pose_sent
+from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, is_instance, message_kind, pose_sent
 
 log = logging.getLogger(__name__)
+ENGINE_SILENT_S = 15.0
+"""A feed's engine heard from neither frames nor hellos for this long (three of its 5-s hello refreshes) is taken
+for dead: another engine's hello is adopted whatever its id sorts as."""
 
 
 class Feed:
@@ -260,13 +263,27 @@ class Relay:
             log.warning("room %s: %s", feed.room, exc)
             return
         if feed.hello_gen == gen or rec.instance != feed.instance:
-            self._adopt(feed, rec.instance, rec.hello)
+            age = max(0.0, time.time() - rec.at) if rec.at > 0 else 0.0  # the record's, not this moment's
+            self._adopt(feed, rec.instance, rec.hello, seen=time.monotonic() - age)
 
-    def _adopt(self, feed: Feed, instance: str, hello: bytes) -> bool:
+    def _adopt(self, feed: Feed, instance: str, hello: bytes, seen: float | None = None) -> bool:
         """Take a hello of ``instance``: the feed's engine, or a later-started one (its subscribers then reconnect
-        with 1012: they get the new engine's hello)."""
+        with 1012: they get the new engine's hello), or any other once the feed's engine has been silent for
+        ``ENGINE_SILENT_S`` (a dead engine whose clock ran ahead must not hold the room). A hello that does not
+        decode, or an instance id not of the engines' form, is dropped. ``seen``: when the hello was sent
+        (time.monotonic(); default now)."""
+        if not is_instance(instance):
+            log.warning("room %s: dropped a hello of %r, not an engine's id", feed.room, instance[:40])
+            return False
+        try:
+            if not isinstance(from_wire(hello), Hello):
+                raise WireError("not a hello")
+        except WireError as exc:
+            log.warning("room %s: dropped a hello that does not decode: %s", feed.room, exc)
+            return False
         if feed.instance is not None and instance != feed.instance:
-            if instance < feed.instance:  # an older engine's: the later start owns the room
+            silent = not feed.last_seen or time.monotonic() - feed.last_seen > ENGINE_SILENT_S
+            if instance < feed.instance and not silent:  # an older engine's: the later start owns the room
                 feed.foreign += 1
                 return False
             feed.restarts += 1
@@ -277,7 +294,7 @@ class Relay:
                 sub.close(CloseCode.SERVICE_RESTART, "engine restarted: reconnect")
         feed.instance = instance
         feed.hello = hello
-        feed.last_seen = time.monotonic()
+        feed.last_seen = time.monotonic() if seen is None else seen
         return True
 
     async def _on_msg(self, feed: Feed, msg: Msg) -> None:
@@ -294,7 +311,8 @@ class Relay:
             return
         if instance != feed.instance:
             feed.foreign += 1
-            if feed.instance is None or instance > feed.instance:
+            silent = not feed.last_seen or time.monotonic() - feed.last_seen > ENGINE_SILENT_S
+            if is_instance(instance) and (feed.instance is None or instance > feed.instance or silent):
                 self._spawn(self._resync(feed))  # its hello comes inline too; the KV may have it already
             return
         feed.last_seen = time.monotonic()

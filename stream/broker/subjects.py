@@ -86,6 +86,14 @@ def new_instance() -> str:
     return f"{time.time_ns() // 1_000_000:012x}{secrets.token_hex(4)}"
 
 
+_INSTANCE = re.compile(r"^[0-9a-f]{20}$")
+
+
+def is_instance(text: str) -> bool:
+    """``text`` has the form of ``new_instance``'s ids (anything else on a frames subject is not an engine's)."""
+    return bool(_INSTANCE.match(text))
+
+
 @dataclass(frozen=True)
 class HelloRecord:
     """A KV value: the encoded hello a viewer gets first, and the engine instance that made it."""

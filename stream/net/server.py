@@ -83,6 +83,7 @@ class ChoreoServer:
         self.default = self._make_room(DEFAULT_ROOM, cfg.ingest)
         self.rooms[DEFAULT_ROOM] = self.default
         self.room_listeners: list[RoomListener] = []
+        self.setting_listeners: list[Callable[[Room], None]] = []  # told after a room's style or mode changed
         self.health_extras: dict[str, Callable[[], dict[str, Any]]] = {}  # e.g. "broker": the broker link's figures
         self.static = StaticFiles(cfg.web_root)
         self.state = "starting"
@@ -264,6 +265,8 @@ class ChoreoServer:
                 await setter(want[-1])
             except ConfigError as exc:
                 return text_response(HTTPStatus.BAD_REQUEST, f"{exc}\n")
+            for listener in list(self.setting_listeners):  # e.g. the broker link: relays' hellos say it at once
+                listener(room)
         elif request.method != "GET":
             return text_response(HTTPStatus.METHOD_NOT_ALLOWED, "GET or POST\n", extra=[("Allow", "GET, POST")])
         return text_response(HTTPStatus.OK, json.dumps({"room": name, **health()}), "application/json")

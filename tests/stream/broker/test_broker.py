@@ -465,6 +465,76 @@ async def test_engine_and_relay_ride_out_a_broker_restart(trained_models_dir: Pa
     assert isinstance(from_wire(late.hello), Hello) and from_wire(late.hello).fps == 60
 
 
+async def test_the_engine_makes_the_hello_bucket_again_on_a_broker_that_lost_its_storage(tmp_path: Path,
+                                                                                      timeout: float):
+    """A broker back with empty storage has no hello bucket: the engine's next hello put fails and it makes the
+    bucket again (before, nats-py 2.17's error for it went unrecognised, and every new relay feed got 404)."""
+    nats = PrivateBroker(tmp_path / "before")
+    nats.start(timeout)
+    addr = BrokerAddress.parse(_broker_url("lost", nats.url))
+    nc = await connect_broker(addr, "engine")
+    kv = await hello_store(nc.jetstream(), addr, create=True)
+    assert kv is not None
+    link = BrokerLink(FakeServer("default"), nc, kv, addr, refresh_s=0.2)
+    await link.start()
+    probe = None
+    try:
+        nats.kill()
+        nats.store = tmp_path / "after"  # back on its port with nothing stored
+        nats.start(timeout)
+        probe = await connect_broker(addr, "probe")
+
+        async def stored() -> None:
+            while True:  # the engine refreshes its hellos every 0.2 s here
+                store = await hello_store(probe.jetstream(), addr, create=False)
+                if store is not None:
+                    with contextlib.suppress(Exception):
+                        if await store.get("default.20"):
+                            return
+                await asyncio.sleep(0.05)
+
+        await asyncio.wait_for(stored(), 6 * timeout)
+        assert link.health()["kv_errors"] >= 1
+    finally:
+        if probe is not None:
+            await probe.close()
+        await link.close()
+        nats.kill()
+
+
+async def test_a_rooms_setting_change_reaches_the_relays_hello_at_once(broker: str, timeout: float):
+    """A style or mode change (the server tells its setting_listeners) re-sends the room's hellos now: with a
+    refresh of an hour, only the change can have put them again."""
+    addr = BrokerAddress.parse(_broker_url("setting"))
+    server = FakeServer("default")
+    server.setting_listeners = []  # type: ignore[attr-defined]
+    nc = await connect_broker(addr, "engine")
+    kv = await hello_store(nc.jetstream(), addr, create=True)
+    assert kv is not None
+    link = BrokerLink(server, nc, kv, addr, refresh_s=3600.0)
+    await link.start()
+    try:
+        puts = link.stats.kv_puts
+        room = server.rooms["default"]
+        room.stream = 7  # what the hello says now
+        for listener in server.setting_listeners:  # type: ignore[attr-defined]
+            listener(room)
+
+        async def put_again() -> None:
+            while link.stats.kv_puts < puts + len(room.groups):
+                await asyncio.sleep(0.02)
+
+        await asyncio.wait_for(put_again(), 2 * timeout)
+        entry = await kv.get("default.20")
+        assert entry.value is not None
+        record = HelloRecord.unpack(entry.value)
+        assert from_wire(record.hello).stream == 7
+    finally:
+        await link.close()
+        await nc.close()
+    assert link._on_setting not in server.setting_listeners  # type: ignore[attr-defined]
+
+
 # ---------------------------------------------------------------------------------------------- in process
 class FakeRoom:
     """A room without an engine: real Groups, a real Hello; the test publishes its frames."""
@@ -607,6 +677,33 @@ async def test_relay_http_answers(broker: str, timeout: float):
         h = r.health()
         assert h["viewers"] == 0 and h["viewers_total"] == 1 and h["frames_sent"] == 1
         assert "choreograph_relay_up 1" in r.metrics_text()
+
+
+async def test_a_stray_hello_on_the_frames_subject_does_not_take_the_room(broker: str, timeout: float):
+    """Anything on the broker may publish: a 'hello' that does not decode, or from an id no engine has, is dropped
+    (before, it closed the viewers with 1012 and was the next viewer's hello)."""
+    import msgpack
+
+    from stream.broker.subjects import frames_subject
+
+    async with fake_engine_and_relay(broker, "stray") as (server, r):
+        async with connect(r.url("/poses?fps=20"), compression=None) as ws:
+            first = await asyncio.wait_for(ws.recv(), timeout)
+            await asyncio.wait_for(r.wait_for(lambda rl: rl.n_subscribers == 1), timeout)
+            addr = BrokerAddress.parse(_broker_url(_namespace("stray"), broker))
+            nc = await connect_broker(addr, "stray")
+            try:
+                for instance in ("zzzz", "0" * 20):  # a bad id; a good one with a hello that does not decode
+                    await nc.publish(frames_subject(addr.namespace, "default", 20, instance),
+                                     msgpack.packb({"type": "hello"}))
+                await nc.flush()
+            finally:
+                await nc.close()
+            server.rooms["default"].groups[20].publish(pose(0))  # the viewer is still the engine's
+            got = from_wire(await asyncio.wait_for(ws.recv(), timeout))
+            assert isinstance(got, Pose) and got.seq == 0
+        async with connect(r.url("/poses?fps=20"), compression=None) as late:
+            assert await asyncio.wait_for(late.recv(), timeout) == first
 
 
 async def test_a_relay_checks_viewer_tokens_and_origins_like_the_server(broker: str, timeout: float):
