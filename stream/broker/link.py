@@ -24,7 +24,7 @@ from engine.wire import Hello
 
 from ..net.fanout import Group, Tap
 from ..net.urls import DEFAULT_ROOM
-from .subjects import BrokerAddress, HelloRecord, frames_subject, hello_bucket, hello_key, new_instance
+from .subjects import BrokerAddress, HelloRecord, frames_subject, gone_message, hello_bucket, hello_key, new_instance
 
 log = logging.getLogger(__name__)
 
@@ -200,13 +200,16 @@ class BrokerLink:
             self._hello(name, room, fps, force=True)
 
     def detach(self, name: str) -> None:
-        """Stop publishing a room and delete its hellos (late viewers are told there is no such room)."""
+        """Stop publishing a room, say so on its frames subjects (relays close its viewers with 1001, as the server
+        closes its own) and delete its hellos (late viewers are told there is no such room)."""
         t = self._rooms.pop(name, None)
         if t is None:
             return
         for group, tap in t.taps:
             if tap in group.taps:
                 group.taps.remove(tap)
+            self._offer(frames_subject(self.addr.namespace, self._name(name), group.fps, self.instance), gone_message(),
+                        False)
             self._last_hello.pop((name, group.fps), None)
             self._kv_pending[hello_key(self._name(name), group.fps)] = None
         self._kv_wake.set()

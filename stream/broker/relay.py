@@ -35,7 +35,7 @@ from ..net.urls import address, check_room_name, room_path
 from ..net.web import StaticFiles, text_response
 from ..timings import percentiles_ms
 from .link import JS_TIMEOUT_S, connect_broker, hello_store
-from .subjects import BrokerAddress, HelloRecord, frames_filter, hello_key, is_instance, message_kind, pose_sent
+from .subjects import GONE, BrokerAddress, HelloRecord, frames_filter, hello_key, is_instance, message_kind, pose_sent
 
 log = logging.getLogger(__name__)
 ENGINE_SILENT_S = 15.0
@@ -63,6 +63,7 @@ class Feed:
         self.skipped = 0  # poses skipped because this relay fell behind the broker
         self.restarts = 0
         self.retired = False
+        self.gone: str | None = None  # an engine instance that said it stopped publishing the room
 
     def health(self) -> dict[str, Any]:
         return {"room": self.room, "fps": self.fps, "viewers": len(self.group.subs), "instance": self.instance,
@@ -262,6 +263,8 @@ class Relay:
         except WireError as exc:
             log.warning("room %s: %s", feed.room, exc)
             return
+        if rec.instance == feed.gone:  # its record outlived the engine's goodbye by a moment: not served again
+            return
         if feed.hello_gen == gen or rec.instance != feed.instance:
             age = max(0.0, time.time() - rec.at) if rec.at > 0 else 0.0  # the record's, not this moment's
             self._adopt(feed, rec.instance, rec.hello, seen=time.monotonic() - age)
@@ -307,7 +310,12 @@ class Relay:
             return
         if kind == "hello":
             feed.hello_gen += 1
-            self._adopt(feed, instance, data)
+            if self._adopt(feed, instance, data) and feed.gone == instance:
+                feed.gone = None  # the engine publishes the room again
+            return
+        if kind == GONE:
+            if instance == feed.instance:
+                self._engine_gone(feed)
             return
         if instance != feed.instance:
             feed.foreign += 1
@@ -330,6 +338,15 @@ class Relay:
         else:
             feed.statuses += 1
             feed.group.publish_bytes(data, False)
+
+    def _engine_gone(self, feed: Feed) -> None:
+        """The feed's engine stopped publishing the room: its viewers are closed with 1001, as the engine's own
+        are, and new ones get 404 until an engine publishes it again."""
+        log.info("room %s at %d fps: engine %s stopped; %d subscriber(s) closed", feed.room, feed.fps, feed.instance,
+                 len(feed.group.subs))
+        feed.gone, feed.instance, feed.hello, feed.last_seen = feed.instance, None, None, 0.0
+        for sub in list(feed.group.subs):
+            sub.close(CloseCode.GOING_AWAY, "the engine stopped publishing this room")
 
     async def _resync(self, feed: Feed) -> None:
         if feed.lock.locked() or feed.retired:

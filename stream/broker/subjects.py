@@ -119,6 +119,16 @@ class HelloRecord:
         return rec
 
 
+GONE = "gone"
+"""The kind of the message an engine publishes on a room's frames subject when it stops publishing the room (a
+clean stop, the room closed): broker-internal, never sent to a viewer (docs/scaling.md)."""
+
+
+def gone_message() -> bytes:
+    """The ``gone`` message (``message_kind`` reads its type from the first key, as for every message)."""
+    return msgpack.packb({"type": GONE}, use_bin_type=True)
+
+
 def message_kind(data: bytes) -> str:
     """``pose``, ``status``, ``hello``, ...: read from the encoding's first key (``type``), else decoded."""
     if len(data) > 7 and 0x80 <= data[0] <= 0x8F and data[1:6] == b"\xa4type" and 0xA0 <= data[6] <= 0xBF:

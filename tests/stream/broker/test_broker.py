@@ -706,6 +706,36 @@ async def test_a_stray_hello_on_the_frames_subject_does_not_take_the_room(broker
             assert await asyncio.wait_for(late.recv(), timeout) == first
 
 
+async def test_an_engine_that_stops_cleanly_closes_the_relays_viewers_and_its_room_is_gone(broker: str,
+                                                                                        timeout: float):
+    """The engine's clean stop says so on each room's frames subject: the relay closes that room's viewers with
+    1001, as the engine closes its own, and a new viewer gets 404 (before, relay viewers sat on a silent socket
+    and a new one got the dead engine's hello)."""
+    from websockets.exceptions import ConnectionClosed
+
+    url = _broker_url(_namespace("gone"), broker)
+    server = FakeServer("default")
+    link = await attach_broker(server, url)
+    r = Relay(BrokerAddress.parse(url), RelayConfig(port=0, linger_s=60, web_root=None))
+    await r.start()
+    try:
+        async with connect(r.url("/poses?fps=20"), compression=None) as ws:
+            assert isinstance(from_wire(await asyncio.wait_for(ws.recv(), timeout)), Hello)
+            await asyncio.wait_for(r.wait_for(lambda rl: rl.n_subscribers == 1), timeout)
+            await link.close()
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    await asyncio.wait_for(ws.recv(), timeout)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
+        with pytest.raises(InvalidStatus) as refused:
+            await connect(r.url("/poses?fps=20"), open_timeout=timeout)
+        assert refused.value.response.status_code == 404
+    finally:
+        await r.stop()
+        await link.close()
+        await _drop_bucket(url)
+
+
 async def test_a_relay_checks_viewer_tokens_and_origins_like_the_server(broker: str, timeout: float):
     token = "t" * 8 + "0123456789abcdef"
     async with fake_engine_and_relay(broker, "access", subscriber_token=token,
