@@ -315,7 +315,7 @@ class MicSource:
                 return None
             self._q = deque(b for b in self._q if b is None)  # stale blocks of the closed stream
             try:
-                opened = self._open()
+                opened = await asyncio.to_thread(self._open)  # PortAudio may block: never on the event loop
             except InputError as exc:
                 self.failures += 1
                 log.warning("%s (retrying in %.3g s)", exc, self._delay)
@@ -326,7 +326,8 @@ class MicSource:
     async def run(self, sink: AudioSink) -> None:
         self._loop = asyncio.get_running_loop()
         self._stopping = False
-        opened: tuple[Any, int] | None = self._open()  # the first open fails at once: a wrong device
+        # the first open fails at once (a wrong device); PortAudio may block, so not on the event loop
+        opened: tuple[Any, int] | None = await asyncio.to_thread(self._open)
         streaming = False
         reported = 0
         try:
@@ -341,7 +342,7 @@ class MicSource:
                         streaming = False
                     log.warning("no audio from %s for %g s: re-opening it", self._what, self.lost_after_s)
                     opened = None
-                    self._close(stream)
+                    await asyncio.to_thread(self._close, stream)  # a dead device's close may block too
                     opened = await self._reopen()
                     continue
                 if block is None:
