@@ -330,8 +330,8 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
                   progress: Callable[[int, int, str], None] | None = None) -> Library:
     """Cut performances into clips and precompute their features.
 
-    All performances must share one skeleton. A performance shorter than one clip is skipped with
-    a warning; InputError if none is left. Clips holding a frame that the performance's cleaning report
+    All performances must share one skeleton and have distinct names. A performance shorter than one clip is
+    skipped with a warning; InputError if none is left. Clips holding a frame that the performance's cleaning report
     marks as impossible motion are left out (the performance is kept, for its other clips).
     """
     if not perfs:
@@ -341,6 +341,12 @@ def build_library(perfs: Sequence[Performance], rates: Rates = RATES,
         if other.skeleton != skel:
             raise InputError(f"{other.name}: skeleton {other.skeleton.name} differs from {skel.name}; "
                              "build one library per skeleton")
+    seen: dict[str, int] = {}
+    for i, perf in enumerate(perfs):  # names key the cleaning reports, the split and the training's lookups
+        if perf.name in seen:
+            raise InputError(f"two performances are named {perf.name!r} (sources {seen[perf.name] + 1} and {i + 1}, "
+                             "e.g. take.bvh in two folders): rename one")
+        seen[perf.name] = i
     logmel = LogMel(rates)
     mels: list[np.ndarray | None] = []
     lib = Library(skeleton=skel, rates=rates, names=[], genres=[], sources=[], credits=[], joints=[], root=[],

@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from ..config import Rates
 from ..errors import CheckpointError
 from ..motion.skeleton import Skeleton
@@ -36,6 +38,18 @@ def check_style_tempo(style: Any, tempo: Any, version: int, where: str) -> None:
                                   f"this build reads {version}")
     if style.get("skeleton") != tempo.get("skeleton") or style.get("rates") != tempo.get("rates"):
         raise CheckpointError(f"{where}: style and tempo checkpoints were trained for different skeletons or rates")
+    if style.get("fingerprint") != tempo.get("fingerprint") or not _same_norm(style.get("norm"), tempo.get("norm")):
+        # T_m runs on the style run's mel normalisation: a pair from two runs (a copy interrupted between the two
+        # files, a tempo.pt taken from another folder) would feed it numbers it was not trained on
+        raise CheckpointError(f"{where}: style and tempo checkpoints come from different training runs (their "
+                              "library fingerprint or normalisation differ); use the two files of one run")
+
+
+def _same_norm(a: Any, b: Any) -> bool:
+    """Two checkpoints' normalisation dicts (arrays or CPU tensors) hold the same keys and values."""
+    if not isinstance(a, Mapping) or not isinstance(b, Mapping) or set(a) != set(b):
+        return a is None and b is None
+    return all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
 
 
 def check_trained_for(models_skeleton: Skeleton, models_rates: Rates, skeleton: Skeleton, rates: Rates,

@@ -41,7 +41,9 @@ def run_train(args: argparse.Namespace) -> int:
     from engine.training.data import split_by_performance
     from engine.training.loops import STAGES, TrainConfig, Trainer
 
-    from ..storage.libfile import load_library
+    from ..storage.fileio import atomic_write_bytes
+    from ..storage.inference_io import file_sha256
+    from ..storage.libfile import DEFAULT_LIBRARY, load_library
     from ..storage.model_io import load_checkpoint, save_checkpoint, save_models
     from .progress import Progress
 
@@ -55,17 +57,21 @@ def run_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     split = split_by_performance(lib, seed=args.seed)
-    (out / "split.json").write_text(json.dumps(split.to_json(), indent=2) + "\n")
-    trainer = Trainer(lib, split, cfg)
+    # the resume check keys on the library file's bytes: its fingerprint samples the motion only, and the training
+    # also reads the mel, the labels and the beats
+    library_sha = file_sha256(args.library if args.library is not None else DEFAULT_LIBRARY)
     history: list[dict[str, Any]] = []
     done: dict[str, int] = {s: 0 for s in STAGES}
     state_path = out / STATE_FILE
-    if state_path.exists() and not args.fresh:
-        st = load_checkpoint(state_path)
-        if st.get("config") != cfg.to_json() or st.get("fingerprint") != lib.fingerprint():
-            raise CheckpointError(
-                f"{state_path}: saved training state is for another config or library; use --fresh to start over"
-            )
+    st = load_checkpoint(state_path) if state_path.exists() and not args.fresh else None
+    if st is not None and (st.get("config") != cfg.to_json() or st.get("fingerprint") != lib.fingerprint()
+                           or st.get("library_sha256") != library_sha):
+        raise CheckpointError(  # before anything in the folder changes: its models and split stay as they are
+            f"{state_path}: saved training state is for another config or library; use --fresh to start over"
+        )
+    atomic_write_bytes(out / "split.json", (json.dumps(split.to_json(), indent=2) + "\n").encode())
+    trainer = Trainer(lib, split, cfg)
+    if st is not None:
         trainer.load_state(st["trainer"])
         done, history = dict(st["done"]), list(st["history"])
         print(f"resuming from {state_path}: " + ", ".join(f"{s} {done[s]}/{cfg.epochs[s]}" for s in STAGES))
@@ -86,6 +92,7 @@ def run_train(args: argparse.Namespace) -> int:
                 {
                     "config": cfg.to_json(),
                     "fingerprint": lib.fingerprint(),
+                    "library_sha256": library_sha,
                     "done": done,
                     "history": history,
                     "trainer": trainer.state(),

@@ -68,6 +68,17 @@ def audio_name(f: Path) -> str:
     return f.parent.name if f.stem == "audio" else f.stem
 
 
+def check_unique_names(files: list[Path]) -> None:
+    """InputError naming both files when two pieces would have one name (``audio_name``): training keys pieces
+    by name, and the second would silently replace the first."""
+    seen: dict[str, Path] = {}
+    for f in files:
+        name = audio_name(f)
+        if name in seen:
+            raise InputError(f"{seen[name]} and {f} are both named {name!r}: rename one (pieces are kept by name)")
+        seen[name] = f
+
+
 def run_train_listener(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -83,6 +94,7 @@ def run_train_listener(args: argparse.Namespace) -> int:
         raise InputError("--hidden must be 0 or more")
     t0 = time.monotonic()
     music_files, speech_files = audio_files(args.music), audio_files(args.speech)
+    check_unique_names(music_files + speech_files)
     bar = Progress(len(music_files) + len(speech_files), "decoding")
     music: dict[str, np.ndarray] = {}
     speech: dict[str, np.ndarray] = {}
@@ -108,7 +120,10 @@ def run_train_listener(args: argparse.Namespace) -> int:
             "music": sorted(music), "speech": sorted(speech),
             "train_config": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "heads"},
             "torch": str(torch.__version__), "seconds": round(time.monotonic() - t0, 1)}
-    model = fit_listener(x, y, cfg, meta=meta)
+    try:
+        model = fit_listener(x, y, cfg, meta=meta)
+    except ValueError as exc:  # e.g. no speech given: a class without frames
+        raise InputError(f"cannot train the listener: {exc}") from exc
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_listener(model, out)

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from engine.errors import InputError
 
-from .train_listener import audio_files, audio_name
+from .train_listener import audio_files, audio_name, check_unique_names
 
 if TYPE_CHECKING:
     from engine.training.style_heads import SongInputs  # torch: imported only when fitting
@@ -67,9 +67,10 @@ def held_out_songs(models: Any) -> set[str]:
 
 
 def collect(ballroom: list[str], street: list[str], models: Any, report: Any = None,
-            exclude: set[str] | frozenset[str] = frozenset()) -> dict[str, SongInputs]:
+            exclude: set[str] | frozenset[str] = frozenset(), need_both: bool = False) -> dict[str, SongInputs]:
     """Every song's per-hop inputs (engine.training.style_heads.SongInputs), by name; songs named in ``exclude``
-    are left out."""
+    are left out. InputError before any decoding for two files of one name, or (``need_both``) without songs of
+    both families."""
     from engine.config import RATES
     from engine.music.features import LogMel
     from engine.training.style_heads import STREET_LABEL, song_inputs
@@ -78,6 +79,11 @@ def collect(ballroom: list[str], street: list[str], models: Any, report: Any = N
 
     files = [(f, True) for f in audio_files(ballroom)] + [(f, False) for f in audio_files(street)]
     files = [(f, b) for f, b in files if audio_name(f) not in exclude]
+    check_unique_names([f for f, _ in files])
+    if need_both and (not any(b for _, b in files) or all(b for _, b in files)):  # before minutes of decoding
+        left = " (after leaving out the models' held-out performances)" if exclude else ""
+        raise InputError(f"the style heads need songs of both families: ballroom (--ballroom) and street "
+                         f"(--street){left}")
     logmel = LogMel(RATES)
     out = {}
     for i, (f, is_ballroom) in enumerate(files):
@@ -108,7 +114,7 @@ def run_train_style(args: argparse.Namespace) -> int:
         bar.update(i, name)
 
     held = set() if args.with_held_out else held_out_songs(models)
-    songs = collect(args.ballroom, args.street, models, step, exclude=held)
+    songs = collect(args.ballroom, args.street, models, step, exclude=held, need_both=True)
     bar.close()
     if held:
         print(f"left out the {len(held)} performances the models' split holds out (--with-held-out: fit on them "
@@ -118,7 +124,10 @@ def run_train_style(args: argparse.Namespace) -> int:
           f"ballroom), {sum(s.s_m.shape[0] for s in songs.values())} hops", flush=True)
     meta: dict[str, object] = {"command": "choreograph " + " ".join(sys.argv[1:]) if sys.argv else "",
                                "torch": str(torch.__version__), "held_out": sorted(held)}
-    heads = fit_style_heads(songs, models, meta=meta)
+    try:
+        heads = fit_style_heads(songs, models, meta=meta)
+    except ValueError as exc:  # e.g. every ballroom song held out: one family only
+        raise InputError(f"cannot fit the style heads: {exc}") from exc
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_style_heads(heads, out)

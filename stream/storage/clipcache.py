@@ -5,6 +5,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import sys
+import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +16,7 @@ import numpy as np
 from engine.choreography.clipindex import ClipIndex, clip_energy
 from engine.choreography.idle import IdleIndex
 from engine.choreography.library import Library
+from engine.errors import CheckpointError
 from engine.models.numpy_infer import MusicModels
 
 from .fileio import atomic_path, cache_dir
@@ -70,7 +73,7 @@ def read_features(path: Path, key: str | None = None) -> ClipFeatures | None:
             if key is not None and ("key" not in z.files or bytes(z["key"]).decode() != key):
                 return None
             return ClipFeatures.from_arrays({k: z[k] for k in _ARRAYS})
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
         return None
 
@@ -85,6 +88,9 @@ def features_key(lib: Library, lp: Path, mp: Path) -> str:
     """What the cached features depend on: the cache's version, the library's content and file, the two models."""
     h = hashlib.sha256()
     for p in (lp, mp / STYLE_FILE, mp / TEMPO_FILE):
+        if not p.is_file():
+            raise CheckpointError(f"{p}: missing (the clip-index cache is keyed on it; a model folder needs its "
+                                  "checkpoints beside their inference exports)")
         h.update(bytes.fromhex(file_sha256(p)))  # contents, not paths or times: a fresh clone keeps its cache
     return f"{FEATURES_CACHE}-{lib.fingerprint()}-{h.hexdigest()[:20]}"
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import zipfile
+import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -103,7 +105,7 @@ def read_export(path: str | Path, source: str | Path | None = None) -> dict[str,
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # a truncated copy is a BadZipFile
         raise CheckpointError(f"{p}: corrupt or unreadable inference export ({exc})") from exc
     try:
         head = json.loads(bytes(arrays.pop("__export__")).decode())

@@ -169,6 +169,13 @@ def test_nothing_long_enough_is_an_input_error():
         build_library([])
 
 
+def test_two_performances_of_one_name_are_an_input_error():
+    """Names key the cleaning reports, the split and the training's lookups: two takes called "take" would hold
+    each other out (before, three such BVH files left the training set empty)."""
+    with pytest.raises(InputError, match=r"two performances are named 'take' \(sources 1 and 3"):
+        build_library([perf("take", 9.0), perf("other", 9.0, seed=2), perf("take", 9.0, seed=3)])
+
+
 def test_skeleton_mismatch_is_an_input_error():
     with pytest.raises(InputError, match=r"odd.*other-3.*tiny-3"):
         build_library([perf("even", 9.0), perf("odd", 9.0, skeleton=OTHER)])

@@ -97,3 +97,9 @@ def test_strict_loading(perturbed) -> None:
         MusicModels.from_checkpoints({**style, "format_version": 99}, tempo)
     with pytest.raises(CheckpointError, match="not a tempo checkpoint"):
         MusicModels.from_checkpoints(style, style)
+    # a pair of two runs: T_m would run on the style run's normalisation
+    with pytest.raises(CheckpointError, match="different training runs"):
+        MusicModels.from_checkpoints(style, {**tempo, "fingerprint": "another-library"})
+    norm = {**tempo["norm"], "mel_mean": tempo["norm"]["mel_mean"] + 1.0}
+    with pytest.raises(CheckpointError, match="different training runs"):
+        MusicModels.from_checkpoints(style, {**tempo, "norm": norm})

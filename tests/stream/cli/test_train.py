@@ -57,6 +57,26 @@ def test_rerun_resumes_and_finishes_at_once(trained: Path, small_library_path: P
 
 
 @pytest.mark.slow  # trains models (minutes on 2 cores)
+def test_a_rerun_that_cannot_resume_changes_nothing_in_the_folder(trained: Path, small_library_path: Path,
+                                                                  tmp_path: Path, capsys):
+    """Another seed, or the same library file with other bytes (its motion fingerprint samples only some
+    frames), is refused before anything is written: the folder's split still matches its models."""
+    import shutil
+
+    split = (trained / "split.json").read_bytes()
+    base = ["train", "--quick", "--out", str(trained), "--epochs", "4"]
+    assert main([*base, "--library", str(small_library_path), "--seed", "7"]) == 2
+    assert "use --fresh" in capsys.readouterr().err
+    other = tmp_path / "library.npz"
+    shutil.copy(small_library_path, other)
+    with other.open("ab") as f:  # the same content as far as the fingerprint reads, other bytes
+        f.write(b"\0")
+    assert main([*base, "--library", str(other)]) == 2
+    assert "use --fresh" in capsys.readouterr().err
+    assert (trained / "split.json").read_bytes() == split
+
+
+@pytest.mark.slow  # trains models (minutes on 2 cores)
 def test_corrupt_and_truncated_checkpoints_give_a_clear_error(trained: Path, tmp_path: Path, capsys):
     for name, data in (("garbage", b"not a checkpoint"), ("truncated", (trained / STYLE_FILE).read_bytes()[:500])):
         d = tmp_path / name

@@ -68,6 +68,10 @@ def test_bad_exports_are_refused(random_models, tmp_path) -> None:
     exp.write_bytes(b"not an npz")
     with pytest.raises(CheckpointError, match="style.infer.npz"):
         load_music_models(tmp_path)
+    save_models(random_models, tmp_path, {})
+    exp.write_bytes(exp.read_bytes()[: exp.stat().st_size // 2])  # an interrupted copy: a zip without its end
+    with pytest.raises(CheckpointError, match="corrupt or unreadable inference export"):
+        load_music_models(tmp_path)
     np.savez(exp, something=np.zeros(3))
     with pytest.raises(CheckpointError, match="not a ChoreoGraph inference export"):
         load_music_models(tmp_path)

@@ -49,3 +49,16 @@ def test_an_old_librarys_idle_spans_are_found_once(default_library, tmp_path, mo
     np.save(cached[0], first.idle_spans[:1])  # what the cache holds is what the next load uses
     assert load_library(old).idle_spans.shape == (1, 3)
     assert load_library(DEFAULT_LIBRARY).idle_spans.shape == default_library.idle_spans.shape  # format 4: stored
+
+
+def test_a_truncated_feature_cache_is_ignored_and_a_folder_without_checkpoints_is_named(tmp_path: Path) -> None:
+    import pytest
+
+    from engine.errors import CheckpointError
+
+    cut = tmp_path / "clipfeatures.npz"
+    data = (DEFAULT_MODELS / SHIPPED_FEATURES).read_bytes()
+    cut.write_bytes(data[: len(data) // 2])  # an interrupted copy: a zip without its end
+    assert read_features(cut) is None  # ignored (rebuilt), not a BadZipFile traceback
+    with pytest.raises(CheckpointError, match=r"style\.pt: missing"):
+        features_key(load_library(), DEFAULT_LIBRARY, tmp_path)  # exports alone: no checkpoint to key the cache on
