@@ -49,17 +49,29 @@ def cpu_s(pid: int) -> float:
 def real_street_reference(lib: Any) -> dict[str, Any]:
     """The library's real AIST++ performances as recorded (on the canonical rig, at the library's frame rate): the
     songs' reference, like the pairs' real dances. The largest per-frame joint displacement (p99.9 and max, over
-    every frame step pooled) and, as the rows give them (means over performances), joint speed, its CV and the
+    every frame step pooled, without the steps into or out of a frame the cleaning marks impossible) and, as the
+    rows give them (means over performances), joint speed, its CV and the
     floor spread."""
     import numpy as np
 
     from engine.evaluation.character import floor_spread, speed_stats
     from engine.evaluation.metrics import per_frame_motion
 
-    worlds = [j + r[:, None, :] for j, r, s in zip(lib.joints, lib.root, lib.sources, strict=True) if s == "aist++"]
+    worlds, jumps = [], []
+    for name, j, r, s in zip(lib.names, lib.joints, lib.root, lib.sources, strict=True):
+        if s != "aist++":
+            continue
+        w = j + r[:, None, :]
+        worlds.append(w)
+        step = per_frame_motion(w)
+        clean = lib.cleaning.get(name)
+        if clean is not None:  # a glitch the cleaning found (the engine never dances it) is no reference
+            bad = clean.bad_mask(w.shape[0])
+            step = step[~(bad[:-1] | bad[1:])]
+        jumps.append(step)
     if not worlds:
         return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
-    x = np.concatenate([per_frame_motion(w) for w in worlds])
+    x = np.concatenate(jumps)
     fps = lib.rates.motion_fps
     stats = np.array([speed_stats(w, lib.skeleton.root, fps) for w in worlds])
     spread = np.array([floor_spread(w, fps) for w in worlds])

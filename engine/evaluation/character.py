@@ -276,6 +276,25 @@ def beat_rms(motion_beats_s: np.ndarray | Sequence[float], music_beats_s: np.nda
     return BeatRms(int(dist.size), float(np.mean(dist**2)), float(np.mean(period**2) / 12.0))
 
 
+def beat_recall(motion_beats_s: np.ndarray | Sequence[float], music_beats_s: np.ndarray | Sequence[float]
+                ) -> tuple[int, int]:
+    """(music beats with a motion beat within a quarter of their beat interval, music beats counted): beat RMS's
+    other half. Beat RMS asks only whether the motion beats there are near a beat, so a dance that stops marking
+    the beat (a glide with few speed minima) scores well on it; this says how many beats were danced. The music
+    beats between the first and the last (each needs an interval on both sides); (0, 0) with fewer than 3."""
+    d = np.sort(_beat_times(motion_beats_s, "motion beats"))
+    m = np.sort(_beat_times(music_beats_s, "music beats"))
+    if m.size < 3:
+        return 0, 0
+    inner = m[1:-1]
+    tol = 0.25 * np.minimum(np.diff(m)[:-1], np.diff(m)[1:])
+    if d.size == 0:
+        return 0, int(inner.size)
+    i = np.clip(np.searchsorted(d, inner), 1, max(d.size - 1, 1))
+    near = np.minimum(np.abs(d[np.minimum(i, d.size - 1)] - inner), np.abs(d[i - 1] - inner))
+    return int((near <= tol).sum()), int(inner.size)
+
+
 def beat_distances(motion_beats_s: np.ndarray | Sequence[float], music_beats_s: np.ndarray | Sequence[float]
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(the motion beats within [first, last] music beat (B,) s, each one's distance to the nearest music beat (B,)

@@ -12,10 +12,10 @@ from ..config import RATES, Rates
 from ..music.features import MotionBeatConfig, motion_beats
 from .character import (
     BeatRms,
+    beat_recall,
     beat_rms,
     floor_spread,
     foot_skating,
-    jump_stats,
     pool_beat_rms,
     rate_shares,
     speed_stats,
@@ -50,6 +50,20 @@ class Piece:
     steps: np.ndarray | None = None  # (S,) time-map source steps (result_steps); None for real dances
     families: tuple[str | None, ...] = ()  # the style family (ballroom, street) of each node's clip; () for real dances
     genres: tuple[str | None, ...] = ()  # the genre of each node's clip; () for real dances
+    # (T,) bool: frames of a real dance its cleaning marks as impossible motion (the engine never dances them: the
+    # library leaves their clips out), left out of the jump figures; None: none
+    impossible: np.ndarray | None = None
+
+
+def piece_jumps(p: Piece) -> np.ndarray:
+    """The largest per-frame joint displacement of every frame step of ``p`` (metrics.per_frame_motion), without
+    the steps into or out of a frame its cleaning marks impossible (a recording's glitch is no reference)."""
+    s = per_frame_motion(p.world)
+    if p.impossible is None or not s.size:
+        return s
+    bad = np.asarray(p.impossible, bool)[: p.world.shape[0]]
+    bad = np.pad(bad, (0, p.world.shape[0] - bad.shape[0]))
+    return s[~(bad[:-1] | bad[1:])]
 
 
 STYLE_SHARE_KEYS = ("ballroom_share", "solo_share", "idle_share")
@@ -157,7 +171,7 @@ def variant_row(
 
 
 CHARACTER_KEYS = ("slow_share", "fast_share", "mean_rate", "speed_ms", "speed_cv", "floor_spread_m", "skate_ms",
-                  "skate_share", "jump_p999_m", "jump_max_m", "beat_rms_s", "beat_rms_ratio")
+                  "skate_share", "jump_p999_m", "jump_max_m", "beat_rms_s", "beat_rms_ratio", "beat_recall")
 RELATIVE_KEYS = ("speed_ratio", "cv_ratio", "beat_rms_vs_unwarped", "m2a_vs_unwarped")
 
 
@@ -179,9 +193,11 @@ def piece_character(p: Piece, root: int, feet: Sequence[int] = (), rates: Rates 
     slow, fast = rate_shares(steps)
     speed, cv = speed_stats(p.world, root, fps)
     sk = foot_skating(p.world, feet, fps) if len(feet) else None
-    j99, jmax = jump_stats(p.world)
+    js = piece_jumps(p)
+    j99, jmax = (float(np.percentile(js, 99.9)), float(js.max())) if js.size else (float("nan"), float("nan"))
     db = motion_beats(p.world, fps, beat_cfg or MotionBeatConfig()) / fps
     br = beat_rms(db, p.music_beats_s)
+    hits, counted = beat_recall(db, p.music_beats_s)
     return {
         "frames": int(p.world.shape[0]), "steps": int(steps.size), "slow_share": slow, "fast_share": fast,
         "mean_rate": float(steps.mean()) if steps.size else float("nan"), "speed_ms": speed, "speed_cv": cv,
@@ -190,6 +206,7 @@ def piece_character(p: Piece, root: int, feet: Sequence[int] = (), rates: Rates 
         "contact_share": sk.contact_share if sk else float("nan"), "contacts": sk.contacts if sk else 0,
         "jump_p999_m": j99, "jump_max_m": jmax, "motion2audio": beat_alignment(db, p.music_beats_s)[0],
         "beat_rms_s": br.rms_s, "beat_rms_ratio": br.ratio, "beat_n": br.n, "beat_mean_sq": br.mean_sq,
+        "beat_recall": hits / counted if counted else float("nan"), "beat_hits": hits, "beats_counted": counted,
         "beat_random_mean_sq": br.random_mean_sq,
     }
 
@@ -214,7 +231,7 @@ def character_row(pieces: list[Piece], root: int, feet: Sequence[int] = (), rate
         return {k: float("nan") for k in CHARACTER_KEYS}
     steps = [float(d["steps"]) for d in per]
     contacts = [float(d["contacts"]) for d in per]
-    jumps = np.concatenate([per_frame_motion(p.world) for p in pieces])
+    jumps = np.concatenate([piece_jumps(p) for p in pieces])
     br = pool_beat_rms([tracked_beat_rms(d) for d in per])
     return {
         "slow_share": _weighted([d["slow_share"] for d in per], steps),
@@ -229,6 +246,7 @@ def character_row(pieces: list[Piece], root: int, feet: Sequence[int] = (), rate
         "jump_max_m": float(jumps.max()) if jumps.size else float("nan"),
         "beat_rms_s": br.rms_s,
         "beat_rms_ratio": br.ratio,
+        "beat_recall": _weighted([d["beat_recall"] for d in per], [float(d["beats_counted"]) for d in per]),
     }
 
 

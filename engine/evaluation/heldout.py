@@ -49,11 +49,14 @@ def held_out_windows(lib: Library, split: Split) -> HeldOut:
 
 
 def retrieval(s_m: np.ndarray, s_d: np.ndarray, rng: np.random.Generator) -> dict[str, Any]:
-    """Rank of each music window's own motion among all motion windows, by style distance,
+    """Rank of each music window's own motion among all motion windows, by style distance (ties count half),
     against a random ranking drawn in the same run."""
     n = s_m.shape[0]
     d = np.linalg.norm(s_m[:, None] - s_d[None], axis=2)
-    ranks = (d < d[np.arange(n), np.arange(n)][:, None]).sum(axis=1) + 1
+    own = d[np.arange(n), np.arange(n)][:, None]
+    # a tie is half a window ahead: with every distance equal (a collapsed S_d) the own motion ranks in the
+    # middle, as chance does, not first
+    ranks = (d < own).sum(axis=1) + 0.5 * ((d == own).sum(axis=1) - 1) + 1
     rand = np.array([int(np.flatnonzero(rng.permutation(n) == i)[0]) + 1 for i in range(n)])
 
     def summary(r: np.ndarray) -> dict[str, float]:

@@ -142,7 +142,9 @@ def load_pairs(dwm: str | Path, loaded: Loaded, held_out: list[str] | tuple[str,
         audio = perf.audio[: int(round(frames / rates.motion_fps * rates.sample_rate))]
         beats = _music_beats(logmel.offline(audio))
         music.append((perf.name, audio, beats))
-        real.append(Piece(perf.name, perf.world()[:frames].astype(np.float32), beats, np.zeros(0, np.int64)))
+        bad = perf.cleaning.bad_mask(perf.n_frames)[:frames] if perf.cleaning is not None else None
+        real.append(Piece(perf.name, perf.world()[:frames].astype(np.float32), beats, np.zeros(0, np.int64),
+                          impossible=bad))
     return music, real
 
 

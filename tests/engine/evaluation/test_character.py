@@ -232,6 +232,21 @@ def test_jump_stats_of_one_teleport() -> None:
     assert all(math.isnan(x) for x in jump_stats(w[:1]))
 
 
+def test_a_real_dances_glitch_that_cleaning_found_is_no_jump_reference() -> None:
+    """The library leaves out clips touching frames the cleaning marks impossible, so the engine never dances
+    them: the real reference's jumps leave out the steps into and out of those frames too."""
+    from engine.evaluation.dance_eval import Piece, piece_jumps
+
+    w = body(2001)
+    w[1000, 2, 1] += 0.8  # a one-frame glitch: out and back
+    bad = np.zeros(2001, bool)
+    bad[1000] = True
+    whole = piece_jumps(Piece("real", w, np.zeros(0), np.zeros(0, np.int64)))
+    clean = piece_jumps(Piece("real", w, np.zeros(0), np.zeros(0, np.int64), impossible=bad))
+    assert whole.size == 2000 and whole.max() == pytest.approx(0.8)
+    assert clean.size == 1998 and clean.max() == pytest.approx(0.0)
+
+
 # ----------------------------------------------------------------------------- beat RMS
 
 
@@ -344,3 +359,20 @@ def test_per_second_speed_averages_whole_seconds() -> None:
     assert got.shape == (2,)
     np.testing.assert_allclose(got, [0.5, 0.0], atol=1e-12)
     np.testing.assert_allclose(got, root_relative_speed(w, 0, FPS)[: 2 * FPS].reshape(2, FPS).mean(axis=1))
+
+
+def test_beat_recall_sees_a_dance_that_stops_marking_the_beat() -> None:
+    """Beat RMS looks only at the motion beats there are: a dance on the beat for 10 s and then a glide without
+    speed minima scores as well on it. Beat recall counts the music beats danced."""
+    from engine.evaluation.character import beat_recall
+
+    music = np.arange(0.0, 60.0, 0.5)  # 120 bpm
+    on_every = music + 0.02
+    then_glide = on_every[on_every < 10.0]
+    hits, n = beat_recall(on_every, music)
+    assert n == music.size - 2 and hits == n
+    hits, n = beat_recall(then_glide, music)
+    assert hits / n == pytest.approx(19 / 118)
+    assert beat_rms(then_glide, music).rms_s <= beat_rms(on_every, music).rms_s  # the hole beat RMS leaves
+    assert beat_recall(music[::2] + 0.25, music)[0] == 0  # every motion beat on the off-beat: none danced
+    assert beat_recall([], music) == (0, n) and beat_recall(on_every, music[:2]) == (0, 0)

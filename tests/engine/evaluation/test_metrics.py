@@ -368,3 +368,15 @@ def test_per_frame_motion_percentile() -> None:
     far = [np.zeros((5, 2, 3)), np.ones((5, 2, 3)) * 10]
     assert per_frame_motion_percentile(far) == 0.0
     assert math.isnan(per_frame_motion_percentile([b]))
+
+
+def test_retrieval_gives_ties_to_chance_not_to_the_model() -> None:
+    """A collapsed S_d (every motion window at one point) is as good as a random ranking, not perfect."""
+    from engine.evaluation.heldout import retrieval
+
+    rng = np.random.default_rng(0)
+    s_m = rng.normal(size=(200, 8))
+    collapsed = retrieval(s_m, np.zeros((200, 8)), np.random.default_rng(1))
+    assert collapsed["model"]["recall@1"] == 0.0 and collapsed["model"]["median_rank"] == pytest.approx(100.5)
+    exact = retrieval(s_m, s_m.copy(), np.random.default_rng(1))  # S_d = S_m: the own window is nearest
+    assert exact["model"]["recall@1"] == 1.0
