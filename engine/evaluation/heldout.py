@@ -104,7 +104,8 @@ def genre_precision(
 def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> dict[str, Any]:
     """Warp each held-out 8-s motion onto T_m's density for its own middle-4-s music (subsequence
     DTW, slope 0.5..2) and measure motion2audio against the music's beats (squared 60-fps frames),
-    against the same motion unwarped (its real middle 4 s) and against warping to a flat density."""
+    against the same motion unwarped (its real middle 4 s) and against warping to a flat density. Each mean is over
+    the clips where every variant has a motion beat (``skipped``: the others), so the three compare the same clips."""
     r = lib.rates
     q = r.window_frames // 2
     rows: dict[str, list[float]] = {"warped": [], "unwarped": [], "flat": []}
@@ -113,6 +114,7 @@ def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> di
     joints = np.stack([lib.clip_motion(c)[0] for c in clips])
     roots = np.stack([lib.clip_motion(c)[1] for c in clips])
     dens = bundle.motion_density(joints, roots)
+    skipped = 0
     for i, c in enumerate(clips):
         mb = lib.clip_music_beats(int(c))
         mb = mb[(mb >= q / r.motion_fps) & (mb < (q + r.window_frames) / r.motion_fps)] - q / r.motion_fps
@@ -120,15 +122,20 @@ def warped_alignment(lib: Library, bundle: ModelBundle, clips: np.ndarray) -> di
         variants = {"unwarped": q + np.arange(r.window_frames, dtype=np.float64)}
         for name, tgt in (("warped", targets[i]), ("flat", np.full(r.window_frames, float(targets[i].mean())))):
             variants[name] = subsequence_dtw_batch(tgt, dens[i : i + 1])[3][0]
+        got = {}
         for name, pos in variants.items():
             w = sample_frames(world, pos)
             db = motion_beats(w, r.motion_fps, lib.beat_config) / r.motion_fps
-            m2a, _ = beat_alignment(db, mb)
-            if np.isfinite(m2a):
-                rows[name].append(float(m2a))
+            got[name] = beat_alignment(db, mb)[0]
+        if all(np.isfinite(v) for v in got.values()):  # a clip counts for every variant or for none: the means
+            for name, v in got.items():  # compare the same clips (a warp that froze a clip is not spared it)
+                rows[name].append(float(v))
+        else:
+            skipped += 1
     return {
         "unit": "squared frames at 60 fps",
         "n": len(rows["warped"]),
+        "skipped": skipped,  # clips where a variant had no motion beat (left out of every variant)
         **{f"motion2audio_{k}": float(np.mean(v)) if v else float("nan") for k, v in rows.items()},
         **{f"motion2audio_{k}_median": float(np.median(v)) if v else float("nan") for k, v in rows.items()},
     }

@@ -380,3 +380,49 @@ def test_retrieval_gives_ties_to_chance_not_to_the_model() -> None:
     assert collapsed["model"]["recall@1"] == 0.0 and collapsed["model"]["median_rank"] == pytest.approx(100.5)
     exact = retrieval(s_m, s_m.copy(), np.random.default_rng(1))  # S_d = S_m: the own window is nearest
     assert exact["model"]["recall@1"] == 1.0
+
+
+def test_warped_alignment_compares_the_variants_on_the_same_clips(monkeypatch) -> None:
+    """A warp that freezes a clip (no motion beat) drops that clip from every variant's mean, not only its own,
+    so it cannot win by leaving out its worst clip."""
+    import engine.evaluation.heldout as H
+    from engine.config import RATES
+    from engine.music.features import MotionBeatConfig
+
+    w_frames, fps = RATES.window_frames, RATES.motion_fps
+    t = np.arange(2 * w_frames) / fps
+    world = np.zeros((2 * w_frames, 4, 3))
+    world[:, 1:, 0] = 0.3 * np.sin(2 * np.pi * t / 0.5)[:, None]  # speed minima every 0.5 s
+    world[:, 1:, 1] = [0.5, 1.0, 1.5]
+
+    class Lib:
+        rates, beat_config = RATES, MotionBeatConfig()
+
+        def clip_mel(self, c):
+            return np.zeros((2 * w_frames * RATES.mel_per_motion, RATES.n_mels))
+
+        def clip_motion(self, c):
+            return world, np.zeros((2 * w_frames, 3))
+
+        def clip_music_beats(self, c):  # clip 2's beats half a beat off its motion: its worst
+            return np.arange(0.25, 8.0, 0.5) + (0.25 if c == 2 else 0.0)
+
+    class Bundle:
+        def music_density(self, m):
+            return np.ones((len(m), w_frames))
+
+        def motion_density(self, j, r):
+            return np.ones((len(j), 2 * w_frames))
+
+    calls = []
+
+    def dtw(target, dens):  # warped (first call per clip) freezes clip 2; flat plays every clip straight
+        c, variant = divmod(len(calls), 2)
+        calls.append(1)
+        pos = np.full(w_frames, 10.0) if (c == 2 and variant == 0) else w_frames // 2 + np.arange(w_frames, dtype=float)
+        return None, None, None, pos[None]
+
+    monkeypatch.setattr(H, "subsequence_dtw_batch", dtw)
+    out = H.warped_alignment(Lib(), Bundle(), np.array([0, 1, 2]))  # type: ignore[arg-type]
+    assert out["n"] == 2 and out["skipped"] == 1
+    assert out["motion2audio_warped"] == pytest.approx(out["motion2audio_unwarped"])  # the same two clips
