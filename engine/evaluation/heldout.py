@@ -159,14 +159,21 @@ def _motion_genre_precision(query: np.ndarray, ref: np.ndarray, q_genre: list[st
 
 
 def _period_hits(curves: np.ndarray, periods: np.ndarray, fps: float, tol: float = 0.1) -> float:
-    """Share of curves (N, T) whose autocorrelation peaks (lags 0.25-1.6 s) at the known beat period, or at
-    half or twice it, within ``tol`` octaves."""
+    """Share of curves (N, T) whose autocorrelation has its highest peak within lags 0.25-1.6 s at the known beat
+    period, or at half or twice it, within ``tol`` octaves. A peak is a local maximum
+    inside the range, not its edge: a curve without rhythm (smooth noise, a ramp) falls off from lag 0 and would
+    otherwise "peak" at 0.25 s, half of a 120-BPM period. No peak: no hit."""
     hits = []
     lo, hi = int(round(0.25 * fps)), int(round(1.6 * fps))
     for c, period in zip(curves, periods, strict=True):
         x = c - c.mean()
-        ac = np.array([np.dot(x[:-lag], x[lag:]) for lag in range(lo, hi + 1)])
-        lag = (lo + int(np.argmax(ac))) / fps
+        lags = np.arange(lo - 1, min(hi + 1, x.shape[0] - 1) + 1)
+        ac = np.array([np.dot(x[:-lag], x[lag:]) for lag in lags])
+        inner = np.flatnonzero((ac[1:-1] > ac[:-2]) & (ac[1:-1] >= ac[2:])) + 1 if ac.size >= 3 else np.zeros(0, int)
+        if not inner.size:
+            hits.append(False)
+            continue
+        lag = lags[inner[np.argmax(ac[inner])]] / fps
         dev = min(abs(np.log2(lag / (period * m))) for m in (0.5, 1.0, 2.0))
         hits.append(dev <= tol)
     return float(np.mean(hits)) if hits else float("nan")

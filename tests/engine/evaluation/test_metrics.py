@@ -426,3 +426,20 @@ def test_warped_alignment_compares_the_variants_on_the_same_clips(monkeypatch) -
     out = H.warped_alignment(Lib(), Bundle(), np.array([0, 1, 2]))  # type: ignore[arg-type]
     assert out["n"] == 2 and out["skipped"] == 1
     assert out["motion2audio_warped"] == pytest.approx(out["motion2audio_unwarped"])  # the same two clips
+
+
+def test_period_hits_need_a_rhythm_not_the_edge_of_the_lag_range() -> None:
+    """A curve without rhythm falls off from lag 0: its autocorrelation's largest value in 0.25-1.6 s is at
+    0.25 s, half of a 120-BPM period. Only a peak inside the range counts."""
+    from engine.evaluation.heldout import _period_hits
+
+    fps, n = 20, 160
+    rng = np.random.default_rng(0)
+    smooth = np.convolve(rng.normal(size=n + 40), np.ones(20) / 20, mode="valid")[:n]
+    ramp = np.linspace(0.0, 1.0, n)
+    periods = np.array([0.5, 0.5])
+    assert _period_hits(np.stack([smooth, ramp]), periods, fps) == 0.0
+    t = np.arange(n) / fps
+    beat = np.cos(2 * np.pi * t / 0.5) + 0.1 * rng.normal(size=n)  # a real 120-BPM rhythm
+    assert _period_hits(beat[None], np.array([0.5]), fps) == 1.0
+    assert _period_hits(beat[None], np.array([0.75]), fps) == 0.0  # at 80 BPM it is the wrong period
