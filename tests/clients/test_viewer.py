@@ -321,8 +321,10 @@ async def test_a_vrma_from_choreograph_dance_plays_on_the_avatar(server_loaded, 
     from stream.cli.dance import choreograph_audio, write_dance
 
     vrma = tmp_path / "x.vrma"
-    write_dance(choreograph_audio(server_loaded, server_song[: 6 * 24_000], Cfg(), "song", progress=False),
-                server_loaded, vrma)
+    # mode dance: every second is danced (under auto the listener may idle the first seconds, where the bones
+    # turn only as much as breathing does, and whether the two samples below fall there depends on the machine)
+    write_dance(choreograph_audio(server_loaded, server_song[: 6 * 24_000], Cfg(mode="dance"), "song",
+                                  progress=False), server_loaded, vrma)
     console: list[str] = []
     async with replaying(server_loaded, server_song, tmp_path) as server, browser_page(console) as page:
         await page.goto(server.url("/") + "?fps=30")
@@ -336,8 +338,12 @@ async def test_a_vrma_from_choreograph_dance_plays_on_the_avatar(server_loaded, 
         await hide_overlays(page, True)
         t0, q0, hips0 = await page.evaluate(pose)
         first = await page.screenshot()
-        await page.wait_for_function(f"window.__choreo.animation.time > {t0} + 0.5", timeout=3 * timeout * 1000)
-        t1, q1, hips1 = await page.evaluate(pose)
+        later = []  # the pose at four later times, at least 0.5 s apart in the animation: how far the bones turn
+        for k in range(1, 5):  # does not hang on where two samples happen to fall (a second's freeze)
+            await page.wait_for_function(  # or it looped round (the .vrma repeats)
+                f"(t => t > {t0} + {0.5 * k} || t < {t0})(window.__choreo.animation.time)", timeout=3 * timeout * 1000)
+            later.append(await page.evaluate(pose))
+        t1, q1, hips1 = later[0]
         second = await page.screenshot()
         await hide_overlays(page, False)
         stream_rot = await page.evaluate("window.__choreo.last.rotations")
@@ -348,8 +354,8 @@ async def test_a_vrma_from_choreograph_dance_plays_on_the_avatar(server_loaded, 
         followed = await page.evaluate(BONE_CHECK)
     assert anim["name"] == "x.vrma" and abs(anim["duration"] - (6 - 1 / 20)) < 0.06, anim
     (tmp_path / "vrma.png").write_bytes(second)
-    assert t1 > t0 and figure_difference(first, second) > 0.001  # it moves on screen
-    moved = max(1 - abs(float(np.dot(a, b))) for a, b in zip(q0, q1, strict=True))
+    assert t1 != t0 and figure_difference(first, second) > 0.001  # it moves on screen
+    moved = max(1 - abs(float(np.dot(a, b))) for _, q, _ in later for a, b in zip(q0, q, strict=True))
     assert moved > 1e-3, moved  # the bones turn as the animation plays
     assert applied_while_playing is not None and not np.allclose(
         applied_while_playing, stream_rot[24:28], atol=1e-4)  # the stream does not drive it meanwhile
