@@ -54,8 +54,7 @@ def real_street_reference(lib: Any) -> dict[str, Any]:
     floor spread."""
     import numpy as np
 
-    from engine.evaluation.character import floor_spread, speed_stats
-    from engine.evaluation.metrics import per_frame_motion
+    from engine.evaluation.character import floor_spread, frame_steps, speed_stats
 
     worlds, jumps = [], []
     for name, j, r, s in zip(lib.names, lib.joints, lib.root, lib.sources, strict=True):
@@ -63,12 +62,8 @@ def real_street_reference(lib: Any) -> dict[str, Any]:
             continue
         w = j + r[:, None, :]
         worlds.append(w)
-        step = per_frame_motion(w)
-        clean = lib.cleaning.get(name)
-        if clean is not None:  # a glitch the cleaning found (the engine never dances it) is no reference
-            bad = clean.bad_mask(w.shape[0])
-            step = step[~(bad[:-1] | bad[1:])]
-        jumps.append(step)
+        clean = lib.cleaning.get(name)  # a glitch the cleaning found (the engine never dances it) is no reference
+        jumps.append(frame_steps(w, clean.bad_mask(w.shape[0]) if clean is not None else None))
     if not worlds:
         return {"performances": 0, "jump_p999_m": None, "jump_max_m": None}
     x = np.concatenate(jumps)

@@ -85,13 +85,6 @@ def add_parser(sub: Any) -> None:
     r.set_defaults(func=run_record)
 
 
-def _fps(urls: list[str], fps: int | None, default: int) -> int | None:
-    """``--fps``; without it the addresses' own ``fps=`` (None: let the subscription read it), else ``default``."""
-    if fps is not None or any("fps=" in u for u in urls):
-        return fps
-    return default
-
-
 def _on_signals(stop: asyncio.Event) -> list[signal.Signals]:
     loop = asyncio.get_running_loop()
     done = []
@@ -120,7 +113,7 @@ async def _vmc(args: argparse.Namespace) -> int:
     host, port = args.to
     if args.port is not None:
         port = args.port
-    sub = subscribe(args.url, _fps(args.url, args.fps, 60))
+    sub = subscribe(args.url, args.fps, default_fps=60)
     stop = asyncio.Event()
     sigs = _on_signals(stop)
     stopper = asyncio.create_task(stop.wait())
@@ -150,7 +143,7 @@ def run_record(args: argparse.Namespace) -> int:
 async def _record(args: argparse.Namespace) -> int:
     from .record import record, save
 
-    sub = subscribe(args.url, _fps(args.url, args.fps, 20))
+    sub = subscribe(args.url, args.fps, default_fps=20)
     stop = asyncio.Event()
     sigs = _on_signals(stop)
     print(f"choreograph record: {', '.join(sub.urls)} -> {args.output}"

@@ -58,10 +58,11 @@ FATAL_STATUS = {401: "give the server's --subscriber-token as ?token=T", 403: "t
 _PATH_OK = re.compile(r"^[A-Za-z0-9._~/%-]*$")
 
 
-def pose_url(url: str, fps: int | None = None) -> str:
+def pose_url(url: str, fps: int | None = None, default_fps: int = DEFAULT_FPS) -> str:
     """ws://HOST:PORT/poses?fps=N from a server address (http(s) is taken as ws(s); the path defaults to /poses).
 
-    The frame rate is ``fps``, or the address's own ``fps=`` (e.g. the address the server prints), else 20;
+    The frame rate is ``fps``, or the address's own ``fps=`` (e.g. the address the server prints), else
+    ``default_fps``;
     ConfigError when both are given and differ, for a rate the server does not send, a port out of range or a
     path with characters a room name cannot have."""
     parts = urlsplit(url if "://" in url else f"ws://{url}")
@@ -83,7 +84,7 @@ def pose_url(url: str, fps: int | None = None) -> str:
         raise ConfigError(f"{url}: fps={asked} is not a number")
     if asked is not None and fps is not None and int(asked) != fps:
         raise ConfigError(f"{url} asks for fps={asked} and the command for {fps}: give one")
-    rate = fps if fps is not None else int(asked) if asked is not None else DEFAULT_FPS
+    rate = fps if fps is not None else int(asked) if asked is not None else default_fps
     if rate not in POSE_FPS:
         raise ConfigError(f"fps must be one of {', '.join(map(str, POSE_FPS))}, got {rate}")
     query["fps"] = [str(rate)]
@@ -102,17 +103,18 @@ class Subscription:
     client, or a reconnect to the same server); ``connections`` counts the connections made.
     ``stop_on_end``: the iteration ends after the stream's ``ended`` (or ``lost``) status.
     ``retries``: failed connection attempts in a row before giving up (None: never give up); an answer no retry
-    can change (HTTP 401 or 403, another protocol version) gives up at once. ``fps``: see ``pose_url`` (every
-    address must ask for the same rate).
+    can change (HTTP 401 or 403, another protocol version) gives up at once. ``fps`` and ``default_fps``: see
+    ``pose_url`` (every address must ask for the same rate).
     """
 
-    def __init__(self, urls: str | Sequence[str], fps: int | None = None, *, stop_on_end: bool = False,
+    def __init__(self, urls: str | Sequence[str], fps: int | None = None, *, default_fps: int = DEFAULT_FPS,
+                 stop_on_end: bool = False,
                  backoff_s: tuple[float, float] = (0.25, 8.0), retries: int | None = None,
                  open_timeout_s: float = 10.0, on_status: Callable[[Status], None] | None = None) -> None:
         raw = [urls] if isinstance(urls, str) else list(urls)
         if not raw:
             raise ConfigError("no server address given")
-        self.urls = [pose_url(u, fps) for u in raw]
+        self.urls = [pose_url(u, fps, default_fps) for u in raw]
         rates = {url_fps(u) for u in self.urls}
         if len(rates) > 1:
             raise ConfigError(f"the addresses ask for different frame rates ({', '.join(map(str, sorted(rates)))})")

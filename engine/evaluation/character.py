@@ -230,10 +230,22 @@ def foot_skating(world: np.ndarray, feet: Sequence[int], fps: float, cfg: Contac
 # Jumps and beat RMS
 # ---------------------------------------------------------------------------------------------
 
-def jump_stats(world: np.ndarray, q: float = 99.9) -> tuple[float, float]:
-    """(q-th percentile, max) over frame steps of the largest per-frame joint displacement (metres
-    per frame at the motion's own rate), from :func:`engine.evaluation.metrics.per_frame_motion`; ``nan`` if T < 2."""
+def frame_steps(world: np.ndarray, impossible: np.ndarray | None = None) -> np.ndarray:
+    """The largest per-frame joint displacement of every frame step of ``world`` (T, J, 3)
+    (:func:`engine.evaluation.metrics.per_frame_motion`), without the steps into or out of a frame ``impossible``
+    (T,) bool marks (a real recording's glitch its cleaning found, which no dance of the library can contain)."""
     s = per_frame_motion(world)
+    if impossible is None or not s.size:
+        return s
+    bad = np.asarray(impossible, bool)[: world.shape[0]]
+    bad = np.pad(bad, (0, world.shape[0] - bad.shape[0]))
+    return s[~(bad[:-1] | bad[1:])]
+
+
+def jump_stats(world: np.ndarray, q: float = 99.9, impossible: np.ndarray | None = None) -> tuple[float, float]:
+    """(q-th percentile, max) over frame steps of the largest per-frame joint displacement (metres
+    per frame at the motion's own rate), from :func:`frame_steps`; ``nan`` if T < 2."""
+    s = frame_steps(world, impossible)
     if s.size == 0:
         return float("nan"), float("nan")
     return float(np.percentile(s, q)), float(s.max())

@@ -16,6 +16,8 @@ from .character import (
     beat_rms,
     floor_spread,
     foot_skating,
+    frame_steps,
+    jump_stats,
     pool_beat_rms,
     rate_shares,
     speed_stats,
@@ -31,7 +33,6 @@ from .metrics import (
     kinetic_features,
     max_boundary_jump,
     normalise_features,
-    per_frame_motion,
 )
 
 if TYPE_CHECKING:
@@ -56,14 +57,8 @@ class Piece:
 
 
 def piece_jumps(p: Piece) -> np.ndarray:
-    """The largest per-frame joint displacement of every frame step of ``p`` (metrics.per_frame_motion), without
-    the steps into or out of a frame its cleaning marks impossible (a recording's glitch is no reference)."""
-    s = per_frame_motion(p.world)
-    if p.impossible is None or not s.size:
-        return s
-    bad = np.asarray(p.impossible, bool)[: p.world.shape[0]]
-    bad = np.pad(bad, (0, p.world.shape[0] - bad.shape[0]))
-    return s[~(bad[:-1] | bad[1:])]
+    """The frame steps' largest joint displacements of ``p`` without its impossible frames (character.frame_steps)."""
+    return frame_steps(p.world, p.impossible)
 
 
 STYLE_SHARE_KEYS = ("ballroom_share", "solo_share", "idle_share")
@@ -193,8 +188,7 @@ def piece_character(p: Piece, root: int, feet: Sequence[int] = (), rates: Rates 
     slow, fast = rate_shares(steps)
     speed, cv = speed_stats(p.world, root, fps)
     sk = foot_skating(p.world, feet, fps) if len(feet) else None
-    js = piece_jumps(p)
-    j99, jmax = (float(np.percentile(js, 99.9)), float(js.max())) if js.size else (float("nan"), float("nan"))
+    j99, jmax = jump_stats(p.world, impossible=p.impossible)
     db = motion_beats(p.world, fps, beat_cfg or MotionBeatConfig()) / fps
     br = beat_rms(db, p.music_beats_s)
     hits, counted = beat_recall(db, p.music_beats_s)

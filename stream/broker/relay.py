@@ -65,6 +65,10 @@ class Feed:
         self.retired = False
         self.gone: str | None = None  # an engine instance that said it stopped publishing the room
 
+    def engine_silent(self) -> bool:
+        """No message of the feed's engine for ``ENGINE_SILENT_S`` (or none yet): taken for dead."""
+        return not self.last_seen or time.monotonic() - self.last_seen > ENGINE_SILENT_S
+
     def health(self) -> dict[str, Any]:
         return {"room": self.room, "fps": self.fps, "viewers": len(self.group.subs), "instance": self.instance,
                 "engine_seen_s_ago": None if not self.last_seen else round(time.monotonic() - self.last_seen, 3),
@@ -285,8 +289,8 @@ class Relay:
             log.warning("room %s: dropped a hello that does not decode: %s", feed.room, exc)
             return False
         if feed.instance is not None and instance != feed.instance:
-            silent = not feed.last_seen or time.monotonic() - feed.last_seen > ENGINE_SILENT_S
-            if instance < feed.instance and not silent:  # an older engine's: the later start owns the room
+            # an older engine's: the later start owns the room, unless the feed's engine has gone silent
+            if instance < feed.instance and not feed.engine_silent():
                 feed.foreign += 1
                 return False
             feed.restarts += 1
@@ -319,8 +323,7 @@ class Relay:
             return
         if instance != feed.instance:
             feed.foreign += 1
-            silent = not feed.last_seen or time.monotonic() - feed.last_seen > ENGINE_SILENT_S
-            if is_instance(instance) and (feed.instance is None or instance > feed.instance or silent):
+            if is_instance(instance) and (feed.instance is None or instance > feed.instance or feed.engine_silent()):
                 self._spawn(self._resync(feed))  # its hello comes inline too; the KV may have it already
             return
         feed.last_seen = time.monotonic()

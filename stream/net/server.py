@@ -329,21 +329,17 @@ class ChoreoServer:
     async def _retire_when_idle(self, room: Room) -> None:
         """Close an on-demand room once its stream has played out and no publisher came back for
         ``room_idle_s`` (a publisher starts a room, and stopping publishing stops it). One per room at a time
-        (``_retirers``): a publisher that connects cancels it, and the next one to leave starts the deadline again."""
+        (``_retirers``): a publisher that connects cancels it, and the next one to leave starts the deadline again;
+        past the deadline it no longer can."""
         try:
-            await self._retire_after_idle(room)
+            await room.pipeline.wait_idle()
+            await asyncio.sleep(self.cfg.room_idle_s)  # a deadline for a returning publisher, not a poll
         finally:
             if self._retirers.get(room.name) is asyncio.current_task():
                 del self._retirers[room.name]
-
-    async def _retire_after_idle(self, room: Room) -> None:
-        await room.pipeline.wait_idle()
-        await asyncio.sleep(self.cfg.room_idle_s)  # a deadline for a returning publisher, not a poll
         if (not room.closed and self.rooms.get(room.name) is room and room.gate is not None
                 and room.gate.publisher is None and room.pipeline.state == "waiting"):
             log.info("room %s: no publisher for %g s, closing it", room.name, self.cfg.room_idle_s)
-            if self._retirers.get(room.name) is asyncio.current_task():
-                del self._retirers[room.name]  # past the deadline: a publisher connecting now no longer cancels it
             await self.remove_room(room.name)
 
     async def _room_on_demand(self, ws: ServerConnection, name: str) -> Room | None:

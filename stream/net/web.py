@@ -117,26 +117,26 @@ for the rest as it plays (RFC 9110 lets a 206 hold less than an open range asked
 def audio_response(path: Path, range_header: str | None) -> Response:
     """The replayed file, whole or the byte range asked for (206), so the page can seek in it. Reads only the
     bytes it sends (blocking: the server runs it in a worker thread)."""
-    try:
-        n = path.stat().st_size
-    except OSError as exc:
-        log.warning("cannot serve %s: %s", path, exc)
-        return response(HTTPStatus.NOT_FOUND, b"audio file unreadable\n", "text/plain; charset=utf-8")
     ctype = CONTENT_TYPES.get(path.suffix.lower(), "application/octet-stream")
     accept = [("Accept-Ranges", "bytes")]
-    m = _RANGE.match(range_header.strip()) if range_header else None
-    if m is None or not (m.group(1) or m.group(2)):
-        start, end, partial = 0, n - 1, False
-    elif m.group(1):
-        start = int(m.group(1))
-        end = min(int(m.group(2)), n - 1) if m.group(2) else min(n - 1, start + AUDIO_CHUNK - 1)
-        partial = True
-    else:  # the last N bytes
-        start, end, partial = max(0, n - int(m.group(2))), n - 1, True
-    if partial and (start >= n or start > end):
+
+    def unsatisfiable(size: int) -> Response:
         return response(HTTPStatus.REQUESTED_RANGE_NOT_SATISFIABLE, b"", ctype,
-                        accept + [("Content-Range", f"bytes */{n}")])
+                        accept + [("Content-Range", f"bytes */{size}")])
+
     try:
+        n = path.stat().st_size
+        m = _RANGE.match(range_header.strip()) if range_header else None
+        if m is None or not (m.group(1) or m.group(2)):
+            start, end, partial = 0, n - 1, False
+        elif m.group(1):
+            start = int(m.group(1))
+            end = min(int(m.group(2)), n - 1) if m.group(2) else min(n - 1, start + AUDIO_CHUNK - 1)
+            partial = True
+        else:  # the last N bytes
+            start, end, partial = max(0, n - int(m.group(2))), n - 1, True
+        if partial and (start >= n or start > end):
+            return unsatisfiable(n)
         with path.open("rb") as f:
             f.seek(start)
             data = f.read(max(0, end + 1 - start))
@@ -146,8 +146,7 @@ def audio_response(path: Path, range_header: str | None) -> Response:
     if not partial:
         return response(HTTPStatus.OK, data, ctype, accept, cache="no-cache")
     if not data:  # the file shrank since its stat
-        return response(HTTPStatus.REQUESTED_RANGE_NOT_SATISFIABLE, b"", ctype,
-                        accept + [("Content-Range", "bytes */0")])
+        return unsatisfiable(0)
     end = start + len(data) - 1
     return response(HTTPStatus.PARTIAL_CONTENT, data, ctype,
                     accept + [("Content-Range", f"bytes {start}-{end}/{n}")], cache="no-cache")

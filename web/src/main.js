@@ -187,9 +187,8 @@ audioButton.onclick = async () => {
   }
   try {
     const h = await (await fetch(`${httpBase}/healthz`)).json();
-    const own = h.rooms && h.rooms[room || "default"];  // this room's file, speed and looping
-    if (own && own.audio) audioInfo = own.audio;
-    else if (h.audio) audioInfo = h.audio;
+    const own = roomAudio(h);
+    if (own) audioInfo = own;
   } catch (err) { /* keep the defaults */ }
   audio.src = `${httpBase}${S.hello.audio}`;
   audio.playbackRate = Math.min(4, Math.max(0.25, audioInfo.speed || 1));
@@ -198,6 +197,12 @@ audioButton.onclick = async () => {
   syncAudio(true);
   audio.play().catch((err) => message(`audio: ${err.message}`));
 };
+// The file this page's room replays (path, speed, looping) from a /healthz answer: its room's entry (null when
+// that room replays none), else the top level (a server without rooms in its health).
+function roomAudio(h) {
+  const own = h.rooms && h.rooms[room || "default"];
+  return (own ? own.audio : h.audio) || null;
+}
 function musicNow() {
   if (!S.last) return 0;
   return S.last.t + ((performance.now() - S.lastAt) / 1000) * (audioInfo.speed || 1);
@@ -388,8 +393,8 @@ function onMessage(m) {
     if (m.state === "started") refreshStyle();
     if (m.state === "started" && S.hello && !S.hello.audio) {  // a replay that began after we connected
       fetch(`${httpBase}/healthz`).then((r) => r.json()).then((h) => {
-        const own = (h.rooms && h.rooms[room || "default"]) || h;
-        if (own.audio && S.hello) { S.hello.audio = own.audio.path; audioButton.disabled = false; }
+        const own = roomAudio(h);
+        if (own && S.hello) { S.hello.audio = own.path; audioButton.disabled = false; }
       }).catch(() => {});
     }
     S.status = m.state === "ended" || m.state === "lost" ? `${m.state}` : m.state === "started" ? "streaming" : m.state;
