@@ -163,6 +163,9 @@ class EngineConfig:
     # 17 Dance with Melody songs nobody reports on, own performances out, 0.05 stands still as often as the real
     # dances, 9.6 % of seconds; 0.1: 8.2 %, off: 15.3 %)
     still_quantile: float = 0.05
+    # beat fit (engine/choreography/beatfit.py): node cost per unit of its warped motion beats' misfit to the tracked
+    # beats (a beat on the beat -1, at a random phase 0, on the off-beat +2, times the tracker's confidence; 0: off)
+    lambda_beat: float = 0.4
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
     variant: str = "choreograph"
@@ -191,6 +194,8 @@ class EngineConfig:
                               "repeat_tau_s > 0")
         if self.lambda_still < 0 or not 0.0 < self.still_quantile < 1.0:
             raise ConfigError("lambda_still must be >= 0 and still_quantile within (0, 1)")
+        if self.lambda_beat < 0:
+            raise ConfigError("lambda_beat must be >= 0")
         if self.auto_k < 1 or not 0.0 < self.auto_quantile < 1.0 or self.auto_tau_hops < 1:
             raise ConfigError("auto_k must be >= 1, auto_quantile within (0, 1), auto_tau_hops >= 1")
         if not self.style.strip():

@@ -15,6 +15,7 @@ from ..models.style_heads import StyleHeads
 from ..models.warper import sample_frames
 from ..music.beattrack import BeatCue
 from ..music.style_features import cue_bpm, style_features
+from .beatfit import frame_fit
 from .blend import (
     best_yaw,
     bone_inertialization,
@@ -88,6 +89,7 @@ class Choreographer:
     _rng: np.random.Generator | None = None
     idle_cfg: IdleConfig = DEFAULT_IDLE
     heads: StyleHeads | None = None  # the music's style heads (family, ballroom genre); None: S_m distance only
+    _fit: np.ndarray | None = None  # (fps,) this step's beat-fit cost of a motion beat per frame (beatfit.frame_fit)
 
     def __post_init__(self) -> None:
         self.k = min(self.cfg.k, self.index.n_clips)
@@ -190,6 +192,8 @@ class Choreographer:
         if self.genre is not None and (self.style.kind == AUTO or self.style.name == BALLROOM):
             feats = style_features(mel_window, target if isinstance(target, BeatCue) else None, self.rates)[None]
         self._set_mask(s_m[0], bpm, triple, feats)
+        self._fit = frame_fit(target, self.rates) if isinstance(target, BeatCue) and self.cfg.lambda_beat > 0 \
+            and self.cfg.variant == "choreograph" and self.cfg.tempo_target != "tm" else None
         seg = self._insert(t, mel_window, s_m[0], float(beat_pred[0]), target, bpm)
         self.segments.append(seg)
         while self.segments and self.segments[0].t < t - 3:
@@ -347,6 +351,8 @@ class Choreographer:
                 if cfg.lambda_still > 0:
                     speed = node_speed(self.index, seg.clips, seg.pos, a, n)
                     cost = cost + cfg.lambda_still * stillness(speed, self._slow[seg.clips])
+                if self._fit is not None:  # the node's warped motion beats against the tracked beats (beatfit.py)
+                    cost = cost + cfg.lambda_beat * (self._beat_masks(seg, ks, a) @ self._fit)
             if cfg.variant == "random":
                 assert self._rng is not None
                 cost = self._rng.random(ks.shape[0])

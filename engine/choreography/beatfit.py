@@ -1,0 +1,29 @@
+"""The beat-fit node cost: how near a candidate node's warped motion beats land to the music's tracked beats."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import RATES, Rates
+from ..music.beattrack import BeatCue
+
+
+def frame_fit(cue: BeatCue, rates: Rates = RATES) -> np.ndarray | None:
+    """(fps,) the cost of a motion beat on each frame of the window's first second (the node of this step).
+
+    A motion beat at distance d from the nearest tracked beat of the window (beat period P) costs
+    12 (d / P)^2 - 1, times the tracker's confidence: -1 on the beat, 0 on average for a beat at a random
+    phase (E[(d / P)^2] = 1/12 for d uniform on [0, P/2]), +2 on the off-beat. A node's cost is the sum over its
+    motion beats, so a node with no beat costs 0, as a node at a random phase does: the term does not favour
+    slow candidates with fewer beats (a mean over a node's beats did: the dance slowed). None without beats or
+    a period (silence, a window the tracker has nothing for)."""
+    mel_fps = rates.mel_fps
+    period = float(cue.period) / mel_fps
+    beats = (np.asarray(cue.beats, np.float64) - float(cue.start)) / mel_fps  # seconds into the window
+    if beats.size == 0 or not period > 0 or not cue.confidence > 0:
+        return None
+    beats = np.concatenate([[beats[0] - period], beats, [beats[-1] + period]])  # a beat either side of the window's
+    frames = np.arange(rates.motion_fps) / rates.motion_fps  # the node's frames, seconds into the window
+    d = np.min(np.abs(frames[:, None] - beats[None, :]), axis=1)
+    d = np.minimum(d, period / 2.0)
+    return float(cue.confidence) * (12.0 * (d / period) ** 2 - 1.0)
