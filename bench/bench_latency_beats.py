@@ -13,14 +13,15 @@ form a reference row.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from common import REPO, float_settings  # bench/common.py (bench/ is the script's folder)
 
-REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from engine.choreography.live import LiveDancer  # noqa: E402
@@ -51,7 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=None)
     ap.add_argument("--k", type=int, default=512)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="an EngineConfig float field held at VALUE (repeatable; e.g. lambda_beat=0: no beat fit)")
     args = ap.parse_args(argv)
+    settings = float_settings(args.set, ap.error)
     loaded = load_all(args.library, args.models)
     lib = loaded.library
     sr, fps = lib.rates.sample_rate, lib.rates.motion_fps
@@ -79,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         pieces = []
         t0 = time.monotonic()
         for name, audio, beats in music:
-            chor = loaded.choreographer(engine_config(args))
+            chor = loaded.choreographer(dataclasses.replace(engine_config(args), **settings))
             world, _ = dance_live(LiveDancer(chor, lat), audio)
             pieces.append(Piece(name, world, beats, np.zeros(0, np.int64)))
         rows[lat] = beats_row(pieces, fps, lib.beat_config)
@@ -89,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     for lat, row in rows.items():
         ratio = round(row["motion2audio"] / full, 3) if full else None
         print(json.dumps({"bench": "latency_beats", "latency_s": lat, **row, "m2a_vs_full": ratio,
-                          "k": args.k, "models": str(loaded.models_path),
+                          "k": args.k, "set": settings, "models": str(loaded.models_path),
                           "music": [m[0] for m in music]}), flush=True)
     if real:
         ref = beats_row(real, fps, lib.beat_config)

@@ -38,7 +38,7 @@ from typing import Any, cast
 import numpy as np
 
 # bench/common.py (bench/ is the script's folder)
-from common import DWM, REPO, calibration_set, logger, real_street_reference
+from common import DWM, REPO, calibration_set, float_fields, float_settings, logger, real_street_reference
 
 sys.path.insert(0, str(REPO))
 
@@ -97,7 +97,7 @@ def street_style(style: str) -> bool:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="the first seconds of every song (default 60)")
-    floats = sorted(f.name for f in dataclasses.fields(EngineConfig) if f.type in ("float", float))
+    floats = float_fields()
     ap.add_argument("--param", default="inertia_s", choices=floats, metavar="FIELD",
                     help="the EngineConfig float field to try (default inertia_s)")
     ap.add_argument("--values", type=float, nargs="+", default=[0.3, 0.4, 0.5],
@@ -109,15 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--style", default="auto", help="the style setting of every dance (default auto; street: street "
                                                     "clips only, the jump bound against real AIST++ dancers)")
     args = ap.parse_args(argv)
-    fixed: dict[str, Any] = {}  # EngineConfig fields (floats)
-    for item in args.set:
-        field, _, value = item.partition("=")
-        if field not in floats or field == args.param:
-            ap.error(f"--set {item}: not another EngineConfig float field")
-        try:
-            fixed[field] = float(value)
-        except ValueError:
-            ap.error(f"--set {item}: {value!r} is not a number")
+    fixed: dict[str, Any] = float_settings(args.set, ap.error, exclude=(args.param,))  # EngineConfig fields (floats)
     loaded, split, names = calibration_set(args.every)
     lib = loaded.library
     fps, root = lib.rates.motion_fps, lib.skeleton.root

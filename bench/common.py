@@ -26,6 +26,31 @@ def calibration_set(every: int = 1) -> tuple[Any, Any, list[str]]:
     return loaded, split, names
 
 
+def float_fields() -> list[str]:
+    """The EngineConfig fields a benchmark's ``--set FIELD=VALUE`` may hold at a number."""
+    import dataclasses
+
+    from engine.config import EngineConfig
+
+    return sorted(f.name for f in dataclasses.fields(EngineConfig) if f.type in ("float", float))
+
+
+def float_settings(items: list[str], error: Callable[[str], Any], exclude: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``--set FIELD=VALUE`` items as {field: number}; ``error`` (argparse's ``parser.error``) for a field that is not
+    an EngineConfig float field (or is in ``exclude``) or a value that is not a number."""
+    floats = float_fields()
+    out: dict[str, Any] = {}  # field -> float (Any: EngineConfig(**out) type-checks)
+    for item in items:
+        field, _, value = item.partition("=")
+        if field not in floats or field in exclude:
+            error(f"--set {item}: not {'another' if exclude else 'an'} EngineConfig float field")
+        try:
+            out[field] = float(value)
+        except ValueError:
+            error(f"--set {item}: {value!r} is not a number")
+    return out
+
+
 def emit(**row: Any) -> None:
     """One measurement: a JSON line on stdout."""
     print(json.dumps(row), flush=True)

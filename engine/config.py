@@ -164,7 +164,10 @@ class EngineConfig:
     # dances, 9.6 % of seconds; 0.1: 8.2 %, off: 15.3 %)
     still_quantile: float = 0.05
     # beat fit (engine/choreography/beatfit.py): node cost per unit of its warped motion beats' misfit to the tracked
-    # beats (a beat on the beat -1, at a random phase 0, on the off-beat +2, times the tracker's confidence; 0: off)
+    # beats (a beat on the beat -1, at a random phase 0, on the off-beat +2, times the tracker's confidence; 0: off).
+    # The choreograph variant with the tracker's cue only (not no-retempo, random, motion-graph or tempo_target tm).
+    # 0.4 calibrated on 17 Dance with Melody songs nobody reports on (bench/calibrate_joins.py --every 2 --param
+    # lambda_beat; README): beat RMS 0.1328 -> 0.1296 s, speed +2.4 %, CV +2.2 % (danced street: CV +4.5 %)
     lambda_beat: float = 0.4
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
@@ -194,8 +197,8 @@ class EngineConfig:
                               "repeat_tau_s > 0")
         if self.lambda_still < 0 or not 0.0 < self.still_quantile < 1.0:
             raise ConfigError("lambda_still must be >= 0 and still_quantile within (0, 1)")
-        if self.lambda_beat < 0:
-            raise ConfigError("lambda_beat must be >= 0")
+        if not 0.0 <= self.lambda_beat < math.inf:  # NaN fails too (it would turn the term off unseen)
+            raise ConfigError("lambda_beat must be a finite number >= 0")
         if self.auto_k < 1 or not 0.0 < self.auto_quantile < 1.0 or self.auto_tau_hops < 1:
             raise ConfigError("auto_k must be >= 1, auto_quantile within (0, 1), auto_tau_hops >= 1")
         if not self.style.strip():

@@ -32,7 +32,9 @@ def test_a_beat_on_the_beat_costs_minus_one_on_the_off_beat_two_and_at_random_no
     assert fit is not None and fit.shape == (FPS,)
     assert fit[0] == pytest.approx(-1.0) and fit[10] == pytest.approx(-1.0)  # frames at 0 and 0.5 s
     assert fit[5] == pytest.approx(2.0) and fit[15] == pytest.approx(2.0)  # 0.25 and 0.75 s: the off-beat
-    assert fit.mean() == pytest.approx(0.0, abs=0.02)  # frames at every phase: a random beat costs nothing
+    # frames at every phase: about nothing for a random beat (the 20 frames' exact mean: the squared distances in
+    # periods are (min(j, 10 - j) / 10)^2 for j = 0..9, mean 0.085, so 12 * 0.085 - 1 = 0.02; the integral is 0)
+    assert fit.mean() == pytest.approx(0.02, abs=1e-9)
     half = frame_fit(cue(0.0, 0.5, confidence=0.5), RATES)
     assert half is not None
     np.testing.assert_allclose(half, 0.5 * fit)  # the tracker's confidence scales it
@@ -86,11 +88,32 @@ def test_the_chosen_node_is_the_argmin_of_the_documented_cost_with_the_beat_fit(
     assert moved > 0  # the term changed some choice: the run tested it
 
 
-def test_the_term_is_off_for_the_unwarped_variant_and_at_weight_zero() -> None:
+@pytest.mark.parametrize("over", [{"variant": "no-retempo"}, {"variant": "random"}, {"variant": "motion-graph"},
+                                  {"tempo_target": "tm"}, {}])
+def test_the_term_is_off_where_it_does_not_apply(over: dict) -> None:
+    """The unwarped, random and motion-graph variants, the paper's T_m-only target, and a step without the tracker's
+    cue dance exactly as with the term at weight 0 (the same nodes at the same costs), though the weight is 4."""
     ix = hand_index(n_clips=6, seed=7)
-    c = cue(0.2, 0.5)
-    for cfg in (EngineConfig(k=5, variant="no-retempo", lambda_beat=1.0, **PAPER),  # type: ignore[arg-type]
-                EngineConfig(k=5, lambda_beat=0.0, **PAPER)):  # type: ignore[arg-type]
+    rng = np.random.default_rng(3)
+    steps = [(ix.style[rng.integers(0, 6)] + 0.5 * rng.normal(size=STYLE_DIM), rng.random(RATES.window_frames),
+              float(rng.random() * 0.5)) for _ in range(8)]
+
+    def dance(weight: float) -> list[tuple[int, int, int, float]]:
+        cfg = EngineConfig(k=5, lambda_beat=weight, **{**PAPER, **over})  # type: ignore[arg-type]
         chor = Choreographer(ix, cast(ModelBundle, StubModels()), cfg)
-        chor.step(window(ix.style[0]), c)
-        assert chor._fit is None
+        out = []
+        for t, (s_m, dens, first) in enumerate(steps):
+            target = cue(first, 0.5, start=t * MEL_FPS) if over else None  # {}: no cue at all
+            nd = chor.step(window(s_m, dens), target)
+            out.append((nd.segment_t, nd.node_index, nd.clip, round(nd.cost, 9)))
+        return out
+
+    assert dance(4.0) == dance(0.0)
+
+
+def test_the_weight_must_be_a_finite_number_at_least_zero() -> None:
+    from engine.errors import ConfigError
+
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="lambda_beat"):
+            EngineConfig(lambda_beat=bad)
