@@ -164,11 +164,12 @@ class EngineConfig:
     # dances, 9.6 % of seconds; 0.1: 8.2 %, off: 15.3 %)
     still_quantile: float = 0.05
     # beat fit (engine/choreography/beatfit.py): node cost per unit of its warped motion beats' misfit to the tracked
-    # beats (a beat on the beat -1, at a random phase 0, on the off-beat +2, times the tracker's confidence; 0: off).
-    # The choreograph variant with the tracker's cue only (not no-retempo, random, motion-graph or tempo_target tm).
-    # 0.4 calibrated on 17 Dance with Melody songs nobody reports on (bench/calibrate_joins.py --every 2 --param
-    # lambda_beat; README): beat RMS 0.1328 -> 0.1296 s, speed +2.4 %, CV +2.2 % (danced street: CV +4.5 %)
-    lambda_beat: float = 0.4
+    # beats (-cos of each beat's phase: on the beat -1, on the off-beat +1, at a random phase 0, times the tracker's
+    # confidence; 0: off). The choreograph variant with the tracker's cue only (not no-retempo, random, motion-graph
+    # or tempo_target tm). 0.8 calibrated on 17 Dance with Melody songs nobody reports on (bench/calibrate_joins.py
+    # --every 2 --param lambda_beat; README): beat RMS 0.1328 -> 0.1249 s, speed -2.1 %, CV -1.3 % (danced street:
+    # 0.1345 -> 0.1214 s, CV +5.5 %)
+    lambda_beat: float = 0.8
     # the operator's hand (engine.choreography.live.MODES): auto dances to music and idles otherwise
     mode: str = "auto"
     variant: str = "choreograph"

@@ -27,14 +27,15 @@ def cue(first_s: float, period_s: float, confidence: float = 1.0, start: float =
     return BeatCue(beats=beats, bumps=bumps, confidence=confidence, period=period_s * MEL_FPS, start=start)
 
 
-def test_a_beat_on_the_beat_costs_minus_one_on_the_off_beat_two_and_at_random_nothing() -> None:
+def test_a_beat_on_the_beat_costs_minus_one_on_the_off_beat_one_and_at_random_nothing() -> None:
     fit = frame_fit(cue(0.0, 0.5, start=3 * MEL_FPS), RATES)  # beats at 0, 0.5 s of the node's second
     assert fit is not None and fit.shape == (FPS,)
     assert fit[0] == pytest.approx(-1.0) and fit[10] == pytest.approx(-1.0)  # frames at 0 and 0.5 s
-    assert fit[5] == pytest.approx(2.0) and fit[15] == pytest.approx(2.0)  # 0.25 and 0.75 s: the off-beat
-    # frames at every phase: about nothing for a random beat (the 20 frames' exact mean: the squared distances in
-    # periods are (min(j, 10 - j) / 10)^2 for j = 0..9, mean 0.085, so 12 * 0.085 - 1 = 0.02; the integral is 0)
-    assert fit.mean() == pytest.approx(0.02, abs=1e-9)
+    assert fit[5] == pytest.approx(1.0) and fit[15] == pytest.approx(1.0)  # 0.25 and 0.75 s: the off-beat
+    assert fit[2] == pytest.approx(-np.cos(2 * np.pi * 0.2))  # 0.1 s: a fifth of the period past the beat
+    assert fit.mean() == pytest.approx(0.0, abs=1e-12)  # the 20 frames cover every phase evenly: a random beat, 0
+    # double time (a motion beat on every half-beat: frames 0, 5, 10, 15) costs nothing, a beat on every beat -2
+    assert fit[[0, 5, 10, 15]].sum() == pytest.approx(0.0, abs=1e-12) and fit[[0, 10]].sum() == pytest.approx(-2.0)
     half = frame_fit(cue(0.0, 0.5, confidence=0.5), RATES)
     assert half is not None
     np.testing.assert_allclose(half, 0.5 * fit)  # the tracker's confidence scales it
@@ -44,7 +45,7 @@ def test_the_first_beats_nearest_neighbour_may_lie_before_the_window() -> None:
     """A window whose first beat is at 0.45 s (period 0.5): the frame at 0 s is 0.05 s from the beat before it."""
     fit = frame_fit(cue(0.45, 0.5), RATES)
     assert fit is not None
-    assert fit[0] == pytest.approx(12 * (0.05 / 0.5) ** 2 - 1)
+    assert fit[0] == pytest.approx(-np.cos(2 * np.pi * 0.05 / 0.5))
 
 
 def test_no_beats_or_no_confidence_is_no_term() -> None:
