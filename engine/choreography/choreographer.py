@@ -89,13 +89,15 @@ class Choreographer:
     _rng: np.random.Generator | None = None
     idle_cfg: IdleConfig = DEFAULT_IDLE
     heads: StyleHeads | None = None  # the music's style heads (family, ballroom genre); None: S_m distance only
-    _fit: np.ndarray | None = None  # (fps,) this step's beat-fit cost of a motion beat per frame (beatfit.frame_fit)
 
     def __post_init__(self) -> None:
         self.k = min(self.cfg.k, self.index.n_clips)
         if self.cfg.k > self.index.n_clips:
             log.info("k=%d is larger than the library (%d clips): using all clips", self.cfg.k, self.index.n_clips)
         self._rng = np.random.default_rng(self.cfg.seed)
+        # the beat-fit term (beatfit.py): the re-timing variant on the tracker's beats only
+        self._beat_fit = self.cfg.lambda_beat > 0 and self.cfg.variant == "choreograph" \
+            and self.cfg.tempo_target != "tm"
         fps = self.rates.motion_fps
         self._leak = 1.0 - 1.0 / (self.cfg.root_tau_s * fps) if self.cfg.root_tau_s > 0 else 1.0
         w = self.rates.window_frames
@@ -192,13 +194,12 @@ class Choreographer:
         if self.genre is not None and (self.style.kind == AUTO or self.style.name == BALLROOM):
             feats = style_features(mel_window, target if isinstance(target, BeatCue) else None, self.rates)[None]
         self._set_mask(s_m[0], bpm, triple, feats)
-        self._fit = frame_fit(target, self.rates) if isinstance(target, BeatCue) and self.cfg.lambda_beat > 0 \
-            and self.cfg.variant == "choreograph" and self.cfg.tempo_target != "tm" else None
         seg = self._insert(t, mel_window, s_m[0], float(beat_pred[0]), target, bpm)
         self.segments.append(seg)
         while self.segments and self.segments[0].t < t - 3:
             self.segments.popleft()
-        node = self._choose(t, s_m[0])
+        fit = frame_fit(target, self.rates) if self._beat_fit and isinstance(target, BeatCue) else None
+        node = self._choose(t, s_m[0], fit)
         self.t += 1
         return node
 
@@ -314,7 +315,9 @@ class Choreographer:
         idx = np.arange(n)
         return np.where(is_beat, idx, n).min(axis=1), np.where(is_beat, idx, -n).max(axis=1)
 
-    def _choose(self, t: int, s_m: np.ndarray) -> Node:
+    def _choose(self, t: int, s_m: np.ndarray, fit: np.ndarray | None = None) -> Node:
+        """The node for second t: the least cost over the active segments' candidates; ``fit`` (fps,) the beat-fit
+        cost of a motion beat per frame of this second (beatfit.frame_fit; None: no such term)."""
         cfg, n = self.cfg, self.rates.motion_fps
         prev = self._prev
         best: tuple[float, Segment, int, int, float] | None = None
@@ -351,8 +354,8 @@ class Choreographer:
                 if cfg.lambda_still > 0:
                     speed = node_speed(self.index, seg.clips, seg.pos, a, n)
                     cost = cost + cfg.lambda_still * stillness(speed, self._slow[seg.clips])
-                if self._fit is not None:  # the node's warped motion beats against the tracked beats (beatfit.py)
-                    cost = cost + cfg.lambda_beat * (self._beat_masks(seg, ks, a) @ self._fit)
+                if fit is not None:  # the node's warped motion beats against the tracked beats (beatfit.py)
+                    cost = cost + cfg.lambda_beat * (self._beat_masks(seg, ks, a) @ fit)
             if cfg.variant == "random":
                 assert self._rng is not None
                 cost = self._rng.random(ks.shape[0])

@@ -52,10 +52,12 @@ class RoomLike(Protocol):
 
 
 class ServerLike(Protocol):
-    """What the link needs of a server (``stream.net.server.ChoreoServer``): its rooms, and word of new ones."""
+    """What the link needs of a server (``stream.net.server.ChoreoServer``): its rooms, word of new ones, and word
+    of a room's style or mode change."""
 
     rooms: dict[str, Any]
     room_listeners: list[Any]
+    setting_listeners: list[Any]
 
 
 # ---------------------------------------------------------------------------------------------- connection
@@ -171,7 +173,7 @@ class BrokerLink:
         for name, room in dict(self.server.rooms).items():
             self.attach(name, room)
         self.server.room_listeners.append(self._on_room)
-        getattr(self.server, "setting_listeners", []).append(self._on_setting)
+        self.server.setting_listeners.append(self._on_setting)
         loop = asyncio.get_running_loop()
         await self._put_pending()  # the KV records first: a relay that sees this instance's inline hello and
         # reads the KV store for a reconnecting viewer must find this instance's record, not the last one's
@@ -361,9 +363,8 @@ class BrokerLink:
             self.detach(name)
         if self._on_room in self.server.room_listeners:
             self.server.room_listeners.remove(self._on_room)
-        settings = getattr(self.server, "setting_listeners", [])
-        if self._on_setting in settings:
-            settings.remove(self._on_setting)
+        if self._on_setting in self.server.setting_listeners:
+            self.server.setting_listeners.remove(self._on_setting)
         self.closed = True
         self._wake.set()
         self._kv_wake.set()

@@ -5,8 +5,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import sys
-import zipfile
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +17,7 @@ from engine.choreography.library import Library
 from engine.errors import CheckpointError
 from engine.models.numpy_infer import MusicModels
 
-from .fileio import atomic_path, cache_dir
+from .fileio import NPZ_ERRORS, atomic_path, cache_dir
 from .inference_io import file_sha256
 from .model_io import STYLE_FILE, TEMPO_FILE, load_models
 
@@ -73,7 +71,7 @@ def read_features(path: Path, key: str | None = None) -> ClipFeatures | None:
             if key is not None and ("key" not in z.files or bytes(z["key"]).decode() != key):
                 return None
             return ClipFeatures.from_arrays({k: z[k] for k in _ARRAYS})
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+    except NPZ_ERRORS + (KeyError,) as exc:
         log.warning("ignoring unreadable feature cache %s (%s)", path, exc)
         return None
 

@@ -1,12 +1,20 @@
-"""Atomic file output (written beside the target, then renamed over it) and the cache folder."""
+"""Atomic file output (written beside the target, then renamed over it), the cache folder, and what reading a
+stored .npz raises."""
 
 from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+NPZ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+"""What ``np.load`` of an .npz and reading its arrays raise for a missing, truncated or corrupt file (a truncated
+copy is a BadZipFile, a damaged member a zlib.error): the readers of the library, the clip-index cache and the
+inference exports catch these."""
 
 
 def _umask() -> int:

@@ -11,8 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import zipfile
-import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -21,7 +19,7 @@ import numpy as np
 
 from engine.errors import CheckpointError
 
-from .fileio import atomic_path
+from .fileio import NPZ_ERRORS, atomic_path
 
 log = logging.getLogger(__name__)
 EXPORT_FORMAT = "choreograph-inference"
@@ -105,7 +103,7 @@ def read_export(path: str | Path, source: str | Path | None = None) -> dict[str,
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # a truncated copy is a BadZipFile
+    except NPZ_ERRORS as exc:
         raise CheckpointError(f"{p}: corrupt or unreadable inference export ({exc})") from exc
     try:
         head = json.loads(bytes(arrays.pop("__export__")).decode())

@@ -6,8 +6,6 @@ import hashlib
 import io
 import json
 import logging
-import zipfile
-import zlib
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -23,7 +21,7 @@ from engine.motion.cleaning import CleanReport
 from engine.motion.skeleton import Skeleton
 from engine.music.features import DB_MAX, DB_MIN, MotionBeatConfig
 
-from .fileio import atomic_path, atomic_write_bytes, cache_dir
+from .fileio import NPZ_ERRORS, atomic_path, atomic_write_bytes, cache_dir
 from .paths import DEFAULT_LIBRARY
 
 log = logging.getLogger(__name__)
@@ -119,7 +117,7 @@ def load_library(path: str | Path | None = None) -> Library:
             a = {k: z[k] for k in z.files if k != "header"}
     except ChoreoError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, zlib.error, json.JSONDecodeError, EOFError) as exc:
+    except NPZ_ERRORS + (KeyError, json.JSONDecodeError) as exc:
         raise LibraryFormatError(f"{p}: corrupt library file ({exc.__class__.__name__}: {exc})") from exc
     return library_from_arrays(header, a, str(p), consume=True, find_idle=lambda lib: _cached_idle_spans(lib, p))
 

@@ -275,9 +275,9 @@ def test_graph_expiry(variant: str, ages: set[int]) -> None:
     seen: list[tuple[int, list[int], list[int]]] = []
     choose = chor._choose
 
-    def spy(t: int, s_m: np.ndarray) -> Node:
+    def spy(t: int, s_m: np.ndarray, fit: np.ndarray | None = None) -> Node:
         seen.append((t, [s.t for s in chor.segments], [s.t for s in chor.active_segments()]))
-        return choose(t, s_m)
+        return choose(t, s_m, fit)
 
     chor._choose = spy  # type: ignore[method-assign]
     rng = np.random.default_rng(0)

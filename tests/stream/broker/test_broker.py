@@ -507,7 +507,6 @@ async def test_a_rooms_setting_change_reaches_the_relays_hello_at_once(broker: s
     refresh of an hour, only the change can have put them again."""
     addr = BrokerAddress.parse(_broker_url("setting"))
     server = FakeServer("default")
-    server.setting_listeners = []  # type: ignore[attr-defined]
     nc = await connect_broker(addr, "engine")
     kv = await hello_store(nc.jetstream(), addr, create=True)
     assert kv is not None
@@ -517,7 +516,7 @@ async def test_a_rooms_setting_change_reaches_the_relays_hello_at_once(broker: s
         puts = link.stats.kv_puts
         room = server.rooms["default"]
         room.stream = 7  # what the hello says now
-        for listener in server.setting_listeners:  # type: ignore[attr-defined]
+        for listener in server.setting_listeners:
             listener(room)
 
         async def put_again() -> None:
@@ -532,7 +531,7 @@ async def test_a_rooms_setting_change_reaches_the_relays_hello_at_once(broker: s
     finally:
         await link.close()
         await nc.close()
-    assert link._on_setting not in server.setting_listeners  # type: ignore[attr-defined]
+    assert link._on_setting not in server.setting_listeners
 
 
 # ---------------------------------------------------------------------------------------------- in process
@@ -553,6 +552,7 @@ class FakeServer:
     def __init__(self, *names: str) -> None:
         self.rooms = {n: FakeRoom(n) for n in names}
         self.room_listeners: list[Any] = []
+        self.setting_listeners: list[Any] = []
 
 
 def pose(seq: int) -> Pose:
